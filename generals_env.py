@@ -1,0 +1,898 @@
+"""generals.io simulator: classic rules (2017-2019 server, replay versions 5-14), batched and fast.
+
+The rules follow the classic game exactly (see the README): ticks, one move per player per tick,
+growth after the moves (generals and owned cities +1 on even ticks, every owned tile +1 every 50
+ticks), full and half moves, ties keep the defender, neutral cities start at 40-50 and never grow,
+parity move priority (index order on even ticks, reverse order on odd ticks; each move is resolved
+completely before the next is checked, so a move whose source was lost earlier in the tick is
+skipped), general capture (the victim's land passes to the captor with armies halved rounding up,
+the general tile keeps the attacker's surplus and becomes the captor's city), and fog of war
+(vision = every tile within Chebyshev distance 1 of own land; fogged mountains and cities both
+look like an obstacle; fogged generals look like plain fog; army and land totals are public).
+
+One implementation serves every batch size: the per-tick work runs in numba kernels over the
+batch, map generation is vectorised numpy over many maps at once.
+
+    env = GeneralsEnv(n_envs=1024, seed=0)
+    obs, info = env.reset()
+    obs, reward, terminated, truncated, info = env.step(actions)   # actions: (n_envs, n_players)
+
+State layout (all players' ids 0..n_players-1, up to 8): `kind` (n_envs, H, W) int8 in
+{PLAIN, MOUNTAIN, CITY, GENERAL}; `owner` int8, NEUTRAL = -1; `army` int32; `tick` (n_envs,)
+int32. A GENERAL tile is always owned by its player; a captured general becomes a CITY.
+
+`python generals_env.py bench` measures ticks per second; `python generals_env.py demo` prints a
+game between two random movers.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+PLAIN, MOUNTAIN, CITY, GENERAL = 0, 1, 2, 3
+NEUTRAL = -1
+UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
+DIRECTION_ROW = np.array([-1, 0, 1, 0], dtype=np.int64)
+DIRECTION_COL = np.array([0, 1, 0, -1], dtype=np.int64)
+MAX_PLAYERS = 8
+RECRUIT_RATE = 2   # generals and owned cities +1 on ticks t with t % 2 == 0
+FARM_RATE = 50     # every owned tile +1 on ticks t with t % 50 == 0
+
+# Observation planes, (C, H, W) per player, int16. Army counts saturate at 32767.
+OBS_PLANES = (
+    "own_army",          # armies on own tiles
+    "enemy_army",        # armies on visible enemy tiles
+    "neutral_army",      # armies on visible neutral tiles (cities; 0 on plain land)
+    "own",               # 1 on own tiles
+    "enemy",             # 1 on visible enemy tiles
+    "neutral",           # 1 on visible neutral, non-mountain tiles
+    "mountain",          # 1 on visible mountains
+    "city",              # 1 on visible cities, any owner
+    "fog_obstacle",      # 1 on fogged mountains and cities (indistinguishable in fog)
+    "fog",               # 1 on tiles out of vision
+    "own_general",       # 1 on own general
+    "enemy_general",     # 1 on a visible enemy general
+    "own_total_army",    # public score, broadcast over the board
+    "enemy_total_army",  # sum over all opponents, broadcast
+    "own_land",          # public score, broadcast
+    "enemy_land",        # sum over all opponents, broadcast
+    "tick_phase",        # tick % 50: ticks since the last land bonus, broadcast
+    "moves_first",       # 1 when this player's move is resolved first in the coming tick
+)
+N_CHANNELS = len(OBS_PLANES)
+OBS_DTYPE = np.int16
+_INT16_MAX = 32767
+
+
+# ----------------------------------------------------------------------------------------------
+# Action encoding
+# ----------------------------------------------------------------------------------------------
+
+def encode_action(row: int, col: int, direction: int, half: bool, width: int) -> int:
+    """Index of the move from (row, col) towards `direction`; `half` sends floor(army/2)."""
+    return ((row * width + col) * 4 + direction) * 2 + int(half)
+
+
+def pass_action(height: int, width: int) -> int:
+    """The 'do nothing' action: the last index."""
+    return height * width * 8
+
+
+def n_actions(height: int, width: int) -> int:
+    return height * width * 8 + 1
+
+
+def decode_action(action: int, height: int, width: int):
+    """(row, col, direction, half) of an action index, or None for pass."""
+    action = int(action)
+    if not 0 <= action < n_actions(height, width):
+        raise ValueError(f"action {action} out of range [0, {n_actions(height, width)})")
+    if action == pass_action(height, width):
+        return None
+    cell, direction, half = action // 8, (action // 2) % 4, bool(action % 2)
+    return cell // width, cell % width, direction, half
+
+
+# ----------------------------------------------------------------------------------------------
+# Maps
+# ----------------------------------------------------------------------------------------------
+
+# Real 1v1 board sides and their counts over 807 real games (rules spec section 11).
+_REAL_1V1_WIDTHS = {18: 248, 19: 184, 20: 126, 21: 114, 22: 91, 23: 43}
+_REAL_1V1_HEIGHTS = {18: 252, 19: 186, 20: 130, 21: 122, 22: 71, 23: 46}
+
+
+@dataclasses.dataclass(frozen=True)
+class MapSpec:
+    """Distribution of random maps. Ranges are inclusive; one draw per map."""
+    height: int = 12
+    width: int = 12
+    mountain_fraction: tuple = (0.18, 0.22)
+    n_cities: tuple = (4, 6)
+    city_army: tuple = (40, 50)
+    min_general_distance: int = 9      # Manhattan
+    ten_city_probability: float = -1.0  # 1v1 preset only: P(10 cities) else 11; <0 = uniform range
+
+
+def _draw_side(counts: dict, rng: np.random.Generator) -> int:
+    sides = np.array(list(counts))
+    weights = np.array(list(counts.values()), dtype=float)
+    return int(rng.choice(sides, p=weights / weights.sum()))
+
+
+def make_map_spec(preset, height, width, rng) -> MapSpec:
+    """The map distribution for a preset.
+
+    preset None: the paper's 12x12 1v1 setting (about 20% mountains, 4-6 cities of 40-50, generals
+    at least 9 apart), scaled to other board sizes. preset "1v1": real generals.io 1v1 statistics;
+    the board size is drawn once from the real size distribution unless height/width are given
+    (one size per environment, since a batch shares its observation shape).
+    """
+    if preset is None:
+        height, width = height or 12, width or 12
+        area = height * width
+        cities = 5 * area / 144
+        return MapSpec(height, width, (0.18, 0.22),
+                       (max(0, round(cities) - 1), max(0, round(cities) + 1)), (40, 50),
+                       max(1, round(0.375 * (height + width))))
+    if preset == "1v1":
+        height = height or _draw_side(_REAL_1V1_HEIGHTS, rng)
+        width = width or _draw_side(_REAL_1V1_WIDTHS, rng)
+        return MapSpec(height, width, (0.17, 0.26), (10, 11), (40, 50), 15, 0.45)
+    raise ValueError(f"unknown map preset {preset!r}; choose None (paper 12x12) or '1v1'")
+
+
+_CROSS_IN_PLANE = np.zeros((3, 3, 3), dtype=bool)
+_CROSS_IN_PLANE[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]   # 4-connectivity, never across maps
+
+
+def generate_maps(spec: MapSpec, count: int, n_players: int, rng: np.random.Generator):
+    """Draw `count` random maps at once.
+
+    Returns (kind, owner, army), each (count, H*W) (int8, int8, int32). Maps whose generals are
+    not joined by a path free of mountains and cities are rejected and redrawn. On boards too
+    small for the spec, a plain board with generals in the corners is used after many failures.
+    """
+    H, W, N = spec.height, spec.width, spec.height * spec.width
+    if n_players > N:
+        raise ValueError(f"{n_players} players do not fit on a {H}x{W} board")
+    rows, cols = np.divmod(np.arange(N), W)
+    kinds, owners, armies = [], [], []
+    have, attempts = 0, 0
+    while have < count:
+        attempts += 1
+        if attempts > 50:
+            kind, owner, army = _fallback_map(H, W, n_players, count - have)
+            kinds.append(kind)
+            owners.append(owner)
+            armies.append(army)
+            break
+        batch = max(2 * (count - have), 16)
+        fraction = rng.uniform(*spec.mountain_fraction, size=batch)
+        n_mountains = np.round(fraction * N).astype(np.int64)
+        rank = np.argsort(rng.random((batch, N)), axis=1).argsort(axis=1)
+        mountain = rank < n_mountains[:, None]
+
+        free = ~mountain
+        ok = np.ones(batch, dtype=bool)
+        generals = np.zeros((batch, n_players), dtype=np.int64)
+        min_dist = np.full((batch, N), N * 4, dtype=np.int64)
+        for p in range(n_players):
+            candidates = free & (min_dist >= (spec.min_general_distance if p else 0))
+            ok &= candidates.any(axis=1)
+            keys = np.where(candidates, rng.random((batch, N)), -1.0)
+            g = keys.argmax(axis=1)
+            generals[:, p] = g
+            free[np.arange(batch), g] = False
+            dist = np.abs(rows[None] - rows[g][:, None]) + np.abs(cols[None] - cols[g][:, None])
+            min_dist = np.minimum(min_dist, dist)
+
+        if spec.ten_city_probability >= 0:
+            n_cities = np.where(rng.random(batch) < spec.ten_city_probability, 10, 11)
+        else:
+            n_cities = rng.integers(spec.n_cities[0], spec.n_cities[1] + 1, size=batch)
+        city_keys = np.where(free, rng.random((batch, N)), -1.0)
+        city_rank = np.argsort(-city_keys, axis=1).argsort(axis=1)
+        city = (city_rank < n_cities[:, None]) & free
+        ok &= city.sum(axis=1) == n_cities
+
+        labels, _ = ndimage.label((~mountain & ~city).reshape(batch, H, W), _CROSS_IN_PLANE)
+        labels = labels.reshape(batch, N)
+        general_labels = np.take_along_axis(labels, generals, axis=1)
+        ok &= (general_labels == general_labels[:, :1]).all(axis=1) & (general_labels[:, 0] > 0)
+
+        kind = np.where(mountain, MOUNTAIN, np.where(city, CITY, PLAIN)).astype(np.int8)
+        owner = np.full((batch, N), NEUTRAL, dtype=np.int8)
+        army = np.where(city, rng.integers(spec.city_army[0], spec.city_army[1] + 1,
+                                           size=(batch, N)), 0).astype(np.int32)
+        for p in range(n_players):
+            index = (np.arange(batch), generals[:, p])
+            kind[index], owner[index], army[index] = GENERAL, p, 1
+        take = np.flatnonzero(ok)[:count - have]
+        kinds.append(kind[take])
+        owners.append(owner[take])
+        armies.append(army[take])
+        have += len(take)
+    return np.concatenate(kinds), np.concatenate(owners), np.concatenate(armies)
+
+
+def _fallback_map(H, W, n_players, count):
+    """A plain board with the generals spread along the perimeter (for tiny boards)."""
+    N = H * W
+    kind = np.zeros((count, N), dtype=np.int8)
+    owner = np.full((count, N), NEUTRAL, dtype=np.int8)
+    army = np.zeros((count, N), dtype=np.int32)
+    corners = [0, N - 1, W - 1, N - W] + [i for i in range(N) if i not in (0, N - 1, W - 1, N - W)]
+    for p in range(n_players):
+        kind[:, corners[p]], owner[:, corners[p]], army[:, corners[p]] = GENERAL, p, 1
+    return kind, owner, army
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels (numba): one game per iteration of a parallel loop over the batch
+# ----------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True, inline="always")
+def _mark_visible(owner, player, H, W, visible):
+    """visible[i] = tile i is within Chebyshev distance 1 of a tile owned by `player`."""
+    visible[:] = False
+    for i in range(H * W):
+        if owner[i] == player:
+            r, c = i // W, i % W
+            for rr in range(max(r - 1, 0), min(r + 2, H)):
+                for cc in range(max(c - 1, 0), min(c + 2, W)):
+                    visible[rr * W + cc] = True
+
+
+@numba.njit(cache=True)
+def _visible_one(owner, player, H, W):
+    visible = np.zeros(H * W, dtype=np.bool_)
+    _mark_visible(owner, player, H, W, visible)
+    return visible
+
+
+@numba.njit(cache=True, parallel=True)
+def _step_kernel(kind, owner, army, tick, general, actions, H, W, max_ticks,
+                 reward, terminated, truncated, winner, illegal):
+    """Advance every game by one tick in place. Arrays are flat per game: kind/owner/army (n, N),
+    general (n, P) tile index or -1, actions (n, P). Outputs: reward (n, P) float32, terminated,
+    truncated (n,) bool, winner (n,) int64, illegal (n, P) int32 (1 = a non-pass action that was
+    not carried out)."""
+    n, P = actions.shape
+    N = H * W
+    pass_index = N * 8
+    for e in numba.prange(n):
+        t = tick[e]
+        for p in range(P):
+            reward[e, p] = 0.0
+            illegal[e, p] = 0
+        for k in range(P):
+            p = k if t % 2 == 0 else P - 1 - k   # parity priority: index order on even ticks
+            a = actions[e, p]
+            if a == pass_index:
+                continue
+            cell = a // 8
+            direction = (a // 2) % 4
+            r = cell // W + DIRECTION_ROW[direction]
+            c = cell % W + DIRECTION_COL[direction]
+            start = cell
+            if r < 0 or r >= H or c < 0 or c >= W:
+                illegal[e, p] = 1
+                continue
+            end = r * W + c
+            if kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
+                illegal[e, p] = 1
+                continue
+            a_start = army[e, start]
+            sent = a_start // 2 if a % 2 == 1 else a_start - 1
+            army[e, start] = a_start - sent
+            if owner[e, end] == p:
+                army[e, end] += sent
+            elif sent > army[e, end]:
+                victim = owner[e, end]
+                army[e, end] = sent - army[e, end]
+                owner[e, end] = p
+                if kind[e, end] == GENERAL:
+                    # General capture: all the victim's land to the captor, halved rounding up;
+                    # the general tile keeps the surplus and becomes the captor's city.
+                    kind[e, end] = CITY
+                    general[e, victim] = -1
+                    reward[e, victim] = -1.0
+                    for i in range(N):
+                        if owner[e, i] == victim:
+                            owner[e, i] = p
+                            army[e, i] = (army[e, i] + 1) // 2
+            else:
+                army[e, end] -= sent   # a tie leaves the defender owning the tile with 0
+        t += 1
+        tick[e] = t
+        recruit = t % RECRUIT_RATE == 0
+        farm = t % FARM_RATE == 0
+        if recruit or farm:
+            for i in range(N):
+                if owner[e, i] >= 0:
+                    if farm:
+                        army[e, i] += 1
+                    if recruit and (kind[e, i] == CITY or kind[e, i] == GENERAL):
+                        army[e, i] += 1
+        alive, last = 0, -1
+        for p in range(P):
+            if general[e, p] >= 0:
+                alive += 1
+                last = p
+        terminated[e] = alive <= 1
+        truncated[e] = alive > 1 and t >= max_ticks
+        winner[e] = last if alive == 1 else -1
+        if alive == 1:
+            reward[e, last] = 1.0
+
+
+@numba.njit(cache=True, parallel=True)
+def _observe_kernel(kind, owner, army, tick, general, H, W, obs, mask):
+    """Write every player's observation (n, P, C, N) int16 and action mask (n, P, N*8+1) bool."""
+    n, P = general.shape
+    N = H * W
+    for e in numba.prange(n):
+        visible = np.empty(N, dtype=np.bool_)
+        total_army = np.zeros(P, dtype=np.int64)
+        land = np.zeros(P, dtype=np.int64)
+        for i in range(N):
+            o = owner[e, i]
+            if o >= 0:
+                total_army[o] += army[e, i]
+                land[o] += 1
+        all_army, all_land = total_army.sum(), land.sum()
+        first = 0 if tick[e] % 2 == 0 else P - 1
+        for p in range(P):
+            _mark_visible(owner[e], p, H, W, visible)
+            o_planes = obs[e, p]
+            own_total = min(total_army[p], _INT16_MAX)
+            enemy_total = min(all_army - total_army[p], _INT16_MAX)
+            own_land = min(land[p], _INT16_MAX)
+            enemy_land = min(all_land - land[p], _INT16_MAX)
+            phase = tick[e] % FARM_RATE
+            moves_first = 1 if p == first else 0
+            for i in range(N):
+                o, k, v = owner[e, i], kind[e, i], visible[i]
+                a = min(army[e, i], _INT16_MAX)
+                o_planes[0, i] = a if o == p else 0
+                o_planes[1, i] = a if v and o >= 0 and o != p else 0
+                o_planes[2, i] = a if v and o < 0 else 0
+                o_planes[3, i] = o == p
+                o_planes[4, i] = v and o >= 0 and o != p
+                o_planes[5, i] = v and o < 0 and k != MOUNTAIN
+                o_planes[6, i] = v and k == MOUNTAIN
+                o_planes[7, i] = v and k == CITY
+                o_planes[8, i] = (not v) and (k == MOUNTAIN or k == CITY)
+                o_planes[9, i] = not v
+                o_planes[10, i] = k == GENERAL and o == p
+                o_planes[11, i] = v and k == GENERAL and o != p
+                o_planes[12, i] = own_total
+                o_planes[13, i] = enemy_total
+                o_planes[14, i] = own_land
+                o_planes[15, i] = enemy_land
+                o_planes[16, i] = phase
+                o_planes[17, i] = moves_first
+                movable = o == p and army[e, i] >= 2
+                r, c = i // W, i % W
+                base = i * 8
+                for d in range(4):
+                    rr = r + DIRECTION_ROW[d]
+                    cc = c + DIRECTION_COL[d]
+                    ok = (movable and 0 <= rr < H and 0 <= cc < W
+                          and kind[e, rr * W + cc] != MOUNTAIN)
+                    mask[e, p, base + 2 * d] = ok
+                    mask[e, p, base + 2 * d + 1] = ok
+            mask[e, p, N * 8] = True
+
+
+@numba.njit(cache=True)
+def _seed_numba(seed):
+    np.random.seed(seed)
+
+
+@numba.njit(cache=True)
+def _random_legal_kernel(mask, out):
+    """out[e, p] = a uniformly random True index of mask[e, p] (pass included)."""
+    n, P, A = mask.shape
+    for e in range(n):
+        for p in range(P):
+            count = 0
+            for a in range(A):
+                count += mask[e, p, a]
+            pick = np.random.randint(count)
+            for a in range(A):
+                if mask[e, p, a]:
+                    if pick == 0:
+                        out[e, p] = a
+                        break
+                    pick -= 1
+
+
+class RandomLegalMover:
+    """Picks a uniformly random legal action (pass included) for every game and seat."""
+
+    def __init__(self, seed: int = 0):
+        _seed_numba(seed)
+
+    def __call__(self, action_mask: np.ndarray) -> np.ndarray:
+        out = np.empty(action_mask.shape[:2], dtype=np.int64)
+        _random_legal_kernel(action_mask, out)
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The batched environment
+# ----------------------------------------------------------------------------------------------
+
+class GeneralsEnv:
+    """`n_envs` games of generals.io stepped together.
+
+    Args:
+        n_envs: games in the batch.
+        height, width: board size (default 12x12; with preset "1v1", drawn once if not given).
+        n_players: 2 to 8 (the experiments use 2).
+        max_ticks: games still running at this tick end as truncated draws (reward 0).
+        preset: None (the paper's 12x12 maps) or "1v1" (real generals.io 1v1 statistics).
+        seed: seeds map generation; the same seed gives the same maps and, with the same
+            actions, the same trajectory.
+        autoreset: when a game ends, its slot starts a new game at once; the returned obs and
+            action mask are then the new game's, while reward/terminated/truncated/winner describe
+            the game that ended (the vector-env convention).
+
+    step() returns obs (n_envs, n_players, N_CHANNELS, H, W) int16, reward (n_envs, n_players)
+    float32 (+1 winner, -1 loser at the tick it dies, 0 otherwise), terminated and truncated
+    (n_envs,) bool, and info with "action_mask" (n_envs, n_players, n_actions) bool, "winner"
+    (n_envs,) int (-1 if none), "illegal" (n_envs, n_players) int32 (a non-pass action that was
+    not carried out: not your tile, under 2 armies, into a mountain, off the board, or a source
+    lost earlier in the tick) and "episode_ticks" (n_envs,) (length of a game that ended, else 0).
+    """
+
+    def __init__(self, n_envs: int = 1, height: int | None = None, width: int | None = None,
+                 n_players: int = 2, max_ticks: int = 1000, preset: str | None = None,
+                 seed: int | None = None, autoreset: bool = True):
+        if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        if not 2 <= n_players <= MAX_PLAYERS:
+            raise ValueError(f"n_players must be in 2..{MAX_PLAYERS}, got {n_players}")
+        for name, side in (("height", height), ("width", width)):
+            if side is not None and (not isinstance(side, (int, np.integer)) or side < 2):
+                raise ValueError(f"{name} must be an integer >= 2, got {side!r}")
+        if max_ticks < 1:
+            raise ValueError(f"max_ticks must be >= 1, got {max_ticks}")
+        self.rng = np.random.default_rng(seed)
+        self.map_spec = make_map_spec(preset, height, width, self.rng)
+        self.n_envs, self.n_players, self.max_ticks = int(n_envs), n_players, max_ticks
+        self.preset, self.autoreset = preset, autoreset
+        self.height, self.width = self.map_spec.height, self.map_spec.width
+        self.n_tiles = self.height * self.width
+        self.n_actions = n_actions(self.height, self.width)
+        self.pass_action = pass_action(self.height, self.width)
+        n, N = self.n_envs, self.n_tiles
+        self._kind = np.zeros((n, N), dtype=np.int8)
+        self._owner = np.full((n, N), NEUTRAL, dtype=np.int8)
+        self._army = np.zeros((n, N), dtype=np.int32)
+        self._general = np.full((n, n_players), -1, dtype=np.int64)
+        self.tick = np.zeros(n, dtype=np.int32)
+        self._map_pool = None
+        self._needs_reset = True
+
+    # -- read-only board views (n_envs, H, W) ----------------------------------------------------
+    @property
+    def kind(self):
+        return self._kind.reshape(self.n_envs, self.height, self.width)
+
+    @property
+    def owner(self):
+        return self._owner.reshape(self.n_envs, self.height, self.width)
+
+    @property
+    def army(self):
+        return self._army.reshape(self.n_envs, self.height, self.width)
+
+    @property
+    def generals(self):
+        """(n_envs, n_players) flat tile index of each living general, -1 once captured."""
+        return self._general
+
+    # -- reset and state -------------------------------------------------------------------------
+    def reset(self, seed: int | None = None):
+        """Start a new game in every slot. Returns (obs, info)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._map_pool = None
+        self._load_maps(np.arange(self.n_envs))
+        self._needs_reset = False
+        return self._observe(empty_info=True)
+
+    def _draw_maps(self, count):
+        """Take `count` maps from a pool refilled in batches (generation is vectorised)."""
+        if self._map_pool is None or len(self._map_pool[0]) < count:
+            fresh = generate_maps(self.map_spec, max(count, 64), self.n_players, self.rng)
+            if self._map_pool is not None:
+                fresh = tuple(np.concatenate([old, new]) for old, new in zip(self._map_pool, fresh))
+            self._map_pool = fresh
+        taken = tuple(a[:count] for a in self._map_pool)
+        self._map_pool = tuple(a[count:] for a in self._map_pool)
+        return taken
+
+    def _load_maps(self, env_indices):
+        kind, owner, army = self._draw_maps(len(env_indices))
+        self._kind[env_indices], self._owner[env_indices], self._army[env_indices] = kind, owner, army
+        self.tick[env_indices] = 0
+        self._general[env_indices] = self._find_generals(kind, owner)
+
+    def _find_generals(self, kind, owner):
+        general = np.full((len(kind), self.n_players), -1, dtype=np.int64)
+        games, tiles = np.nonzero(kind == GENERAL)
+        general[games, owner[games, tiles]] = tiles
+        return general
+
+    def set_state(self, kind, owner, army, tick):
+        """Replace the whole batch state. kind, owner, army: (n_envs, H, W); tick: (n_envs,).
+
+        Generals are read from the GENERAL tiles (each must be owned, one per player at most);
+        a player with no GENERAL tile is dead."""
+        shape = (self.n_envs, self.height, self.width)
+        arrays = {}
+        for name, value, dtype in (("kind", kind, np.int8), ("owner", owner, np.int8),
+                                   ("army", army, np.int32)):
+            value = np.asarray(value)
+            if value.shape != shape:
+                raise ValueError(f"set_state: {name} must have shape {shape}, got {value.shape}")
+            if not np.issubdtype(value.dtype, np.integer):
+                raise ValueError(f"set_state: {name} must be an integer array, got {value.dtype}")
+            arrays[name] = value.astype(dtype).reshape(self.n_envs, self.n_tiles)
+        tick = np.asarray(tick)
+        if tick.shape != (self.n_envs,) or not np.issubdtype(tick.dtype, np.integer):
+            raise ValueError(f"set_state: tick must be an integer array of shape ({self.n_envs},)")
+        k, o, a = arrays["kind"], arrays["owner"], arrays["army"]
+        if not np.isin(k, (PLAIN, MOUNTAIN, CITY, GENERAL)).all():
+            raise ValueError("set_state: kind values must be PLAIN, MOUNTAIN, CITY or GENERAL")
+        if ((o < NEUTRAL) | (o >= self.n_players)).any():
+            raise ValueError(f"set_state: owner values must be in -1..{self.n_players - 1}")
+        if (a < 0).any():
+            raise ValueError("set_state: army must be >= 0")
+        if ((k == MOUNTAIN) & ((o != NEUTRAL) | (a != 0))).any():
+            raise ValueError("set_state: mountains must be neutral with 0 army")
+        if ((k == GENERAL) & (o == NEUTRAL)).any():
+            raise ValueError("set_state: every GENERAL tile must be owned")
+        counts = np.zeros((self.n_envs, self.n_players), dtype=np.int64)
+        games, tiles = np.nonzero(k == GENERAL)
+        np.add.at(counts, (games, o[games, tiles]), 1)
+        if (counts > 1).any():
+            raise ValueError("set_state: a player has more than one GENERAL tile")
+        self._kind[:], self._owner[:], self._army[:] = k, o, a
+        self.tick[:] = tick
+        self._general[:] = self._find_generals(k, o)
+        self._needs_reset = False
+        return self._observe(empty_info=True)
+
+    def get_state(self) -> dict:
+        """Copies of the batch state: kind, owner, army (n_envs, H, W), tick, generals."""
+        return dict(kind=self.kind.copy(), owner=self.owner.copy(), army=self.army.copy(),
+                    tick=self.tick.copy(), generals=self._general.copy())
+
+    # -- stepping --------------------------------------------------------------------------------
+    def _check_actions(self, actions):
+        actions = np.asarray(actions)
+        if actions.shape != (self.n_envs, self.n_players):
+            raise ValueError(f"actions must have shape (n_envs, n_players) = "
+                             f"{(self.n_envs, self.n_players)}, got {actions.shape}")
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"actions must be integers, got dtype {actions.dtype}")
+        if actions.size and (actions.min() < 0 or actions.max() >= self.n_actions):
+            raise ValueError(f"actions must be in [0, {self.n_actions}), got values in "
+                             f"[{actions.min()}, {actions.max()}]")
+        return np.ascontiguousarray(actions, dtype=np.int64)
+
+    def step(self, actions):
+        """Play one tick in every game. See the class docstring for the returned values."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() or set_state() before step()")
+        actions = self._check_actions(actions)
+        n, P = self.n_envs, self.n_players
+        reward = np.empty((n, P), dtype=np.float32)
+        terminated = np.empty(n, dtype=np.bool_)
+        truncated = np.empty(n, dtype=np.bool_)
+        winner = np.empty(n, dtype=np.int64)
+        illegal = np.empty((n, P), dtype=np.int32)
+        _step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
+                     self.height, self.width, self.max_ticks,
+                     reward, terminated, truncated, winner, illegal)
+        done = terminated | truncated
+        episode_ticks = np.where(done, self.tick, 0)
+        if done.any():
+            if self.autoreset:
+                self._load_maps(np.flatnonzero(done))
+            elif done.all():
+                self._needs_reset = True
+        obs, info = self._observe()
+        info.update(winner=winner, illegal=illegal, episode_ticks=episode_ticks)
+        return obs, reward, terminated, truncated, info
+
+    def _observe(self, empty_info=False):
+        n, P, N = self.n_envs, self.n_players, self.n_tiles
+        obs = np.empty((n, P, N_CHANNELS, N), dtype=OBS_DTYPE)
+        mask = np.empty((n, P, self.n_actions), dtype=np.bool_)
+        _observe_kernel(self._kind, self._owner, self._army, self.tick, self._general,
+                        self.height, self.width, obs, mask)
+        info = {"action_mask": mask}
+        if empty_info:
+            info.update(winner=np.full(n, -1), illegal=np.zeros((n, P), dtype=np.int32),
+                        episode_ticks=np.zeros(n, dtype=np.int32))
+        return obs.reshape(n, P, N_CHANNELS, self.height, self.width), info
+
+    # -- views -----------------------------------------------------------------------------------
+    def visible(self, env_index: int, player: int) -> np.ndarray:
+        """(H, W) bool: the tiles `player` sees in game `env_index`."""
+        self._check_seat(env_index, player)
+        return _visible_one(self._owner[env_index], player, self.height,
+                            self.width).reshape(self.height, self.width)
+
+    def scores(self, env_index: int):
+        """Public scores of one game: [{total, tiles, i, dead}] per player."""
+        owner, army = self._owner[env_index], self._army[env_index]
+        return [dict(total=int(army[owner == p].sum()), tiles=int((owner == p).sum()), i=p,
+                     dead=bool(self._general[env_index, p] < 0)) for p in range(self.n_players)]
+
+    def api_view(self, env_index: int, player: int) -> dict:
+        """The view of `player` in the generals.io bot-API encoding.
+
+        terrain: >=0 owner, -1 empty (visible neutral, cities included), -2 mountain, -3 fog,
+        -4 fog obstacle (a fogged mountain or city); armies 0 in fog; cities = the visible cities;
+        generals[q] = q's general tile when visible, else -1. Lists are row-major (i = row*W+col).
+        """
+        self._check_seat(env_index, player)
+        kind, owner, army = self._kind[env_index], self._owner[env_index], self._army[env_index]
+        visible = _visible_one(owner, player, self.height, self.width)
+        obstacle = (kind == MOUNTAIN) | (kind == CITY)
+        terrain = np.where(visible, np.where(owner >= 0, owner, np.where(kind == MOUNTAIN, -2, -1)),
+                           np.where(obstacle, -4, -3))
+        generals = [int(g) if g >= 0 and visible[g] else -1 for g in self._general[env_index]]
+        return dict(turn=int(self.tick[env_index]), width=self.width, height=self.height,
+                    armies=np.where(visible, army, 0).tolist(), terrain=terrain.tolist(),
+                    cities=np.flatnonzero(visible & (kind == CITY)).tolist(), generals=generals,
+                    scores=self.scores(env_index))
+
+    def _check_seat(self, env_index, player):
+        if not 0 <= env_index < self.n_envs:
+            raise ValueError(f"env_index {env_index} out of range [0, {self.n_envs})")
+        if not 0 <= player < self.n_players:
+            raise ValueError(f"player {player} out of range [0, {self.n_players})")
+
+    def render(self, env_index: int = 0, player: int | None = None) -> str:
+        """Text board of one game; with `player`, that player's fogged view.
+
+        Each tile is 5 characters: owner letter (A, B, ... ; '.' neutral), then the army,
+        '#' for mountains, 'C'/'G' suffix for cities and generals, '?' fog, '%' fog obstacle."""
+        return render_text(self._board(env_index), player_view=player)
+
+    def _board(self, env_index):
+        return dict(kind=self.kind[env_index], owner=self.owner[env_index],
+                    army=self.army[env_index], tick=int(self.tick[env_index]))
+
+    def render_rgb(self, env_index: int = 0, player: int | None = None) -> np.ndarray:
+        """(height_px, width_px, 3) uint8 image of one game in the look of generals.io."""
+        return render_rgb(self._board(env_index), player_view=player)
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering
+# ----------------------------------------------------------------------------------------------
+
+_PLAYER_COLOURS = ["#e6311f", "#2770d4", "#008000", "#008080", "#f08c3b", "#800080",
+                   "#7f3c0a", "#b03060"]
+
+
+def render_text(board: dict, player_view: int | None = None) -> str:
+    """Text picture of one board dict (kind, owner, army (H, W), tick)."""
+    kind, owner, army = board["kind"], board["owner"], board["army"]
+    H, W = kind.shape
+    visible = np.ones((H, W), dtype=bool)
+    if player_view is not None:
+        visible = _visible_one(owner.reshape(-1), player_view, H, W).reshape(H, W)
+    lines = [f"tick {board['tick']}"]
+    for r in range(H):
+        cells = []
+        for c in range(W):
+            k, o, a = kind[r, c], owner[r, c], army[r, c]
+            if not visible[r, c]:
+                cells.append("  %  " if k in (MOUNTAIN, CITY) else "  ?  ")
+            elif k == MOUNTAIN:
+                cells.append("  #  ")
+            else:
+                tag = {CITY: "C", GENERAL: "G"}.get(int(k), " ")
+                who = "." if o < 0 else chr(ord("A") + int(o))
+                cells.append(f"{who}{min(int(a), 999):>3d}{tag}" if (a or o >= 0 or k == CITY)
+                             else "  .  ")
+        lines.append("".join(cells))
+    return "\n".join(lines)
+
+
+def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36) -> np.ndarray:
+    """Draw one board with matplotlib: player colours, crowns for generals, city and mountain
+    symbols, army numbers, dark fog. Returns an RGB uint8 array."""
+    from matplotlib import colors
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    kind, owner, army = board["kind"], board["owner"], board["army"]
+    H, W = kind.shape
+    visible = np.ones((H, W), dtype=bool)
+    if player_view is not None:
+        visible = _visible_one(owner.reshape(-1), player_view, H, W).reshape(H, W)
+    image = np.empty((H, W, 3))
+    image[:] = colors.to_rgb("#dcdcdc")                      # visible neutral land
+    image[kind == MOUNTAIN] = colors.to_rgb("#bbbbbb")
+    image[(kind == CITY) & (owner < 0)] = colors.to_rgb("#808080")
+    for p in range(MAX_PLAYERS):
+        image[owner == p] = colors.to_rgb(_PLAYER_COLOURS[p])
+    image[~visible] = colors.to_rgb("#393939")
+    fig = Figure(figsize=(W * tile_px / 100, (H + 1) * tile_px / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, H / (H + 1)))
+    ax.imshow(image, interpolation="nearest")
+    ax.set_xticks(np.arange(-0.5, W), minor=True)
+    ax.set_yticks(np.arange(-0.5, H), minor=True)
+    ax.grid(which="minor", color="black", linewidth=0.5)
+    ax.tick_params(which="both", length=0, labelbottom=False, labelleft=False)
+    font = max(5, tile_px // 4)
+    for r in range(H):
+        for c in range(W):
+            k, v = kind[r, c], visible[r, c]
+            if k == MOUNTAIN or (not v and k == CITY):
+                ax.text(c, r, "\u25b2", ha="center", va="center", fontsize=font * 1.6,
+                        color="#555555" if v else "#666666")
+            elif v and k == CITY:
+                ax.text(c, r - 0.22, "\u2302", ha="center", va="center", fontsize=font, color="w")
+            elif v and k == GENERAL:
+                ax.text(c, r - 0.22, "\u265b", ha="center", va="center", fontsize=font, color="w")
+            if v and k != MOUNTAIN and (army[r, c] or owner[r, c] >= 0):
+                ax.text(c, r + 0.12, str(int(army[r, c])), ha="center", va="center",
+                        fontsize=font, color="w", fontweight="bold")
+    top = fig.add_axes((0, H / (H + 1), 1, 1 / (H + 1)))
+    top.axis("off")
+    top.text(0.01, 0.5, f"turn {board['tick'] // 2}  (tick {board['tick']})", va="center",
+             fontsize=font * 1.2)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def save_gif(frames, path: str, fps: float = 8.0):
+    """Write RGB frames (a list of (h, w, 3) uint8 arrays) as an animated GIF, atomically."""
+    import os
+    from PIL import Image
+    if not frames:
+        raise ValueError("save_gif: no frames")
+    images = [Image.fromarray(f) for f in frames]
+    tmp = f"{path}.tmp"
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                   duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gymnasium single-agent wrapper
+# ----------------------------------------------------------------------------------------------
+
+def _make_gym_env_class():
+    import gymnasium as gym
+    from gymnasium import spaces
+
+    class GeneralsGymEnv(gym.Env):
+        """One game of generals.io for a single agent in seat 0 against `opponent`.
+
+        `opponent(obs, action_mask) -> action` receives seat 1's observation (C, H, W) and mask
+        (n_actions,) and returns an action index; the default passes every tick. The info dict
+        carries "action_mask" for the agent. Reward: +1 win, -1 loss, 0 otherwise."""
+
+        metadata = {"render_modes": ["ansi", "rgb_array"]}
+
+        def __init__(self, opponent=None, height=None, width=None, preset=None, max_ticks=1000,
+                     render_mode=None):
+            self.env_kwargs = dict(height=height, width=width, preset=preset, max_ticks=max_ticks)
+            self.env = GeneralsEnv(1, autoreset=False, **self.env_kwargs)
+            self.opponent = opponent
+            self.render_mode = render_mode
+            H, W = self.env.height, self.env.width
+            self.observation_space = spaces.Box(-_INT16_MAX - 1, _INT16_MAX,
+                                                (N_CHANNELS, H, W), dtype=OBS_DTYPE)
+            self.action_space = spaces.Discrete(self.env.n_actions)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            if seed is not None:
+                self.env = GeneralsEnv(1, autoreset=False, seed=seed, **self.env_kwargs)
+            obs, info = self.env.reset(seed=None)
+            self._last = (obs, info)
+            return obs[0, 0], {"action_mask": info["action_mask"][0, 0]}
+
+        def step(self, action):
+            obs, info = self._last
+            theirs = (self.env.pass_action if self.opponent is None
+                      else int(self.opponent(obs[0, 1], info["action_mask"][0, 1])))
+            obs, reward, terminated, truncated, info = self.env.step(
+                np.array([[int(action), theirs]]))
+            self._last = (obs, info)
+            return (obs[0, 0], float(reward[0, 0]), bool(terminated[0]), bool(truncated[0]),
+                    {"action_mask": info["action_mask"][0, 0], "winner": int(info["winner"][0])})
+
+        def render(self):
+            if self.render_mode == "rgb_array":
+                return self.env.render_rgb(0)
+            return self.env.render(0)
+
+    return GeneralsGymEnv
+
+
+def __getattr__(name):
+    # Gymnasium is imported only when the wrapper is asked for, to keep `import generals_env` light.
+    if name == "GeneralsGymEnv":
+        cls = _make_gym_env_class()
+        globals()[name] = cls
+        return cls
+    raise AttributeError(f"module 'generals_env' has no attribute {name!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI: benchmark and demo
+# ----------------------------------------------------------------------------------------------
+
+def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0):
+    """Ticks per second of GeneralsEnv on 12x12 (one tick = both players act, obs and masks of
+    both produced); the cost of picking random legal moves is timed separately."""
+    results = {}
+    for n_envs in n_envs_list:
+        env = GeneralsEnv(n_envs, seed=seed)
+        mover = RandomLegalMover(seed)
+        obs, info = env.reset()
+        for _ in range(5):  # warm-up (compilation)
+            obs, _, _, _, info = env.step(mover(info["action_mask"]))
+        steps, env_time, pick_time = 0, 0.0, 0.0
+        while env_time + pick_time < seconds:
+            t0 = time.perf_counter()
+            actions = mover(info["action_mask"])
+            t1 = time.perf_counter()
+            obs, _, _, _, info = env.step(actions)
+            t2 = time.perf_counter()
+            pick_time += t1 - t0
+            env_time += t2 - t1
+            steps += 1
+        results[n_envs] = dict(ticks_per_s=steps * n_envs / env_time,
+                               pick_ticks_per_s=steps * n_envs / pick_time)
+        print(f"n_envs={n_envs:5d}: {results[n_envs]['ticks_per_s']:12,.0f} ticks/s "
+              f"(engine: step + obs + masks, both players); random-legal picking alone "
+              f"{results[n_envs]['pick_ticks_per_s']:12,.0f} ticks/s")
+    print(f"numba threads: {numba.get_num_threads()}")
+    return results
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=["bench", "demo"])
+    parser.add_argument("--seconds", type=float, default=3.0, help="bench: time per batch size")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--preset", default=None, choices=[None, "1v1"])
+    args = parser.parse_args(argv)
+    if args.command == "bench":
+        bench(seconds=args.seconds, seed=args.seed)
+    else:
+        env = GeneralsEnv(1, seed=args.seed, preset=args.preset, autoreset=False)
+        mover = RandomLegalMover(args.seed)
+        obs, info = env.reset()
+        for _ in range(100):
+            obs, reward, terminated, truncated, info = env.step(mover(info["action_mask"]))
+            if terminated[0] or truncated[0]:
+                break
+        print(env.render(0))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

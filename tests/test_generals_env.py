@@ -1,0 +1,662 @@
+"""Rules of generals.io against hand-built scenarios, and the fast engine against a slow,
+obviously-correct reference stepper written from the rules text."""
+import numpy as np
+import pytest
+
+import generals_env as ge
+from generals_env import (CITY, DOWN, GENERAL, LEFT, MOUNTAIN, NEUTRAL, PLAIN, RIGHT, UP,
+                          GeneralsEnv, encode_action)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenario helpers
+# ---------------------------------------------------------------------------------------------
+
+def board(rows):
+    """Build (kind, owner, army) from strings: tokens like 'A5', 'B3G', '.40C', '#', '.'.
+
+    First char: owner (A=0, B=1, ... or '.' neutral, '#' mountain); then the army; suffix G for
+    a general, C for a city."""
+    H, W = len(rows), len(rows[0].split())
+    kind = np.zeros((H, W), np.int8)
+    owner = np.full((H, W), NEUTRAL, np.int8)
+    army = np.zeros((H, W), np.int32)
+    for r, line in enumerate(rows):
+        for c, tok in enumerate(line.split()):
+            if tok == "#":
+                kind[r, c] = MOUNTAIN
+                continue
+            if tok[-1] in "GC":
+                kind[r, c] = GENERAL if tok[-1] == "G" else CITY
+                tok = tok[:-1]
+            if tok[0] != ".":
+                owner[r, c] = ord(tok[0]) - ord("A")
+            army[r, c] = int(tok[1:] or 0)
+    return kind, owner, army
+
+
+def scenario(rows, tick=0, n_players=2, max_ticks=1000, autoreset=False):
+    kind, owner, army = board(rows)
+    H, W = kind.shape
+    env = GeneralsEnv(1, height=H, width=W, n_players=n_players, max_ticks=max_ticks,
+                      autoreset=autoreset, seed=0)
+    obs, info = env.set_state(kind[None], owner[None], army[None], np.array([tick]))
+    return env
+
+
+def move(env, r, c, d, half=False):
+    return encode_action(r, c, d, half, env.width)
+
+
+def step(env, *per_player):
+    actions = [env.pass_action if a is None else a for a in per_player]
+    return env.step(np.array([actions]))
+
+
+PASS = None
+
+
+# ---------------------------------------------------------------------------------------------
+# Action encoding
+# ---------------------------------------------------------------------------------------------
+
+def test_action_encoding_round_trip():
+    H, W = 5, 7
+    seen = set()
+    for r in range(H):
+        for c in range(W):
+            for d in range(4):
+                for half in (False, True):
+                    a = encode_action(r, c, d, half, W)
+                    assert a == ((r * W + c) * 4 + d) * 2 + int(half)
+                    assert ge.decode_action(a, H, W) == (r, c, d, half)
+                    seen.add(a)
+    assert seen == set(range(H * W * 8))
+    assert ge.pass_action(H, W) == H * W * 8 == ge.n_actions(H, W) - 1
+    assert ge.decode_action(ge.pass_action(H, W), H, W) is None
+    with pytest.raises(ValueError):
+        ge.decode_action(ge.n_actions(H, W), H, W)
+
+
+# ---------------------------------------------------------------------------------------------
+# Growth
+# ---------------------------------------------------------------------------------------------
+
+def test_untouched_general_growth_matches_formula():
+    env = scenario(["A1G . . .", ". . . B1G"])
+    for t in range(1, 121):
+        step(env, PASS, PASS)
+        assert env.army[0, 0, 0] == 1 + t // 2 + t // 50
+    assert env.tick[0] == 120
+
+
+def test_growth_values_at_ticks_24_and_50():
+    env = scenario(["A1G . . .", ". . . B1G"])
+    for _ in range(24):
+        step(env, PASS, PASS)
+    assert env.army[0, 0, 0] == 13
+    for _ in range(26):
+        step(env, PASS, PASS)
+    assert env.army[0, 0, 0] == 27 and env.army[0, 1, 3] == 27
+
+
+def test_recruit_on_even_ticks_only_for_generals_and_owned_cities():
+    env = scenario(["A5G A3 A7C .40C", ". . . B1G"], tick=1)
+    step(env, PASS, PASS)        # tick 1 -> 2: recruit
+    assert env.army[0, 0].tolist() == [6, 3, 8, 40]
+    step(env, PASS, PASS)        # tick 2 -> 3: nothing
+    assert env.army[0, 0].tolist() == [6, 3, 8, 40]
+
+
+def test_farm_every_50_ticks_on_all_owned_land_and_neutral_cities_never_grow():
+    env = scenario(["A5G A3 A7C .40C", ". B0 . B1G"], tick=49)
+    step(env, PASS, PASS)        # tick 49 -> 50: recruit and farm
+    assert env.army[0, 0].tolist() == [7, 4, 9, 40]
+    assert env.army[0, 1].tolist() == [0, 1, 0, 3]
+
+
+# ---------------------------------------------------------------------------------------------
+# Moves and combat
+# ---------------------------------------------------------------------------------------------
+
+def test_full_move_leaves_one():
+    env = scenario(["A1G A5 .", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT), PASS)
+    assert env.army[0, 0, 1] == 1 and env.army[0, 0, 2] == 4 and env.owner[0, 0, 2] == 0
+
+
+def test_half_move_sends_floor_half():
+    env = scenario(["A1G A5 .", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT, half=True), PASS)
+    assert env.army[0, 0, 1] == 3 and env.army[0, 0, 2] == 2
+    env = scenario(["A1G A2 .", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT, half=True), PASS)
+    assert env.army[0, 0, 1] == 1 and env.army[0, 0, 2] == 1
+
+
+def test_move_onto_own_tile_adds():
+    env = scenario(["A1G A5 A3", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT), PASS)
+    assert env.army[0, 0, 2] == 7 and env.army[0, 0, 1] == 1
+
+
+def test_tie_leaves_defender_owning_with_zero():
+    env = scenario(["A1G A5 B4", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT), PASS)
+    assert env.owner[0, 0, 2] == 1 and env.army[0, 0, 2] == 0
+    env = scenario(["A1G A5 .4", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT), PASS)
+    assert env.owner[0, 0, 2] == NEUTRAL and env.army[0, 0, 2] == 0
+
+
+def test_attack_weaker_than_defender_reduces_it():
+    env = scenario(["A1G A5 B9", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT), PASS)
+    assert env.owner[0, 0, 2] == 1 and env.army[0, 0, 2] == 5
+
+
+def test_city_capture_then_growth():
+    env = scenario(["A1G A45 .40C", ". . B1G"], tick=1)
+    step(env, move(env, 0, 1, RIGHT), PASS)                  # 44 against 40 -> 4, then recruit
+    assert env.owner[0, 0, 2] == 0 and env.kind[0, 0, 2] == CITY
+    assert env.army[0, 0, 2] == 4 + 1
+    step(env, PASS, PASS)
+    step(env, PASS, PASS)
+    assert env.army[0, 0, 2] == 6
+
+
+def test_illegal_moves_are_counted_noops():
+    env = scenario(["A1G A1 # B5", "A5 . . B1G"], tick=1)
+    state = env.get_state()
+    # Not your tile, a single army, off the board (left), off the board (down).
+    for r, c, d in [(0, 3, LEFT), (0, 1, RIGHT), (1, 0, LEFT), (1, 0, DOWN)]:
+        _, _, _, _, info = step(env, move(env, r, c, d), PASS)
+        assert info["illegal"][0].tolist() == [1, 0]
+    after = env.get_state()
+    assert (after["owner"] == state["owner"]).all()
+    changed = set(zip(*np.nonzero(after["army"][0] != state["army"][0])))
+    assert changed == {(0, 0), (1, 3)}           # only the generals' growth
+    _, _, _, _, info = step(env, PASS, PASS)
+    assert info["illegal"][0].tolist() == [0, 0]
+    env = scenario(["A1G A5 # .", ". . . B1G"], tick=1)
+    _, _, _, _, info = step(env, move(env, 0, 1, RIGHT), PASS)   # into a mountain
+    assert info["illegal"][0].tolist() == [1, 0] and env.army[0, 0, 1] == 5
+
+
+@pytest.mark.parametrize("bad, message", [
+    (np.zeros((1, 3), np.int64), "shape"),
+    (np.zeros((1, 2), np.float32), "integer"),
+    (np.array([[0, 10 ** 6]]), "in \\[0"),
+    (np.array([[-1, 0]]), "in \\[0"),
+])
+def test_malformed_actions_raise(bad, message):
+    env = scenario(["A1G .", ". B1G"])
+    with pytest.raises(ValueError, match=message):
+        env.step(bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# Move priority
+# ---------------------------------------------------------------------------------------------
+
+CHASE = ["A1G A9 B6 .", ". . . B1G"]
+
+
+def test_even_tick_player0_first_catches_the_fleeing_stack():
+    env = scenario(CHASE, tick=10)
+    _, _, _, _, info = step(env, move(env, 0, 1, RIGHT), move(env, 0, 2, RIGHT))
+    # Player 0 moves first: 8 against 6 takes B with 2; player 1's move from B is now invalid.
+    assert env.owner[0, 0, 2] == 0 and env.army[0, 0, 2] == 2
+    assert env.owner[0, 0, 3] == NEUTRAL and env.army[0, 0, 3] == 0
+    assert info["illegal"][0].tolist() == [0, 1]
+
+
+def test_odd_tick_player1_first_escapes():
+    env = scenario(CHASE, tick=11)
+    _, _, _, _, info = step(env, move(env, 0, 1, RIGHT), move(env, 0, 2, RIGHT))
+    # Player 1 moves first: B leaves 1 behind and moves 5 right; then 8 hit the 1 left behind.
+    assert env.owner[0, 0, 3] == 1 and env.army[0, 0, 3] == 5
+    assert env.owner[0, 0, 2] == 0 and env.army[0, 0, 2] == 7
+    assert info["illegal"][0].tolist() == [0, 0]
+
+
+def test_priority_reverses_for_more_players():
+    rows = ["A9 .0 B9", ". C9 .", "A1G B1G C1G"]
+    # All three attack the middle-top tile... only A and B are adjacent; C attacks from below.
+    for tick, expected_owner in ((4, 2), (5, 0)):
+        env = scenario(rows, tick=tick, n_players=3)
+        step(env, move(env, 0, 0, RIGHT), move(env, 0, 2, LEFT), move(env, 1, 1, UP))
+        # Even tick: order A, B, C: A takes it (8), B 8 ties -> 0 A-owned, C 8 takes it.
+        # Odd tick: order C, B, A: C takes (8), B ties, A takes with 8.
+        assert env.owner[0, 0, 1] == expected_owner and env.army[0, 0, 1] == 8
+
+
+# ---------------------------------------------------------------------------------------------
+# General capture and game end
+# ---------------------------------------------------------------------------------------------
+
+def test_general_capture_transfers_halved_land_and_makes_a_city():
+    env = scenario(["A1G A20 B5G", ". B7 B8", "B1 .40C B9C"], tick=1)
+    obs, reward, terminated, truncated, info = step(env, move(env, 0, 1, RIGHT), PASS)
+    assert terminated[0] and not truncated[0]
+    assert info["winner"][0] == 0 and reward[0].tolist() == [1.0, -1.0]
+    assert info["episode_ticks"][0] == 2
+    # The general tile keeps the surplus 19 - 5 = 14 (+1 recruit at tick 2), becomes A's city.
+    assert env.kind[0, 0, 2] == CITY and env.owner[0, 0, 2] == 0 and env.army[0, 0, 2] == 15
+    # B's land halved rounding up: 7->4, 8->4, 1->1, city 9->5 (+1 recruit).
+    assert env.owner[0, 1].tolist() == [NEUTRAL, 0, 0]
+    assert env.army[0, 1].tolist() == [0, 4, 4]
+    assert env.owner[0, 2].tolist() == [0, NEUTRAL, 0]
+    assert env.army[0, 2].tolist() == [1, 40, 6]
+    assert env.generals[0].tolist() == [0, -1]
+
+
+def test_first_mover_wins_mutual_capture():
+    rows = ["A1G B9", "A9 B1G"]
+    env = scenario(rows, tick=6)   # even: A first
+    _, reward, terminated, _, info = step(env, move(env, 1, 0, RIGHT), move(env, 0, 1, LEFT))
+    assert terminated[0] and info["winner"][0] == 0 and reward[0].tolist() == [1, -1]
+    env = scenario(rows, tick=7)   # odd: B first
+    _, reward, terminated, _, info = step(env, move(env, 1, 0, RIGHT), move(env, 0, 1, LEFT))
+    assert terminated[0] and info["winner"][0] == 1 and reward[0].tolist() == [-1, 1]
+
+
+def test_truncation_is_a_draw_and_autoreset_starts_a_new_game():
+    kind, owner, army = board(["A1G . . .", ". . . B1G"])
+    env = GeneralsEnv(2, height=2, width=4, max_ticks=5, seed=3)
+    env.set_state(np.stack([kind] * 2), np.stack([owner] * 2), np.stack([army] * 2),
+                  np.array([0, 2]))
+    passes = np.full((2, 2), env.pass_action)
+    for t in range(2):
+        obs, reward, terminated, truncated, info = env.step(passes)
+        assert not truncated.any()
+    obs, reward, terminated, truncated, info = env.step(passes)
+    assert truncated.tolist() == [False, True] and not terminated.any()
+    assert (reward == 0).all() and info["winner"].tolist() == [-1, -1]
+    assert info["episode_ticks"].tolist() == [0, 5]
+    assert env.tick.tolist() == [3, 0]              # slot 1 restarted on a fresh map
+    assert obs[1, 0, ge.OBS_PLANES.index("own_general")].sum() == 1
+
+
+def test_step_requires_reset():
+    env = GeneralsEnv(1, seed=0)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((1, 2), np.int64))
+
+
+def test_set_state_validation():
+    env = GeneralsEnv(1, height=2, width=2, seed=0)
+    kind, owner, army = board(["A1G .", ". B1G"])
+    with pytest.raises(ValueError, match="shape"):
+        env.set_state(kind, owner[None], army[None], np.array([0]))
+    bad = kind.copy()
+    bad[0, 1] = MOUNTAIN
+    army2 = army.copy()
+    army2[0, 1] = 3
+    with pytest.raises(ValueError, match="mountain"):
+        env.set_state(bad[None], owner[None], army2[None], np.array([0]))
+    two = kind.copy()
+    two[0, 1] = GENERAL
+    own2 = owner.copy()
+    own2[0, 1] = 0
+    with pytest.raises(ValueError, match="more than one GENERAL"):
+        env.set_state(two[None], own2[None], army[None], np.array([0]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference stepper: one game, plain Python, written from the rules text
+# ---------------------------------------------------------------------------------------------
+
+def reference_step(kind, owner, army, tick, actions, max_ticks):
+    """Returns new (kind, owner, army, tick), reward list, terminated, truncated, winner."""
+    kind, owner, army = kind.copy(), owner.copy(), army.copy()
+    H, W = kind.shape
+    P = len(actions)
+    alive = [bool(((kind == GENERAL) & (owner == p)).any()) for p in range(P)]
+    reward = [0.0] * P
+    order = list(range(P)) if tick % 2 == 0 else list(reversed(range(P)))
+    for p in order:
+        decoded = ge.decode_action(actions[p], H, W)
+        if decoded is None:
+            continue
+        r, c, d, half = decoded
+        rr, cc = r + [-1, 0, 1, 0][d], c + [0, 1, 0, -1][d]
+        if not (0 <= rr < H and 0 <= cc < W) or kind[rr, cc] == MOUNTAIN:
+            continue
+        if owner[r, c] != p or army[r, c] < 2:
+            continue
+        a = army[r, c]
+        sent = a // 2 if half else a - 1
+        army[r, c] = a - sent
+        if owner[rr, cc] == p:
+            army[rr, cc] += sent
+        elif sent > army[rr, cc]:
+            victim = owner[rr, cc]
+            was_general = kind[rr, cc] == GENERAL
+            army[rr, cc] = sent - army[rr, cc]
+            owner[rr, cc] = p
+            if was_general:
+                kind[rr, cc] = CITY
+                for i in range(H):
+                    for j in range(W):
+                        if owner[i, j] == victim:
+                            owner[i, j] = p
+                            army[i, j] = (army[i, j] + 1) // 2
+                alive[victim] = False
+                reward[victim] = -1.0
+        else:
+            army[rr, cc] -= sent
+    tick += 1
+    for i in range(H):
+        for j in range(W):
+            if owner[i, j] >= 0:
+                if tick % 2 == 0 and kind[i, j] in (CITY, GENERAL):
+                    army[i, j] += 1
+                if tick % 50 == 0:
+                    army[i, j] += 1
+    n_alive = sum(alive)
+    winner = alive.index(True) if n_alive == 1 else -1
+    if winner >= 0:
+        reward[winner] = 1.0
+    return kind, owner, army, tick, reward, n_alive <= 1, n_alive > 1 and tick >= max_ticks, winner
+
+
+def reference_view(kind, owner, army, tick, p, P):
+    """The player's observation planes (C, H, W) and action mask, tile by tile."""
+    H, W = kind.shape
+    vis = np.zeros((H, W), bool)
+    for i in range(H):
+        for j in range(W):
+            if owner[i, j] == p:
+                vis[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2] = True
+    planes = {name: np.zeros((H, W), np.int64) for name in ge.OBS_PLANES}
+    mask = np.zeros(H * W * 8 + 1, bool)
+    mask[-1] = True
+    totals = [int(army[owner == q].sum()) for q in range(P)]
+    lands = [int((owner == q).sum()) for q in range(P)]
+    for i in range(H):
+        for j in range(W):
+            k, o, a, v = kind[i, j], owner[i, j], army[i, j], vis[i, j]
+            enemy = v and o >= 0 and o != p
+            planes["own_army"][i, j] = a if o == p else 0
+            planes["enemy_army"][i, j] = a if enemy else 0
+            planes["neutral_army"][i, j] = a if v and o < 0 else 0
+            planes["own"][i, j] = o == p
+            planes["enemy"][i, j] = enemy
+            planes["neutral"][i, j] = v and o < 0 and k != MOUNTAIN
+            planes["mountain"][i, j] = v and k == MOUNTAIN
+            planes["city"][i, j] = v and k == CITY
+            planes["fog_obstacle"][i, j] = not v and k in (MOUNTAIN, CITY)
+            planes["fog"][i, j] = not v
+            planes["own_general"][i, j] = k == GENERAL and o == p
+            planes["enemy_general"][i, j] = v and k == GENERAL and o != p
+            planes["own_total_army"][i, j] = totals[p]
+            planes["enemy_total_army"][i, j] = sum(totals) - totals[p]
+            planes["own_land"][i, j] = lands[p]
+            planes["enemy_land"][i, j] = sum(lands) - lands[p]
+            planes["tick_phase"][i, j] = tick % 50
+            planes["moves_first"][i, j] = p == (0 if tick % 2 == 0 else P - 1)
+            if o == p and a >= 2:
+                for d in range(4):
+                    ii, jj = i + [-1, 0, 1, 0][d], j + [0, 1, 0, -1][d]
+                    if 0 <= ii < H and 0 <= jj < W and kind[ii, jj] != MOUNTAIN:
+                        mask[((i * W + j) * 4 + d) * 2:((i * W + j) * 4 + d) * 2 + 2] = True
+    return np.stack([planes[name] for name in ge.OBS_PLANES]), mask
+
+
+def random_state(n_envs, side, n_players, rng):
+    """Crowded random boards: every player near every other, big armies, owned cities."""
+    N = side * side
+    kind = np.where(rng.random((n_envs, N)) < 0.15, MOUNTAIN,
+                    np.where(rng.random((n_envs, N)) < 0.12, CITY, PLAIN)).astype(np.int8)
+    owner = rng.integers(-1, n_players, size=(n_envs, N)).astype(np.int8)
+    army = rng.integers(0, 13, size=(n_envs, N)).astype(np.int32)
+    for e in range(n_envs):
+        tiles = rng.choice(N, n_players, replace=False)
+        kind[e, tiles] = GENERAL
+        owner[e, tiles] = np.arange(n_players)
+    owner[kind == MOUNTAIN] = NEUTRAL
+    army[kind == MOUNTAIN] = 0
+    tick = rng.integers(0, 200, size=n_envs).astype(np.int32)
+    shape = (n_envs, side, side)
+    return kind.reshape(shape), owner.reshape(shape), army.reshape(shape), tick
+
+
+@pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7)])
+def test_fast_engine_matches_reference_on_random_trajectories(n_players, side):
+    """Thousands of random ticks (mostly legal moves, some illegal ones) from crowded random
+    boards where captures, ties, city fights and general kills happen often."""
+    n_envs, n_ticks, max_ticks = 16, 60, 230
+    env = GeneralsEnv(n_envs, height=side, width=side, n_players=n_players,
+                      max_ticks=max_ticks, seed=side * 10 + n_players, autoreset=True)
+    rng = np.random.default_rng(n_players * 100 + side)
+    outcomes = {"terminated": 0, "truncated": 0, "kills": 0}
+    for t in range(n_ticks):
+        if t % 20 == 0:
+            obs, info = env.set_state(*random_state(n_envs, side, n_players, rng))
+        mask = info["action_mask"]
+        actions = np.empty((n_envs, n_players), np.int64)
+        for e in range(n_envs):
+            for p in range(n_players):
+                legal = np.flatnonzero(mask[e, p, :-1])
+                pool = legal if len(legal) and rng.random() < 0.9 else np.arange(env.n_actions)
+                actions[e, p] = rng.choice(pool) if rng.random() < 0.95 else env.pass_action
+        before = env.get_state()
+        obs, reward, terminated, truncated, info = env.step(actions)
+        after = env.get_state()
+        for e in range(n_envs):
+            kind, owner, army, tick, ref_reward, ref_term, ref_trunc, ref_winner = reference_step(
+                before["kind"][e], before["owner"][e], before["army"][e], int(before["tick"][e]),
+                actions[e].tolist(), max_ticks)
+            assert reward[e].tolist() == ref_reward
+            assert (terminated[e], truncated[e], info["winner"][e]) == (ref_term, ref_trunc,
+                                                                        ref_winner)
+            outcomes["kills"] += ref_reward.count(-1.0)
+            if ref_term or ref_trunc:
+                outcomes["terminated" if ref_term else "truncated"] += 1
+                assert after["tick"][e] == 0
+            else:
+                assert (after["kind"][e] == kind).all() and (after["owner"][e] == owner).all()
+                assert (after["army"][e] == army).all() and after["tick"][e] == tick
+            for p in range(n_players):
+                ref_obs, ref_mask = reference_view(after["kind"][e], after["owner"][e],
+                                                   after["army"][e], int(after["tick"][e]), p,
+                                                   n_players)
+                assert (obs[e, p] == ref_obs).all(), (e, p, t)
+                assert (info["action_mask"][e, p] == ref_mask).all()
+    assert outcomes["kills"] > 0   # the comparison covered general captures
+    assert n_players > 2 or outcomes["terminated"] > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Fog of war
+# ---------------------------------------------------------------------------------------------
+
+def test_api_view_encoding():
+    env = scenario(["A3G A2 . .45C", ". .40C # .", "# . B4 B1G"])
+    view = env.api_view(0, 0)
+    assert view["width"] == 4 and view["height"] == 3 and view["turn"] == 0
+    assert view["terrain"] == [0, 0, -1, -4,      # a fogged city looks like a fogged mountain
+                               -1, -1, -2, -3,
+                               -4, -3, -3, -3]    # B's general in fog looks like plain fog
+    assert view["armies"] == [3, 2, 0, 0, 0, 40, 0, 0, 0, 0, 0, 0]
+    assert view["cities"] == [5]
+    assert view["generals"] == [0, -1]
+    view1 = env.api_view(0, 1)
+    assert view1["terrain"] == [-3, -3, -3, -4,
+                                -3, -1, -2, -1,
+                                -4, -1, 1, 1]
+    assert view1["armies"] == [0, 0, 0, 0, 0, 40, 0, 0, 0, 0, 4, 1]
+    assert view1["cities"] == [5] and view1["generals"] == [-1, 11]
+    assert [(s["total"], s["tiles"]) for s in view1["scores"]] == [(5, 2), (5, 2)]
+
+
+def _perturb_hidden(state, env_index, player, n_players, rng):
+    """Change what `player` cannot see in game env_index, keeping public totals equal."""
+    kind, owner, army = (state[k][env_index].copy() for k in ("kind", "owner", "army"))
+    H, W = kind.shape
+    vis = np.zeros((H, W), bool)
+    for i, j in zip(*np.nonzero(owner == player)):
+        vis[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2] = True
+    hidden = ~vis
+    # Hidden neutral armies and mountain <-> neutral city swaps: not in any public number.
+    neutral_plain = hidden & (owner == NEUTRAL) & (kind == PLAIN)
+    army[neutral_plain] = rng.integers(0, 5, size=neutral_plain.sum())
+    swap = hidden & (owner == NEUTRAL) & ((kind == MOUNTAIN) | (kind == CITY))
+    flip = swap & (rng.random((H, W)) < 0.5)
+    to_city = flip & (kind == MOUNTAIN)
+    to_mountain = flip & (kind == CITY)
+    kind[to_city], army[to_city] = CITY, 45
+    kind[to_mountain], army[to_mountain] = MOUNTAIN, 0
+    # Move army between two hidden tiles of the same opponent (totals preserved).
+    for q in range(n_players):
+        if q == player:
+            continue
+        tiles = np.argwhere(hidden & (owner == q) & (kind != GENERAL))
+        if len(tiles) >= 2:
+            (a, b), (c, d) = tiles[rng.choice(len(tiles), 2, replace=False)]
+            amount = army[a, b]
+            army[a, b] -= amount
+            army[c, d] += amount
+    return kind, owner, army
+
+
+def test_observation_ignores_everything_outside_vision():
+    env = GeneralsEnv(8, seed=11)
+    obs, info = env.reset()
+    mover = ge.RandomLegalMover(1)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for t in range(60):
+        obs, _, _, _, info = env.step(mover(info["action_mask"]))
+        if t % 10:
+            continue
+        state = env.get_state()
+        for e in range(env.n_envs):
+            for p in range(2):
+                kind, owner, army = _perturb_hidden(state, e, p, 2, rng)
+                other = GeneralsEnv(1, seed=0)
+                obs2, info2 = other.set_state(kind[None], owner[None], army[None],
+                                              state["tick"][e:e + 1])
+                assert (obs2[0, p] == obs[e, p]).all()
+                assert (info2["action_mask"][0, p] == info["action_mask"][e, p]).all()
+                assert other.api_view(0, p) == env.api_view(e, p)
+                checked += 1
+    assert checked == 6 * 8 * 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Determinism and maps
+# ---------------------------------------------------------------------------------------------
+
+def _trajectory(seed):
+    env = GeneralsEnv(4, seed=seed, max_ticks=60)
+    mover = ge.RandomLegalMover(seed)
+    obs, info = env.reset()
+    states = [obs.copy()]
+    for _ in range(130):   # crosses autoresets
+        obs, reward, _, _, info = env.step(mover(info["action_mask"]))
+        states.append(obs.copy())
+    return np.stack(states)
+
+
+def test_same_seed_same_trajectory():
+    a, b = _trajectory(5), _trajectory(5)
+    assert (a == b).all()
+    assert not (a == _trajectory(6)).all()
+
+
+def _connected(kind, g0, g1, W):
+    H = kind.size // W
+    seen, stack = {g0}, [g0]
+    while stack:
+        i = stack.pop()
+        r, c = divmod(i, W)
+        for rr, cc in ((r - 1, c), (r, c + 1), (r + 1, c), (r, c - 1)):
+            j = rr * W + cc
+            if 0 <= rr < H and 0 <= cc < W and j not in seen and kind[j] in (PLAIN, GENERAL):
+                seen.add(j)
+                stack.append(j)
+    return g1 in seen
+
+
+@pytest.mark.parametrize("preset", [None, "1v1"])
+def test_map_generator_properties(preset):
+    sizes, distances = set(), []
+    for seed in range(40):
+        env = GeneralsEnv(8, seed=seed, preset=preset)
+        env.reset()
+        H, W = env.height, env.width
+        sizes.add((H, W))
+        spec = env.map_spec
+        kind, owner, army = env._kind, env._owner, env._army
+        for e in range(8):
+            mountains = (kind[e] == MOUNTAIN).mean()
+            lo, hi = spec.mountain_fraction
+            assert lo - 0.5 / (H * W) <= mountains <= hi + 0.5 / (H * W)
+            cities = np.flatnonzero(kind[e] == CITY)
+            if preset == "1v1":
+                assert len(cities) in (10, 11)
+            else:
+                assert 4 <= len(cities) <= 6
+            assert ((army[e, cities] >= 40) & (army[e, cities] <= 50)).all()
+            assert (owner[e, cities] == NEUTRAL).all()
+            g0, g1 = env.generals[e]
+            assert army[e, g0] == army[e, g1] == 1 and owner[e, g0] == 0 and owner[e, g1] == 1
+            assert (owner[e] >= 0).sum() == 2 and (army[e] > 0).sum() == 2 + len(cities)
+            d = abs(g0 // W - g1 // W) + abs(g0 % W - g1 % W)
+            assert d >= spec.min_general_distance
+            distances.append(d)
+            assert _connected(kind[e], g0, g1, W)
+    if preset == "1v1":
+        assert all(18 <= s <= 23 for hw in sizes for s in hw) and len(sizes) > 5
+        assert min(distances) >= 15
+    else:
+        assert sizes == {(12, 12)} and min(distances) >= 9
+
+
+def test_tiny_boards_and_many_players_construct():
+    for side, players in ((3, 2), (4, 4), (6, 8)):
+        env = GeneralsEnv(2, height=side, width=side, n_players=players, seed=1)
+        obs, info = env.reset()
+        assert obs.shape == (2, players, ge.N_CHANNELS, side, side)
+        assert (env.generals >= 0).all()
+
+
+def test_unknown_preset_raises():
+    with pytest.raises(ValueError, match="preset"):
+        GeneralsEnv(1, preset="2v2")
+
+
+# ---------------------------------------------------------------------------------------------
+# Gymnasium wrapper and rendering
+# ---------------------------------------------------------------------------------------------
+
+def test_gymnasium_env_checker():
+    from gymnasium.utils.env_checker import check_env
+    env = ge.GeneralsGymEnv(height=6, width=6, max_ticks=50)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    mover = np.random.default_rng(0)
+    total = 0
+    for _ in range(60):
+        legal = np.flatnonzero(info["action_mask"])
+        obs, reward, terminated, truncated, info = env.step(int(mover.choice(legal)))
+        total += 1
+        if terminated or truncated:
+            break
+    assert truncated or terminated
+
+
+def test_render_smoke(tmp_path):
+    env = GeneralsEnv(1, seed=0)
+    env.reset()
+    text = env.render(0)
+    assert text.count("\n") == 12 and "G" in text
+    fogged = env.render(0, player=0)
+    assert "?" in fogged and "%" in fogged
+    image = env.render_rgb(0, player=1)
+    assert image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
+    path = tmp_path / "game.gif"
+    ge.save_gif([image, env.render_rgb(0)], str(path))
+    assert path.stat().st_size > 1000
