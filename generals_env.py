@@ -258,12 +258,13 @@ def _visible_one(owner, player, H, W):
 
 
 @numba.njit(cache=True, parallel=True)
-def _step_kernel(kind, owner, army, tick, general, actions, H, W, max_ticks,
+def _step_kernel(kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
                  reward, terminated, truncated, winner, illegal):
     """Advance every game by one tick in place. Arrays are flat per game: kind/owner/army (n, N),
     general (n, P) tile index or -1, actions (n, P). Outputs: reward (n, P) float32, terminated,
     truncated (n,) bool, winner (n,) int64, illegal (n, P) int32 (1 = a non-pass action that was
-    not carried out)."""
+    not carried out). city_regen: the legacy rule of replay version 5 (neutral cities under 40
+    armies gain +1 on recruit ticks)."""
     n, P = actions.shape
     N = H * W
     pass_index = N * 8
@@ -321,6 +322,8 @@ def _step_kernel(kind, owner, army, tick, general, actions, H, W, max_ticks,
                         army[e, i] += 1
                     if recruit and (kind[e, i] == CITY or kind[e, i] == GENERAL):
                         army[e, i] += 1
+                elif recruit and city_regen and kind[e, i] == CITY and army[e, i] < 40:
+                    army[e, i] += 1
         alive, last = 0, -1
         for p in range(P):
             if general[e, p] >= 0:
@@ -445,6 +448,8 @@ class GeneralsEnv:
         autoreset: when a game ends, its slot starts a new game at once; the returned obs and
             action mask are then the new game's, while reward/terminated/truncated/winner describe
             the game that ended (the vector-env convention).
+        city_regen: the legacy rule of replay version 5 (neutral cities under 40 regrow), only
+            for replaying such files.
 
     step() returns obs (n_envs, n_players, N_CHANNELS, H, W) int16, reward (n_envs, n_players)
     float32 (+1 winner, -1 loser at the tick it dies, 0 otherwise), terminated and truncated
@@ -456,7 +461,7 @@ class GeneralsEnv:
 
     def __init__(self, n_envs: int = 1, height: int | None = None, width: int | None = None,
                  n_players: int = 2, max_ticks: int = 1000, preset: str | None = None,
-                 seed: int | None = None, autoreset: bool = True):
+                 seed: int | None = None, autoreset: bool = True, city_regen: bool = False):
         if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         if not 2 <= n_players <= MAX_PLAYERS:
@@ -469,7 +474,7 @@ class GeneralsEnv:
         self.rng = np.random.default_rng(seed)
         self.map_spec = make_map_spec(preset, height, width, self.rng)
         self.n_envs, self.n_players, self.max_ticks = int(n_envs), n_players, max_ticks
-        self.preset, self.autoreset = preset, autoreset
+        self.preset, self.autoreset, self.city_regen = preset, autoreset, city_regen
         self.height, self.width = self.map_spec.height, self.map_spec.width
         self.n_tiles = self.height * self.width
         self.n_actions = n_actions(self.height, self.width)
@@ -604,7 +609,7 @@ class GeneralsEnv:
         winner = np.empty(n, dtype=np.int64)
         illegal = np.empty((n, P), dtype=np.int32)
         _step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
-                     self.height, self.width, self.max_ticks,
+                     self.height, self.width, self.max_ticks, self.city_regen,
                      reward, terminated, truncated, winner, illegal)
         done = terminated | truncated
         episode_ticks = np.where(done, self.tick, 0)
@@ -776,6 +781,120 @@ def save_gif(frames, path: str, fps: float = 8.0):
     images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                    duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# Replays of real games (.gioreplay), classic rules (versions 5-14)
+# ----------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Replay:
+    """A real game: the start position and every executed move (rules: replay versions 5-14)."""
+    version: int
+    id: str
+    width: int
+    height: int
+    usernames: list
+    cities: list
+    city_armies: list
+    generals: list
+    mountains: list
+    moves: list   # (player, start, end, is50, tick), in execution order
+    afks: list    # (player, tick): surrender, leaving or AFK
+
+
+def load_replay(path) -> Replay:
+    """Read a .gioreplay file (JSON, with moves as objects or as arrays)."""
+    import json
+    path = str(path)
+    if path.endswith(".gior"):
+        raise ValueError(f"{path}: .gior files are lz-string compressed; convert them to "
+                         f".gioreplay first (the official converter.js)")
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+        moves = [(m["index"], m["start"], m["end"], int(m["is50"]), m["turn"])
+                 if isinstance(m, dict) else tuple(int(x) for x in m[:5]) for m in data["moves"]]
+        afks = [(a["index"], a["turn"]) if isinstance(a, dict) else (int(a[0]), int(a[1]))
+                for a in data["afks"]]
+        return Replay(int(data["version"]), data["id"], int(data["mapWidth"]),
+                      int(data["mapHeight"]), list(data["usernames"]), list(data["cities"]),
+                      list(data["cityArmies"]), list(data["generals"]), list(data["mountains"]),
+                      moves, afks)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as error:
+        raise ValueError(f"{path}: not a readable .gioreplay file ({error})") from error
+
+
+def play_replay(replay: Replay) -> dict:
+    """Replay a game in the engine, checking every recorded move against the rules.
+
+    Returns dict(final_tick, winner (-1 if none), kills [(killer, victim, tick)],
+    illegal_moves [(player, start, end, tick)], tiles (final land per player)). The first AFK
+    entry of a living player kills it without moving land (1v1: the opponent wins at once); a
+    second entry neutralises its land, its general becoming a city (rules section 9).
+    """
+    if not 5 <= replay.version <= 14:
+        raise ValueError(f"replay {replay.id}: version {replay.version} uses rules this "
+                         f"simulator does not implement (classic rules cover versions 5-14)")
+    H, W, P = replay.height, replay.width, len(replay.usernames)
+    N = H * W
+    kind = np.zeros(N, np.int8)
+    owner = np.full(N, NEUTRAL, np.int8)
+    army = np.zeros(N, np.int32)
+    kind[replay.mountains] = MOUNTAIN
+    kind[replay.cities], army[replay.cities] = CITY, replay.city_armies
+    kind[replay.generals], owner[replay.generals] = GENERAL, np.arange(P)
+    army[replay.generals] = 1
+    env = GeneralsEnv(1, height=H, width=W, n_players=P, max_ticks=2 ** 30, autoreset=False,
+                      city_regen=replay.version < 6)
+    shape = (1, H, W)
+    env.set_state(kind.reshape(shape), owner.reshape(shape), army.reshape(shape), np.zeros(1, int))
+    moves_by_tick = {}
+    for player, start, end, half, tick in replay.moves:
+        moves_by_tick.setdefault(tick, []).append((player, start, end, half))
+    afks = sorted(replay.afks, key=lambda a: a[1])
+    quit_count = [0] * P
+    kills, illegal_moves = [], []
+    last_tick = max([m[4] for m in replay.moves] + [a[1] for a in afks] + [0])
+    tick, next_afk = 0, 0
+
+    def living():
+        return [p for p in range(P) if quit_count[p] == 0 and env.generals[0, p] >= 0]
+
+    while tick <= last_tick + 1:
+        while next_afk < len(afks) and afks[next_afk][1] <= tick:
+            q = afks[next_afk][0]
+            quit_count[q] += 1
+            if quit_count[q] == 2 and env.generals[0, q] >= 0:   # neutralise
+                mine = env._owner[0] == q
+                env._owner[0, mine] = NEUTRAL
+                env._kind[0, env.generals[0, q]] = CITY
+                env._general[0, q] = -1
+            next_afk += 1
+        if len(living()) <= 1:   # ended by AFK entries at the start of this tick's update
+            tick += 1
+            break
+        actions = np.full((1, P), env.pass_action, dtype=np.int64)
+        for player, start, end, half in moves_by_tick.get(tick, []):
+            direction = {-W: UP, 1: RIGHT, W: DOWN, -1: LEFT}.get(end - start)
+            if direction is None or (direction in (RIGHT, LEFT) and start // W != end // W):
+                illegal_moves.append((player, start, end, tick))
+                continue
+            actions[0, player] = encode_action(start // W, start % W, direction, half, W)
+        generals_before = env.generals[0].copy()
+        _, reward, _, _, info = env.step(actions)
+        for player, start, end, half in moves_by_tick.get(tick, []):
+            if info["illegal"][0, player]:
+                illegal_moves.append((player, start, end, tick))
+        for victim in np.flatnonzero(reward[0] < 0):
+            kills.append((int(env._owner[0, generals_before[victim]]), int(victim), tick))
+        tick += 1
+        if len(living()) <= 1:
+            break
+    alive = living()
+    return dict(final_tick=tick, winner=alive[0] if len(alive) == 1 else -1, kills=kills,
+                illegal_moves=illegal_moves,
+                tiles=[int((env._owner[0] == p).sum()) for p in range(P)])
 
 
 # ----------------------------------------------------------------------------------------------

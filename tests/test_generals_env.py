@@ -1,5 +1,7 @@
 """Rules of generals.io against hand-built scenarios, and the fast engine against a slow,
 obviously-correct reference stepper written from the rules text."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -660,3 +662,53 @@ def test_render_smoke(tmp_path):
     path = tmp_path / "game.gif"
     ge.save_gif([image, env.render_rgb(0)], str(path))
     assert path.stat().st_size > 1000
+
+
+# ---------------------------------------------------------------------------------------------
+# Real replays: every recorded move must be legal, and each game must end as it did
+# ---------------------------------------------------------------------------------------------
+
+REPLAYS = Path(__file__).resolve().parent / "data" / "replays"
+# file: (final tick, winner, kills (killer, victim, tick)); from the replays' own README
+REPLAY_OUTCOMES = {
+    "B__3vr9Lx": (504, 0, [(0, 1, 503)]),
+    "B__0ODRIg": (479, 0, []),
+    "B__4UpvIl": (245, 1, []),
+    "B__7rDTUx": (196, 1, []),
+    "5XKpkibKU": (90, 1, [(1, 0, 89)]),
+    "XTEqEX_AH": (376, 0, [(0, 1, 375)]),
+    "HYnv4GQXp": (336, 0, [(0, 1, 335)]),
+    "WG3LQWWVr": (1103, 0, [(0, 1, 1102)]),
+    "qbyo38XUT": (249, 1, [(1, 0, 248)]),
+    "c0GPKpEad": (741, 1, [(1, 0, 740)]),
+    "s_0a5BA4F": (63, 1, []),
+    "YDse0sxCr": (450, 1, []),
+    "3USEbM7yQ": (689, 1, []),
+    "TuDkBnRM0": (237, 1, []),
+    "VQc3bt1mC": (72, -1, []),
+    "example": (703, 6, [(6, 1, 75), (2, 0, 90), (5, 3, 135), (6, 5, 366), (4, 7, 384),
+                         (4, 2, 548)]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REPLAY_OUTCOMES))
+def test_real_replays_play_back_exactly(name):
+    result = ge.play_replay(ge.load_replay(REPLAYS / f"{name}.gioreplay"))
+    final_tick, winner, kills = REPLAY_OUTCOMES[name]
+    assert result["illegal_moves"] == []
+    assert (result["final_tick"], result["winner"], result["kills"]) == (final_tick, winner, kills)
+    if kills and len(result["tiles"]) == 2:
+        assert min(result["tiles"]) == 0          # a capture transfers all the loser's land
+    if name == "example":
+        assert result["tiles"][4] == 124 and result["tiles"][6] == 232
+
+
+def test_replay_errors_name_the_problem(tmp_path):
+    bad = tmp_path / "bad.gioreplay"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="bad.gioreplay"):
+        ge.load_replay(bad)
+    replay = ge.load_replay(REPLAYS / "5XKpkibKU.gioreplay")
+    replay.version = 16
+    with pytest.raises(ValueError, match="version 16"):
+        ge.play_replay(replay)
