@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 
@@ -68,6 +69,13 @@ OBS_PLANES = (
 N_CHANNELS = len(OBS_PLANES)
 OBS_DTYPE = np.int16
 _INT16_MAX = 32767
+
+# Batches of at least this many games use all numba threads. The "workqueue" threading layer
+# does not spin-wait between kernels, so it leaves the cores to torch in a training loop
+# (OpenMP's spinning threads slowed both down); set NUMBA_THREADING_LAYER to override.
+PARALLEL_MIN_ENVS = 64
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -238,161 +246,232 @@ def _fallback_map(H, W, n_players, count):
 # Kernels (numba): one game per iteration of a parallel loop over the batch
 # ----------------------------------------------------------------------------------------------
 
-@numba.njit(cache=True, inline="always")
-def _mark_visible(owner, player, H, W, visible):
-    """visible[i] = tile i is within Chebyshev distance 1 of a tile owned by `player`."""
-    visible[:] = False
-    for i in range(H * W):
-        if owner[i] == player:
-            r, c = i // W, i % W
-            for rr in range(max(r - 1, 0), min(r + 2, H)):
-                for cc in range(max(c - 1, 0), min(c + 2, W)):
-                    visible[rr * W + cc] = True
+@numba.njit(cache=True)
+def _mark_visible(owner, player, H, W, own, row_visible, visible):
+    """visible[i] = 1 when tile i is within Chebyshev distance 1 of `player`'s land.
+
+    A separable 3x3 dilation: along rows, then along columns. own, row_visible, visible are
+    (H*W,) int16 scratch/outputs (int16 so that the plane arithmetic below vectorises)."""
+    N = H * W
+    for i in range(N):
+        own[i] = owner[i] == player
+    for r in range(H):
+        b = r * W
+        for c in range(W):
+            v = own[b + c]
+            if c > 0:
+                v |= own[b + c - 1]
+            if c < W - 1:
+                v |= own[b + c + 1]
+            row_visible[b + c] = v
+    for i in range(N):
+        v = row_visible[i]
+        if i >= W:
+            v |= row_visible[i - W]
+        if i < N - W:
+            v |= row_visible[i + W]
+        visible[i] = v
 
 
 @numba.njit(cache=True)
 def _visible_one(owner, player, H, W):
-    visible = np.zeros(H * W, dtype=np.bool_)
-    _mark_visible(owner, player, H, W, visible)
-    return visible
+    N = H * W
+    own, row_visible, visible = np.empty((3, N), dtype=np.int16)
+    _mark_visible(owner, player, H, W, own, row_visible, visible)
+    return visible.astype(np.bool_)
+
+
+@numba.njit(cache=True)
+def _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
+               reward, terminated, truncated, winner, illegal):
+    """One tick of game e (see _step_kernel_parallel)."""
+    P = actions.shape[1]
+    N = H * W
+    pass_index = N * 8
+    t = tick[e]
+    for p in range(P):
+        reward[e, p] = 0.0
+        illegal[e, p] = 0
+    for k in range(P):
+        p = k if t % 2 == 0 else P - 1 - k   # parity priority: index order on even ticks
+        a = actions[e, p]
+        if a == pass_index:
+            continue
+        cell = a // 8
+        direction = (a // 2) % 4
+        r = cell // W + DIRECTION_ROW[direction]
+        c = cell % W + DIRECTION_COL[direction]
+        start = cell
+        if r < 0 or r >= H or c < 0 or c >= W:
+            illegal[e, p] = 1
+            continue
+        end = r * W + c
+        if kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
+            illegal[e, p] = 1
+            continue
+        a_start = army[e, start]
+        sent = a_start // 2 if a % 2 == 1 else a_start - 1
+        army[e, start] = a_start - sent
+        if owner[e, end] == p:
+            army[e, end] += sent
+        elif sent > army[e, end]:
+            victim = owner[e, end]
+            army[e, end] = sent - army[e, end]
+            owner[e, end] = p
+            if kind[e, end] == GENERAL:
+                # General capture: all the victim's land to the captor, halved rounding up;
+                # the general tile keeps the surplus and becomes the captor's city.
+                kind[e, end] = CITY
+                general[e, victim] = -1
+                reward[e, victim] = -1.0
+                for i in range(N):
+                    if owner[e, i] == victim:
+                        owner[e, i] = p
+                        army[e, i] = (army[e, i] + 1) // 2
+        else:
+            army[e, end] -= sent   # a tie leaves the defender owning the tile with 0
+    t += 1
+    tick[e] = t
+    recruit = t % RECRUIT_RATE == 0
+    farm = t % FARM_RATE == 0
+    if recruit or farm:
+        for i in range(N):
+            if owner[e, i] >= 0:
+                if farm:
+                    army[e, i] += 1
+                if recruit and (kind[e, i] == CITY or kind[e, i] == GENERAL):
+                    army[e, i] += 1
+            elif recruit and city_regen and kind[e, i] == CITY and army[e, i] < 40:
+                army[e, i] += 1
+    alive, last = 0, -1
+    for p in range(P):
+        if general[e, p] >= 0:
+            alive += 1
+            last = p
+    terminated[e] = alive <= 1
+    truncated[e] = alive > 1 and t >= max_ticks
+    winner[e] = last if alive == 1 else -1
+    if alive == 1:
+        reward[e, last] = 1.0
 
 
 @numba.njit(cache=True, parallel=True)
-def _step_kernel(kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
-                 reward, terminated, truncated, winner, illegal):
+def _step_kernel_parallel(kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
+                          reward, terminated, truncated, winner, illegal):
     """Advance every game by one tick in place. Arrays are flat per game: kind/owner/army (n, N),
     general (n, P) tile index or -1, actions (n, P). Outputs: reward (n, P) float32, terminated,
     truncated (n,) bool, winner (n,) int64, illegal (n, P) int32 (1 = a non-pass action that was
     not carried out). city_regen: the legacy rule of replay version 5 (neutral cities under 40
     armies gain +1 on recruit ticks)."""
-    n, P = actions.shape
+    for e in numba.prange(actions.shape[0]):
+        _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
+                   reward, terminated, truncated, winner, illegal)
+
+
+@numba.njit(cache=True)
+def _step_kernel_serial(kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
+                        reward, terminated, truncated, winner, illegal):
+    """_step_kernel_parallel on one thread, for small batches (threads cost more than they save)."""
+    for e in range(actions.shape[0]):
+        _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
+                   reward, terminated, truncated, winner, illegal)
+
+
+def _direction_patterns():
+    """_MASK_PATTERN[bits] = the 8 mask bytes of one tile (4 directions x full/half) as one
+    int64, for a 4-bit set of open directions; writing 8 bytes at once keeps the mask cheap.
+    (int64, not uint64: numba would unify uint64 with an int literal through float64.)"""
+    patterns = np.zeros(16, dtype=np.int64)
+    for bits in range(16):
+        for d in range(4):
+            if bits >> d & 1:
+                patterns[bits] |= 0x0101 << (16 * d)
+    return patterns
+
+
+_MASK_PATTERN = _direction_patterns()
+
+
+@numba.njit(cache=True)
+def _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask):
+    """Observations and masks of game e (see _observe_kernel_parallel)."""
+    P = general.shape[1]
     N = H * W
-    pass_index = N * 8
-    for e in numba.prange(n):
-        t = tick[e]
-        for p in range(P):
-            reward[e, p] = 0.0
-            illegal[e, p] = 0
-        for k in range(P):
-            p = k if t % 2 == 0 else P - 1 - k   # parity priority: index order on even ticks
-            a = actions[e, p]
-            if a == pass_index:
-                continue
-            cell = a // 8
-            direction = (a // 2) % 4
-            r = cell // W + DIRECTION_ROW[direction]
-            c = cell % W + DIRECTION_COL[direction]
-            start = cell
-            if r < 0 or r >= H or c < 0 or c >= W:
-                illegal[e, p] = 1
-                continue
-            end = r * W + c
-            if kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
-                illegal[e, p] = 1
-                continue
-            a_start = army[e, start]
-            sent = a_start // 2 if a % 2 == 1 else a_start - 1
-            army[e, start] = a_start - sent
-            if owner[e, end] == p:
-                army[e, end] += sent
-            elif sent > army[e, end]:
-                victim = owner[e, end]
-                army[e, end] = sent - army[e, end]
-                owner[e, end] = p
-                if kind[e, end] == GENERAL:
-                    # General capture: all the victim's land to the captor, halved rounding up;
-                    # the general tile keeps the surplus and becomes the captor's city.
-                    kind[e, end] = CITY
-                    general[e, victim] = -1
-                    reward[e, victim] = -1.0
-                    for i in range(N):
-                        if owner[e, i] == victim:
-                            owner[e, i] = p
-                            army[e, i] = (army[e, i] + 1) // 2
-            else:
-                army[e, end] -= sent   # a tie leaves the defender owning the tile with 0
-        t += 1
-        tick[e] = t
-        recruit = t % RECRUIT_RATE == 0
-        farm = t % FARM_RATE == 0
-        if recruit or farm:
-            for i in range(N):
-                if owner[e, i] >= 0:
-                    if farm:
-                        army[e, i] += 1
-                    if recruit and (kind[e, i] == CITY or kind[e, i] == GENERAL):
-                        army[e, i] += 1
-                elif recruit and city_regen and kind[e, i] == CITY and army[e, i] < 40:
-                    army[e, i] += 1
-        alive, last = 0, -1
-        for p in range(P):
-            if general[e, p] >= 0:
-                alive += 1
-                last = p
-        terminated[e] = alive <= 1
-        truncated[e] = alive > 1 and t >= max_ticks
-        winner[e] = last if alive == 1 else -1
-        if alive == 1:
-            reward[e, last] = 1.0
+    k_e, o_e, a_e = kind[e], owner[e], army[e]
+    total_army = np.zeros(P, dtype=np.int64)
+    land = np.zeros(P, dtype=np.int64)
+    army16, mountain, city, is_general = np.empty((4, N), dtype=np.int16)
+    for i in range(N):
+        o = o_e[i]
+        if o >= 0:
+            total_army[o] += a_e[i]
+            land[o] += 1
+        army16[i] = min(a_e[i], _INT16_MAX)
+        mountain[i] = k_e[i] == MOUNTAIN
+        city[i] = k_e[i] == CITY
+        is_general[i] = k_e[i] == GENERAL
+    # Open directions per tile (on the board and not into a mountain), as 4 bits.
+    open_dirs = np.zeros(N, dtype=np.int64)
+    for i in range(N):
+        r, c = i // W, i % W
+        if r > 0 and mountain[i - W] == 0:
+            open_dirs[i] |= 1
+        if c < W - 1 and mountain[i + 1] == 0:
+            open_dirs[i] |= 2
+        if r < H - 1 and mountain[i + W] == 0:
+            open_dirs[i] |= 4
+        if c > 0 and mountain[i - 1] == 0:
+            open_dirs[i] |= 8
+    all_army, all_land = total_army.sum(), land.sum()
+    first = 0 if tick[e] % 2 == 0 else P - 1
+    own, row_visible, visible = np.empty((3, N), dtype=np.int16)
+    for p in range(P):
+        _mark_visible(o_e, p, H, W, own, row_visible, visible)
+        x = obs[e, p]
+        for i in range(N):
+            x[0, i] = army16[i] * own[i]
+        for i in range(N):
+            enemy = visible[i] & (o_e[i] >= 0) & (1 - own[i])
+            x[1, i] = army16[i] * enemy
+            x[4, i] = enemy
+            x[11, i] = enemy & is_general[i]
+        for i in range(N):
+            neutral = visible[i] & (o_e[i] < 0)
+            x[2, i] = army16[i] * neutral
+            x[5, i] = neutral & (1 - mountain[i])
+        for i in range(N):
+            x[3, i] = own[i]
+            x[6, i] = visible[i] & mountain[i]
+            x[7, i] = visible[i] & city[i]
+            x[8, i] = (1 - visible[i]) & (mountain[i] | city[i])
+            x[9, i] = 1 - visible[i]
+            x[10, i] = own[i] & is_general[i]
+        x[12, :] = min(total_army[p], _INT16_MAX)
+        x[13, :] = min(all_army - total_army[p], _INT16_MAX)
+        x[14, :] = min(land[p], _INT16_MAX)
+        x[15, :] = min(all_land - land[p], _INT16_MAX)
+        x[16, :] = tick[e] % FARM_RATE
+        x[17, :] = 1 if p == first else 0
+        tile_masks = mask[e, p, :N * 8].view(np.int64)
+        for i in range(N):
+            tile_masks[i] = _MASK_PATTERN[open_dirs[i]] if own[i] and a_e[i] >= 2 else 0
+        mask[e, p, N * 8] = True
 
 
 @numba.njit(cache=True, parallel=True)
-def _observe_kernel(kind, owner, army, tick, general, H, W, obs, mask):
-    """Write every player's observation (n, P, C, N) int16 and action mask (n, P, N*8+1) bool."""
-    n, P = general.shape
-    N = H * W
-    for e in numba.prange(n):
-        visible = np.empty(N, dtype=np.bool_)
-        total_army = np.zeros(P, dtype=np.int64)
-        land = np.zeros(P, dtype=np.int64)
-        for i in range(N):
-            o = owner[e, i]
-            if o >= 0:
-                total_army[o] += army[e, i]
-                land[o] += 1
-        all_army, all_land = total_army.sum(), land.sum()
-        first = 0 if tick[e] % 2 == 0 else P - 1
-        for p in range(P):
-            _mark_visible(owner[e], p, H, W, visible)
-            o_planes = obs[e, p]
-            own_total = min(total_army[p], _INT16_MAX)
-            enemy_total = min(all_army - total_army[p], _INT16_MAX)
-            own_land = min(land[p], _INT16_MAX)
-            enemy_land = min(all_land - land[p], _INT16_MAX)
-            phase = tick[e] % FARM_RATE
-            moves_first = 1 if p == first else 0
-            for i in range(N):
-                o, k, v = owner[e, i], kind[e, i], visible[i]
-                a = min(army[e, i], _INT16_MAX)
-                o_planes[0, i] = a if o == p else 0
-                o_planes[1, i] = a if v and o >= 0 and o != p else 0
-                o_planes[2, i] = a if v and o < 0 else 0
-                o_planes[3, i] = o == p
-                o_planes[4, i] = v and o >= 0 and o != p
-                o_planes[5, i] = v and o < 0 and k != MOUNTAIN
-                o_planes[6, i] = v and k == MOUNTAIN
-                o_planes[7, i] = v and k == CITY
-                o_planes[8, i] = (not v) and (k == MOUNTAIN or k == CITY)
-                o_planes[9, i] = not v
-                o_planes[10, i] = k == GENERAL and o == p
-                o_planes[11, i] = v and k == GENERAL and o != p
-                o_planes[12, i] = own_total
-                o_planes[13, i] = enemy_total
-                o_planes[14, i] = own_land
-                o_planes[15, i] = enemy_land
-                o_planes[16, i] = phase
-                o_planes[17, i] = moves_first
-                movable = o == p and army[e, i] >= 2
-                r, c = i // W, i % W
-                base = i * 8
-                for d in range(4):
-                    rr = r + DIRECTION_ROW[d]
-                    cc = c + DIRECTION_COL[d]
-                    ok = (movable and 0 <= rr < H and 0 <= cc < W
-                          and kind[e, rr * W + cc] != MOUNTAIN)
-                    mask[e, p, base + 2 * d] = ok
-                    mask[e, p, base + 2 * d + 1] = ok
-            mask[e, p, N * 8] = True
+def _observe_kernel_parallel(kind, owner, army, tick, general, H, W, obs, mask):
+    """Write every player's observation (n, P, C, N) int16 and action mask (n, P, N*8+1) bool.
+
+    Each plane is its own loop of branch-free int16 arithmetic so that it vectorises."""
+    for e in numba.prange(general.shape[0]):
+        _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask)
+
+
+@numba.njit(cache=True)
+def _observe_kernel_serial(kind, owner, army, tick, general, H, W, obs, mask):
+    """_observe_kernel_parallel on one thread, for small batches."""
+    for e in range(general.shape[0]):
+        _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask)
 
 
 @numba.njit(cache=True)
@@ -608,7 +687,8 @@ class GeneralsEnv:
         truncated = np.empty(n, dtype=np.bool_)
         winner = np.empty(n, dtype=np.int64)
         illegal = np.empty((n, P), dtype=np.int32)
-        _step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
+        step_kernel = _step_kernel_parallel if self.n_envs >= PARALLEL_MIN_ENVS else _step_kernel_serial
+        step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
                      self.height, self.width, self.max_ticks, self.city_regen,
                      reward, terminated, truncated, winner, illegal)
         done = terminated | truncated
@@ -626,8 +706,10 @@ class GeneralsEnv:
         n, P, N = self.n_envs, self.n_players, self.n_tiles
         obs = np.empty((n, P, N_CHANNELS, N), dtype=OBS_DTYPE)
         mask = np.empty((n, P, self.n_actions), dtype=np.bool_)
-        _observe_kernel(self._kind, self._owner, self._army, self.tick, self._general,
-                        self.height, self.width, obs, mask)
+        observe_kernel = (_observe_kernel_parallel if self.n_envs >= PARALLEL_MIN_ENVS
+                          else _observe_kernel_serial)
+        observe_kernel(self._kind, self._owner, self._army, self.tick, self._general,
+                       self.height, self.width, obs, mask)
         info = {"action_mask": mask}
         if empty_info:
             info.update(winner=np.full(n, -1), illegal=np.zeros((n, P), dtype=np.int32),
@@ -772,7 +854,6 @@ def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36) -
 
 def save_gif(frames, path: str, fps: float = 8.0):
     """Write RGB frames (a list of (h, w, 3) uint8 arrays) as an animated GIF, atomically."""
-    import os
     from PIL import Image
     if not frames:
         raise ValueError("save_gif: no frames")
