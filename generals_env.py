@@ -282,8 +282,8 @@ def _visible_one(owner, player, H, W):
 
 
 @numba.njit(cache=True)
-def _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
-               reward, terminated, truncated, winner, illegal):
+def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
+               city_regen, reward, terminated, truncated, winner, illegal):
     """One tick of game e (see _step_kernel_parallel)."""
     P = actions.shape[1]
     N = H * W
@@ -292,6 +292,9 @@ def _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, ci
     for p in range(P):
         reward[e, p] = 0.0
         illegal[e, p] = 0
+    terminated[e], truncated[e], winner[e] = False, False, -1
+    if not active[e]:
+        return
     for k in range(P):
         p = k if t % 2 == 0 else P - 1 - k   # parity priority: index order on even ticks
         a = actions[e, p]
@@ -356,25 +359,26 @@ def _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, ci
 
 
 @numba.njit(cache=True, parallel=True)
-def _step_kernel_parallel(kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
-                          reward, terminated, truncated, winner, illegal):
+def _step_kernel_parallel(kind, owner, army, tick, general, actions, active, H, W, max_ticks,
+                          city_regen, reward, terminated, truncated, winner, illegal):
     """Advance every game by one tick in place. Arrays are flat per game: kind/owner/army (n, N),
-    general (n, P) tile index or -1, actions (n, P). Outputs: reward (n, P) float32, terminated,
+    general (n, P) tile index or -1, actions (n, P), active (n,) bool (games that already ended
+    without autoreset are frozen and report nothing). Outputs: reward (n, P) float32, terminated,
     truncated (n,) bool, winner (n,) int64, illegal (n, P) int32 (1 = a non-pass action that was
     not carried out). city_regen: the legacy rule of replay version 5 (neutral cities under 40
     armies gain +1 on recruit ticks)."""
     for e in numba.prange(actions.shape[0]):
-        _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
-                   reward, terminated, truncated, winner, illegal)
+        _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
+                   city_regen, reward, terminated, truncated, winner, illegal)
 
 
 @numba.njit(cache=True)
-def _step_kernel_serial(kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
-                        reward, terminated, truncated, winner, illegal):
+def _step_kernel_serial(kind, owner, army, tick, general, actions, active, H, W, max_ticks,
+                        city_regen, reward, terminated, truncated, winner, illegal):
     """_step_kernel_parallel on one thread, for small batches (threads cost more than they save)."""
     for e in range(actions.shape[0]):
-        _step_game(e, kind, owner, army, tick, general, actions, H, W, max_ticks, city_regen,
-                   reward, terminated, truncated, winner, illegal)
+        _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
+                   city_regen, reward, terminated, truncated, winner, illegal)
 
 
 def _direction_patterns():
@@ -526,7 +530,9 @@ class GeneralsEnv:
             actions, the same trajectory.
         autoreset: when a game ends, its slot starts a new game at once; the returned obs and
             action mask are then the new game's, while reward/terminated/truncated/winner describe
-            the game that ended (the vector-env convention).
+            the game that ended (the vector-env convention). Without autoreset an ended game is
+            frozen: later steps leave it unchanged and report nothing for it (info["active"] is
+            False) until reset() once every game has ended.
         city_regen: the legacy rule of replay version 5 (neutral cities under 40 regrow), only
             for replaying such files.
 
@@ -564,6 +570,7 @@ class GeneralsEnv:
         self._army = np.zeros((n, N), dtype=np.int32)
         self._general = np.full((n, n_players), -1, dtype=np.int64)
         self.tick = np.zeros(n, dtype=np.int32)
+        self._active = np.ones(n, dtype=np.bool_)   # False: ended, waiting for reset (no autoreset)
         self._map_pool = None
         self._needs_reset = True
 
@@ -611,6 +618,7 @@ class GeneralsEnv:
         self._kind[env_indices], self._owner[env_indices], self._army[env_indices] = kind, owner, army
         self.tick[env_indices] = 0
         self._general[env_indices] = self._find_generals(kind, owner)
+        self._active[env_indices] = True
 
     def _find_generals(self, kind, owner):
         general = np.full((len(kind), self.n_players), -1, dtype=np.int64)
@@ -655,6 +663,7 @@ class GeneralsEnv:
         self._kind[:], self._owner[:], self._army[:] = k, o, a
         self.tick[:] = tick
         self._general[:] = self._find_generals(k, o)
+        self._active[:] = True
         self._needs_reset = False
         return self._observe(empty_info=True)
 
@@ -689,17 +698,19 @@ class GeneralsEnv:
         illegal = np.empty((n, P), dtype=np.int32)
         step_kernel = _step_kernel_parallel if self.n_envs >= PARALLEL_MIN_ENVS else _step_kernel_serial
         step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
-                     self.height, self.width, self.max_ticks, self.city_regen,
+                    self._active, self.height, self.width, self.max_ticks, self.city_regen,
                      reward, terminated, truncated, winner, illegal)
         done = terminated | truncated
         episode_ticks = np.where(done, self.tick, 0)
         if done.any():
             if self.autoreset:
                 self._load_maps(np.flatnonzero(done))
-            elif done.all():
-                self._needs_reset = True
+            else:
+                self._active &= ~done
+                self._needs_reset = not self._active.any()
         obs, info = self._observe()
-        info.update(winner=winner, illegal=illegal, episode_ticks=episode_ticks)
+        info.update(winner=winner, illegal=illegal, episode_ticks=episode_ticks,
+                    active=self._active.copy())
         return obs, reward, terminated, truncated, info
 
     def _observe(self, empty_info=False):
@@ -713,7 +724,7 @@ class GeneralsEnv:
         info = {"action_mask": mask}
         if empty_info:
             info.update(winner=np.full(n, -1), illegal=np.zeros((n, P), dtype=np.int32),
-                        episode_ticks=np.zeros(n, dtype=np.int32))
+                        episode_ticks=np.zeros(n, dtype=np.int32), active=self._active.copy())
         return obs.reshape(n, P, N_CHANNELS, self.height, self.width), info
 
     # -- views -----------------------------------------------------------------------------------

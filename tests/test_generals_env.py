@@ -280,6 +280,26 @@ def test_truncation_is_a_draw_and_autoreset_starts_a_new_game():
     assert obs[1, 0, ge.OBS_PLANES.index("own_general")].sum() == 1
 
 
+def test_without_autoreset_an_ended_game_is_frozen_and_reported_once():
+    kind, owner, army = board(["A1G A9 B1G", ". . ."])
+    env = GeneralsEnv(2, height=2, width=3, autoreset=False, seed=0)
+    env.set_state(np.stack([kind] * 2), np.stack([owner] * 2), np.stack([army] * 2),
+                  np.array([1, 1]))
+    attack = encode_action(0, 1, RIGHT, False, 3)
+    _, reward, terminated, _, info = env.step(np.array([[attack, env.pass_action],
+                                                        [env.pass_action, env.pass_action]]))
+    assert terminated.tolist() == [True, False] and reward[0].tolist() == [1, -1]
+    assert info["active"].tolist() == [False, True]
+    frozen = env.get_state()
+    for _ in range(3):
+        _, reward, terminated, truncated, info = env.step(np.full((2, 2), env.pass_action))
+        assert not terminated[0] and not truncated[0] and (reward[0] == 0).all()
+        assert info["winner"][0] == -1 and info["episode_ticks"][0] == 0
+    after = env.get_state()
+    assert after["tick"][0] == frozen["tick"][0] and (after["army"][0] == frozen["army"][0]).all()
+    assert after["tick"][1] == frozen["tick"][1] + 3
+
+
 def test_step_requires_reset():
     env = GeneralsEnv(1, seed=0)
     with pytest.raises(RuntimeError, match="reset"):

@@ -1,0 +1,1084 @@
+"""FloBot (2017): a faithful Python port of the scripted generals.io bot, plus scripted agents.
+
+Port of FloBot by Florian Langeder, https://github.com/flo-lan/generals.io-Bot, commit
+91ac659 (2017-03-01; logic of 13b7fb3), licensed under the Apache License, Version 2.0
+(http://www.apache.org/licenses/LICENSE-2.0). This file is a derivative work: it was written
+from scratch in Python from the behavioural specification ``docs/flobot_spec.md``
+(section numbers "§N" and quirks "Qn" below refer to it) and reproduces the original's
+behaviour, quirks included. Changes from the original: it runs in-process against a
+simulator instead of a socket.io client; ``collectTurnsLeft`` is per bot instance and
+reset for every game (spec A6); an empty DISCOVER-1 search is a no-op instead of a crash
+(Q12); SPREAD uses a stable sort (A4).
+
+Contents
+--------
+* ``FloBot(player_index, width, height)`` with ``update(turn, armies, terrain, cities,
+  generals) -> [(start, end), ...]``: the bot itself, a pure function of the bot-API view
+  and its own state. The returned moves are what the original would send with
+  ``attack(start, end)`` during that update, in order, including self-moves (Q4), the
+  phantom ``(None, None)`` after the opening (Q3) and non-adjacent moves (Q14).
+* ``FloBotAgent``, ``RandomAgent``, ``IdleAgent``: batched agents for ``generals_env``
+  with one uniform API (``act(env, obs=None, action_mask=None)``), see their docstrings.
+* A CLI: ``python flobot.py --games N --opponent {flobot,random,idle}`` and
+  ``python flobot.py bench``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from collections import deque
+
+import numpy as np
+
+# --------------------------------------------------------------------------------------
+# constants (§12)
+# --------------------------------------------------------------------------------------
+INITIAL_WAIT_TURNS = 23
+DISCOVER1_RADIUS = (INITIAL_WAIT_TURNS + 1) // 2 + 1          # 13
+DISCOVER2_DEPTH = math.ceil((INITIAL_WAIT_TURNS + 1) / 2 / 2)  # 6
+REINFORCEMENT_INTERVAL = 50
+SPREADING_TIMES = 4
+ATTACK_TURNS_BEFORE_REINFORCEMENTS = 10
+COLLECT_TURNS = 20
+
+EMPTY, MOUNTAIN_T, FOG, FOG_OBSTACLE, OFF_LIMITS = -1, -2, -3, -4, -5
+
+# priority key of a ucs node: g (== f up to the constant heuristic, §7.3) first, then
+# more armies first.  key = g * _ARMY_SPAN - armies, compared with a strict "<", is exactly
+# "f_a < f_b or (f_a == f_b and armies_a > armies_b)" for 0 <= armies < _ARMY_SPAN.
+_ARMY_SPAN = 1 << 40
+
+
+# --------------------------------------------------------------------------------------
+# the binary heap of code42day-binary-heap 2.2.0 (§7.4)
+# --------------------------------------------------------------------------------------
+# ``heap`` is a Python list whose slot 0 is unused; the items live in slots 1..n.
+# ``key[item]`` gives the item's priority; the item in slot i comes before the one in
+# slot j iff key[heap[i]] < key[heap[j]] (strict).  Swaps happen only on strict
+# comparisons.  This order differs from Python's heapq (which sifts a popped hole down to
+# a leaf and then back up), so ties come out differently; FloBot's path choices depend
+# on it.
+
+def heap_push(heap, key, x):
+    heap.append(x)
+    k = len(heap) - 1
+    kx = key[x]
+    while k > 1:
+        p = k >> 1
+        hp = heap[p]
+        if kx < key[hp]:
+            heap[k] = hp
+            heap[p] = x
+            k = p
+        else:
+            break
+
+
+def _sift_down(heap, key, k):
+    n = len(heap) - 1
+    while True:
+        m = k
+        l = k << 1
+        if l <= n and key[heap[l]] < key[heap[m]]:
+            m = l
+        r = l + 1
+        if r <= n and key[heap[r]] < key[heap[m]]:
+            m = r
+        if m == k:
+            return
+        heap[k], heap[m] = heap[m], heap[k]
+        k = m
+
+
+def heap_pop(heap, key):
+    """Pop the top item (None when empty)."""
+    n = len(heap) - 1
+    if n < 1:
+        return None
+    top = heap[1]
+    last = heap.pop()
+    if n > 1:
+        heap[1] = last
+        _sift_down(heap, key, 1)
+    return top
+
+
+def heap_rebuild(heap, key):
+    n = len(heap) - 1
+    for k in range((n + 1) // 2, 0, -1):
+        _sift_down(heap, key, k)
+
+
+class BinaryHeap:
+    """Stand-alone wrapper of the heap functions (used by the tests).
+
+    ``key`` maps an item to a priority compared with ``<``; smaller comes first."""
+
+    def __init__(self, key):
+        self._key_fn = key
+        self._keys = {}
+        self._heap = [None]
+
+    def push(self, x):
+        self._keys[x] = self._key_fn(x)
+        heap_push(self._heap, self._keys, x)
+
+    def pop(self):
+        return heap_pop(self._heap, self._keys)
+
+    def __len__(self):
+        return len(self._heap) - 1
+
+    def items(self):
+        """The items in slot order 1..n."""
+        return list(self._heap[1:])
+
+
+# --------------------------------------------------------------------------------------
+# FloBot
+# --------------------------------------------------------------------------------------
+def _to_list(a):
+    if isinstance(a, list):
+        return a
+    tl = getattr(a, "tolist", None)
+    return tl() if tl is not None else list(a)
+
+
+class FloBot:
+    """One FloBot player for one game (all state is per instance).
+
+    ``bot.update(turn, armies, terrain, cities, generals)`` runs one tick of the original's
+    procedure (§5) on the bot-API view of tick ``turn`` (call it for turn >= 1) and returns
+    the list of ``(start, end)`` moves it sends, in order.  ``armies``/``terrain`` are
+    sequences of length ``width*height`` (lists or numpy arrays), ``cities`` the visible
+    city indices, ``generals`` one entry per player (tile index or -1).  The bot never
+    looks at anything else.  The phantom move after DISCOVER-1 is ``(None, None)``.
+
+    State (read-only for users; names follow §4): ``queued_moves``,
+    ``last_attacked_index`` (-1 initially, None after the phantom: both mean "none"),
+    ``collect_area``, ``is_infiltrating``, ``own_general``, ``enemy_general``,
+    ``collect_turns_left``.
+    """
+
+    def __init__(self, player_index, width, height):
+        self.me = int(player_index)
+        self.W = W = int(width)
+        self.H = H = int(height)
+        self.size = size = W * H
+        if W <= 0 or H <= 0:
+            raise ValueError("width and height must be positive")
+        # neighbour tables in the order up, right, down, left (§3)
+        raw = []
+        on = []
+        for i in range(size):
+            x, y = i % W, i // W
+            raw.append((i - W, i + 1, i + W, i - 1))
+            nb = []
+            if y > 0:
+                nb.append(i - W)
+            if x < W - 1:
+                nb.append(i + 1)
+            if y < H - 1:
+                nb.append(i + W)
+            if x > 0:
+                nb.append(i - 1)
+            on.append(tuple(nb))
+        self._nbr_raw = raw
+        self._nbr = on
+        self._edge_w = [min(i // W, H - 1 - i // W) * min(i % W, W - 1 - i % W)
+                        for i in range(size)]
+        # bot state (§4)
+        self.queued_moves = 0
+        self.last_attacked_index = -1
+        self.collect_area = []
+        self.is_infiltrating = False
+        self.own_general = -1
+        self.enemy_general = -1
+        self.collect_turns_left = COLLECT_TURNS  # per instance (A6)
+        # per-tick view
+        self.turn = 0
+        self.armies = [0] * size
+        self.terrain = [FOG] * size
+        self.cities = set()
+        self.own_tiles = []
+        self.enemy_tiles = []
+        self._walk = [False] * size
+        self._cost = None
+        self._fogadj = None
+        self._out = []
+
+    # ---------------------------------------------------------------- observation
+    def observe(self, turn, armies, terrain, cities, generals):
+        """Steps 1-3 of §5: load the view, rebuild tile lists, update the generals."""
+        size = self.size
+        armies = _to_list(armies)
+        terrain = _to_list(terrain)
+        if len(armies) != size or len(terrain) != size:
+            raise ValueError(f"armies/terrain must have length {size}")
+        self.turn = int(turn)
+        self.armies = armies
+        self.terrain = terrain
+        cset = set(_to_list(cities))
+        self.cities = cset
+        me = self.me
+        own = []
+        enemy = []
+        walk = []
+        for i, t in enumerate(terrain):
+            if t >= 0:
+                if t == me:
+                    own.append(i)
+                else:
+                    enemy.append(i)
+                walk.append(True)
+            else:
+                walk.append(t != -2 and t != -4)
+        for c in cset:
+            if 0 <= c < size:
+                walk[c] = False
+        self.own_tiles = own
+        self.enemy_tiles = enemy
+        self._walk = walk
+        self._cost = None
+        self._fogadj = None
+        # generals (step 3)
+        self.enemy_general = -1
+        for g in _to_list(generals):
+            if g is None or g == -1:
+                continue
+            if self.own_general == -1:
+                self.own_general = g
+            elif g != self.own_general:
+                self.enemy_general = g
+
+    def update(self, turn, armies, terrain, cities, generals):
+        """One tick of FloBot (§5). Returns the emitted moves, in order."""
+        self.observe(turn, armies, terrain, cities, generals)
+        if self.queued_moves > 0:
+            self.queued_moves -= 1
+        self._out = []
+        self._dispatch()
+        return self._out
+
+    def _dispatch(self):
+        t = self.turn
+        if self.enemy_general != -1:
+            self.end_game()
+        elif self.is_infiltrating:
+            self.infiltrate()
+        elif t % REINFORCEMENT_INTERVAL == 0 and (
+                t // REINFORCEMENT_INTERVAL <= SPREADING_TIMES or not self.enemy_tiles):
+            self.spread()
+        elif t < REINFORCEMENT_INTERVAL:
+            if t <= INITIAL_WAIT_TURNS:
+                pass
+            elif t == INITIAL_WAIT_TURNS + 1:
+                self.discover1()
+            elif self.queued_moves == 0:
+                self.discover2()
+        else:
+            self.mid_game()
+
+    # ---------------------------------------------------------------- helpers (§3)
+    def emit(self, s, e):
+        if e == -1:
+            return
+        self.queued_moves += 1
+        self.last_attacked_index = e
+        self._out.append((s, e))
+
+    def _valid_index(self, i):
+        return i is not None and 0 <= i < self.size
+
+    def own(self, i):
+        return self.terrain[i] == self.me
+
+    def enemy(self, i):
+        t = self.terrain[i]
+        return t >= 0 and t != self.me
+
+    def walkable(self, n):
+        return self._valid_index(n) and self._walk[n]
+
+    def adjacent_to_fog(self, i):
+        fa = self._fogadj
+        if fa is None:
+            fa = self._fogadj = {}
+        r = fa.get(i)
+        if r is None:
+            terrain = self.terrain
+            r = False
+            for n in self._nbr[i]:
+                t = terrain[n]
+                if t == -3 or t == -4:
+                    r = True
+                    break
+            fa[i] = r
+        return r
+
+    def capture_weight(self, n):
+        t = self.terrain[n]
+        if t == self.me:
+            return 0
+        if t == -1 or t == -3:
+            return 1
+        return 0  # enemy tiles: 0 (Q1)
+
+    def rem(self, s, e):
+        """armies[s] - 1 - armies[e], or 0 unless 0 < s, e < size (Q7)."""
+        size = self.size
+        if s is None or e is None or not (0 < s < size) or not (0 < e < size):
+            return 0
+        return self.armies[s] - 1 - self.armies[e]
+
+    def edge_weight(self, i):
+        return self._edge_w[i]
+
+    def moveable_tiles(self):
+        a = self.armies
+        return [i for i in self.own_tiles if a[i] > 1]
+
+    def _costs(self):
+        c = self._cost
+        if c is None:
+            me = self.me
+            c = []
+            for t, a in zip(self.terrain, self.armies):
+                if t == me or t == -3:
+                    c.append(1)
+                elif t == -1:
+                    c.append(2)
+                elif t >= 0:
+                    c.append(1 + a)
+                else:
+                    c.append(1)  # not walkable; never used
+            self._cost = c
+        return c
+
+    # ---------------------------------------------------------------- searches (§7)
+    def radius_bfs(self, start, radius):
+        """§7.1: [(tile, distance)] for distances 1..radius in BFS dequeue order."""
+        nbr = self._nbr
+        walk = self._walk
+        visited = {start}
+        q = deque([start])
+        layer = 0
+        in_layer = 1
+        next_layer = 0
+        out = []
+        while q:
+            u = q.popleft()
+            if layer != 0:
+                out.append((u, layer))
+            for n in nbr[u]:
+                if n not in visited and walk[n]:
+                    visited.add(n)
+                    q.append(n)
+                    next_layer += 1
+            in_layer -= 1
+            if in_layer == 0:
+                if layer == radius:
+                    break
+                layer += 1
+                in_layer = next_layer
+                next_layer = 0
+        return out
+
+    def bfs_path(self, start, target):
+        """§7.2: the BFS-tree path as moves [(a, b), ...] plus the phantom (None, None);
+        [] if the target is not reached."""
+        nbr = self._nbr
+        walk = self._walk
+        parent = {start: None}   # also serves as "done or in the queue"
+        q = deque([start])
+        found = False
+        while q and not found:
+            u = q.popleft()
+            for n in nbr[u]:
+                if n not in parent and walk[n]:
+                    parent[n] = u
+                    if n == target:
+                        found = True
+                        break
+                    q.append(n)
+        if not found:
+            return []
+        path = [target]
+        while parent[path[-1]] is not None:
+            path.append(parent[path[-1]])
+        path.reverse()
+        moves = [(path[i], path[i + 1]) for i in range(len(path) - 1)]
+        moves.append((None, None))
+        return moves
+
+    def ucs(self, start, ends):
+        """§7.3: uniform-cost search from ``start`` to any tile of ``ends``; returns the
+        tile path [start, ..., end] or []."""
+        size = self.size
+        if start is None or not (0 <= start < size) or not ends:
+            return []
+        endset = ends if isinstance(ends, (set, frozenset)) else set(ends)
+        nbr = self._nbr
+        walk = self._walk
+        cost = self._costs()
+        armies = self.armies
+        g = [0] * size
+        key = [0] * size
+        seen = [False] * size
+        closed = [False] * size
+        parent = [-1] * size
+        heap = [None, start]
+        span = _ARMY_SPAN
+        while len(heap) > 1:
+            u = heap_pop(heap, key)
+            if u in endset:
+                path = [u]
+                while u != start:
+                    u = parent[u]
+                    path.append(u)
+                path.reverse()
+                return path
+            closed[u] = True
+            gu = g[u]
+            for n in nbr[u]:
+                if closed[n] or not walk[n]:
+                    continue
+                g2 = gu + cost[n]
+                if not seen[n]:
+                    seen[n] = True
+                    parent[n] = u
+                    g[n] = g2
+                    key[n] = g2 * span - armies[n]
+                    heap_push(heap, key, n)
+                elif g2 < g[n]:  # never fires with a constant heuristic (§7.3)
+                    parent[n] = u
+                    g[n] = g2
+                    key[n] = g2 * span - armies[n]
+                    heap_rebuild(heap, key)
+        return []
+
+    def best_values(self, depth):
+        """Value table V[s] = best(s, depth).value for every tile s (memoised §6.2)."""
+        size = self.size
+        nbr = self._nbr
+        walk = self._walk
+        cw = [self.capture_weight(i) if walk[i] else 0 for i in range(size)]
+        wn = [tuple(n for n in nbr[i] if walk[n]) for i in range(size)]
+        V = [0] * size
+        for _ in range(depth):
+            NV = V[:]
+            for s in range(size):
+                m = V[s]
+                for n in wn[s]:
+                    v = cw[n] + V[n]
+                    if v > m:
+                        m = v
+                NV[s] = m
+            V = NV
+        return V
+
+    def best(self, s, d, _V=None):
+        """best(s, d) of §6.2: (value, next tile). ``next`` is None when d == 0."""
+        if d == 0:
+            return 0, None
+        V = _V if _V is not None else self.best_values(d - 1)
+        best_v, best_n = None, None
+        for n in self._nbr[s]:
+            if self._walk[n]:
+                v = self.capture_weight(n) + V[n]
+                if best_v is None or v >= best_v:
+                    best_v, best_n = v, n
+        v = V[s]
+        if best_v is None or v >= best_v:
+            best_v, best_n = v, s
+        return best_v, best_n
+
+    # ---------------------------------------------------------------- phases (§6)
+    def discover1(self):
+        og = self.own_general
+        if not self._valid_index(og):
+            return
+        L = self.radius_bfs(og, DISCOVER1_RADIUS)
+        if not L:
+            return  # Q12
+        dmax = L[-1][1]
+        target, best_w = None, -1
+        for tile, d in reversed(L):
+            if d != dmax:
+                break
+            w = self._edge_w[tile]
+            if w > best_w:
+                target, best_w = tile, w
+        for s, e in self.bfs_path(og, target):
+            self.emit(s, e)
+
+    def discover2(self):
+        mv = self.moveable_tiles()
+        if not mv:
+            return
+        V = self.best_values(DISCOVER2_DEPTH - 1)
+        best_v, best_s, best_n = None, None, None
+        for s in mv:
+            v, n = self.best(s, DISCOVER2_DEPTH, V)
+            if best_v is None or v >= best_v:
+                best_v, best_s, best_n = v, s, n
+        self.emit(best_s, best_n)
+
+    def spread(self):
+        terrain = self.terrain
+        cities = self.cities
+        entries = []
+        for s in self.moveable_tiles():
+            c = [n for n in self._nbr[s] if terrain[n] == -1 and n not in cities]
+            if c:
+                entries.append((s, c))
+        entries.sort(key=lambda e: len(e[1]))
+        while entries:
+            s, c = entries.pop(0)
+            if c:
+                n = c[0]
+                self.emit(s, n)
+                for _, cc in entries:
+                    if n in cc:
+                        cc.remove(n)
+                entries.sort(key=lambda e: len(e[1]))
+
+    def get_collect_area(self):
+        if self.enemy_tiles:
+            armies = self.armies
+            target, best_a = None, None
+            for i in self.enemy_tiles:
+                if self.adjacent_to_fog(i):
+                    a = armies[i]
+                    if best_a is None or a <= best_a:
+                        target, best_a = i, a
+            if target is not None:
+                return self.ucs(self.own_general, (target,))
+        return [self.own_general]
+
+    def collect(self):
+        armies = self.armies
+        area = set(self.collect_area)
+        src, best_a = None, 0
+        for i in self.own_tiles:
+            a = armies[i]
+            if a > 1 and a > best_a and i not in area:
+                src, best_a = i, a
+        if src is None:
+            return
+        P = self.ucs(src, area)
+        if len(P) > 1:
+            self.emit(src, P[1])
+
+    def mid_game(self):
+        t = self.turn
+        ca = self.collect_area
+        if self.enemy_tiles and len(ca) > 1 and \
+                (t + ATTACK_TURNS_BEFORE_REINFORCEMENTS + len(ca) - 1) % REINFORCEMENT_INTERVAL == 0:
+            self.wave_step()
+            return
+        self.collect_area = self.get_collect_area()
+        if self.queued_moves == 0:
+            self.collect()
+
+    def wave_step(self):
+        ca = self.collect_area
+        if len(ca) == 2:
+            self.is_infiltrating = True
+        a = ca.pop(0)
+        self.emit(a, ca[0])
+
+    def infiltrate(self):
+        s = self.last_attacked_index
+        if not self._valid_index(s) or self.terrain[s] != self.me:
+            self.is_infiltrating = False
+            return
+        terrain = self.terrain
+        armies = self.armies
+        me = self.me
+        size = self.size
+        e, best_a = -1, None
+        for n in self._nbr_raw[s]:  # raw indices (Q14); no walkability test (Q6)
+            if 0 <= n < size:
+                t = terrain[n]
+                if t >= 0 and t != me and self.adjacent_to_fog(n):
+                    if best_a is None or armies[n] < best_a:
+                        e, best_a = n, armies[n]
+        if e == -1:
+            F = [i for i in self.enemy_tiles if self.adjacent_to_fog(i)]
+            P = self.ucs(s, F) if F else []
+            e = P[1] if len(P) > 1 else -1
+        r = self.rem(s, e)
+        if e == -1 or r <= 1:
+            self.is_infiltrating = False
+        if e != -1 and r >= 1:
+            self.emit(s, e)
+
+    def try_to_kill(self):
+        G = self.enemy_general
+        armies = self.armies
+        terrain = self.terrain
+        me = self.me
+        aG = armies[G]
+        A = []
+        for n in self._nbr[G]:
+            if terrain[n] == me:
+                if armies[n] - 1 > aG + 1:  # Q2: the odd-tick margin always applies
+                    self.emit(n, G)
+                    self.is_infiltrating = False
+                    return True
+                if armies[n] > 1:
+                    A.append(n)
+        if len(A) >= 2 and sum(armies[n] - 1 for n in A) > aG:
+            s, best_a = None, None
+            for n in A:
+                if best_a is None or armies[n] > best_a:
+                    s, best_a = n, armies[n]
+            self.emit(s, G)
+            return True
+        return False
+
+    def march(self, s):
+        P = self.ucs(s, (self.enemy_general,))
+        if len(P) > 2:
+            self.emit(s, P[1])
+        else:
+            self.collect_turns_left = COLLECT_TURNS
+
+    def end_game(self):
+        G = self.enemy_general
+        if not self.is_infiltrating:
+            if self.try_to_kill():
+                return
+            if self.collect_turns_left > 0:
+                P = self.ucs(self.own_general, (G,))
+                if P:
+                    P = P[:-1]
+                self.collect_area = P
+                self.collect()
+                self.collect_turns_left -= 1
+            elif self.collect_turns_left == 0:
+                self.march(self.own_general)
+                self.collect_turns_left = -1  # overwrites march's reset (Q8)
+            else:
+                self.march(self.last_attacked_index)
+        else:
+            if self.try_to_kill():
+                return
+            P = self.ucs(self.last_attacked_index, (G,))
+            if len(P) <= 2 or self.rem(P[0], P[1]) <= 1:
+                self.is_infiltrating = False
+            if len(P) > 2:
+                self.emit(P[0], P[1])
+
+
+# --------------------------------------------------------------------------------------
+# agents for generals_env
+# --------------------------------------------------------------------------------------
+def _seats_array(seats, n_envs):
+    """Normalise ``seats`` to an (n_envs, k) int64 array of player indices."""
+    if isinstance(seats, (int,)) or (hasattr(seats, "ndim") and getattr(seats, "ndim") == 0):
+        arr = np.full((n_envs, 1), int(seats), dtype=np.int64)
+    else:
+        arr = np.asarray(seats, dtype=np.int64)
+        if arr.ndim == 1:
+            arr = np.broadcast_to(arr[None, :], (n_envs, arr.shape[0]))
+        if arr.ndim != 2 or arr.shape[0] != n_envs or arr.shape[1] < 1:
+            raise ValueError(f"seats must be an int, a sequence of ints or an (n_envs, k) "
+                             f"array; got shape {arr.shape} for n_envs={n_envs}")
+    return np.ascontiguousarray(arr)
+
+
+class ScriptedAgent:
+    """Common API of the scripted agents.
+
+    ``agent = Agent(n_envs, seats, ...)``: ``seats`` is which player(s) the agent controls:
+    an int (that player in every game), a sequence of k ints (those players in every game),
+    or an ``(n_envs, k)`` array (per game, e.g. to alternate seats across games).
+
+    ``actions = agent.act(env, obs=None, action_mask=None, active=None)`` returns an int64
+    array ``(n_envs, k)`` of engine action indices for the agent's seats, in the order of
+    ``seats``; ``active`` (bool ``(n_envs,)``, optional) limits the work to those games and
+    gives a pass elsewhere (e.g. games already over in a batch without autoreset).
+    ``agent.place(actions, full)`` writes them into an ``(n_envs, n_players)`` array.  ``agent.reset(env_indices=None)`` forgets per-game state (all games when None).
+    ``agent.seats`` is the normalised list of per-game seat tuples.
+    """
+
+    def __init__(self, n_envs, seats):
+        self.n_envs = int(n_envs)
+        if self.n_envs <= 0:
+            raise ValueError("n_envs must be positive")
+        self._seat_arr = _seats_array(seats, self.n_envs)
+        self.seats = [tuple(int(p) for p in row) for row in self._seat_arr]
+        self.k = self._seat_arr.shape[1]
+
+    def reset(self, env_indices=None):
+        pass
+
+    def place(self, actions, full):
+        full[np.arange(self.n_envs)[:, None], self._seat_arr] = actions
+        return full
+
+    def act(self, env, obs=None, action_mask=None, active=None):  # pragma: no cover
+        raise NotImplementedError
+
+
+class IdleAgent(ScriptedAgent):
+    """Always passes."""
+
+    def act(self, env, obs=None, action_mask=None, active=None):
+        import generals_env as ge
+        return np.full((self.n_envs, self.k), ge.pass_action(env.height, env.width),
+                       dtype=np.int64)
+
+
+class RandomAgent(ScriptedAgent):
+    """A uniformly random legal *move* (full or half) from ``action_mask``; it passes only
+    when no move is legal. Seeded by ``seed`` (numpy Generator).
+
+    ``action_mask`` is ``info["action_mask"]`` of the last reset/step, shape
+    ``(n_envs, n_players, n_actions)``; required."""
+
+    def __init__(self, n_envs, seats, seed=None):
+        super().__init__(n_envs, seats)
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, env, obs=None, action_mask=None, active=None):
+        if action_mask is None:
+            raise ValueError("RandomAgent.act needs action_mask (info['action_mask'])")
+        mask = np.asarray(action_mask)
+        sub = mask[np.arange(self.n_envs)[:, None], self._seat_arr]  # (n_envs, k, n_actions)
+        n_act = sub.shape[-1]
+        moves = sub[..., :n_act - 1]
+        r = self.rng.random(moves.shape)
+        r[~moves] = -1.0
+        a = r.argmax(-1)
+        none = ~moves.any(-1)
+        a[none] = n_act - 1  # pass
+        if active is not None:
+            a[~np.asarray(active, bool)] = n_act - 1
+        return a.astype(np.int64)
+
+
+class FloBotAgent(ScriptedAgent):
+    """FloBot players in batched ``generals_env.GeneralsEnv`` games.
+
+    One ``FloBot`` per (game slot, controlled seat).  Each ``act(env)`` call, for each of
+    its games and seats:
+
+    1. new game detection: if ``env.tick[e] == 0`` or the tick did not increase since the
+       previous call, a fresh ``FloBot`` (and an empty server queue) replaces the old one.
+       ``reset(env_indices)`` does the same explicitly (use it after ``set_state``).
+    2. if ``tick >= 1`` (spec A5) and the player's own general is still visible (i.e. it is
+       alive), ``update(tick, **env.api_view(e, seat))`` runs on the view of ``S_tick`` and
+       its emitted moves are appended to the seat's FIFO queue (``agent.queues[e][j]``).
+    3. like the server (rules §4.4), queued moves are popped until one is valid on the
+       current board (own start tile, army >= 2, orthogonal on-board neighbour, not a
+       mountain); that one becomes this tick's engine action (a full move, half = 0).  If
+       the queue runs empty the action is a pass.
+
+    The returned array is the action FloBot actually executes this tick, pass included;
+    ``agent.last_actions`` keeps a copy and ``agent.last_emitted[e][j]`` the raw emitted
+    moves of this call (for demonstrations).
+
+    Limitation: validity is checked on the board at the start of the tick.  In Mode A a
+    move that is valid then can still be invalidated by an opponent move that runs earlier
+    in the same tick; the engine then skips it (one action per player and tick), whereas
+    the real server would try the next queued move in the same tick.
+    """
+
+    def __init__(self, n_envs, seats):
+        super().__init__(n_envs, seats)
+        self.bots = [[None] * self.k for _ in range(self.n_envs)]
+        self.queues = [[deque() for _ in range(self.k)] for _ in range(self.n_envs)]
+        self.last_tick = [-1] * self.n_envs
+        self.update_time = 0.0   # seconds spent inside FloBot.update (for benchmarks)
+        self.n_updates = 0
+        self.last_actions = None
+        self.last_emitted = [[[] for _ in range(self.k)] for _ in range(self.n_envs)]
+
+    def reset(self, env_indices=None):
+        idx = range(self.n_envs) if env_indices is None else env_indices
+        for e in idx:
+            e = int(e)
+            self.bots[e] = [None] * self.k
+            self.queues[e] = [deque() for _ in range(self.k)]
+            self.last_tick[e] = -1
+
+    def act(self, env, obs=None, action_mask=None, active=None):
+        import generals_env as ge
+        H, W = int(env.height), int(env.width)
+        size = H * W
+        perf = time.perf_counter
+        pass_a = ge.pass_action(H, W)
+        out = np.full((self.n_envs, self.k), pass_a, dtype=np.int64)
+        ticks = np.asarray(env.tick)
+        for e in range(self.n_envs):
+            if active is not None and not active[e]:
+                self.last_emitted[e] = [[] for _ in range(self.k)]
+                continue
+            t = int(ticks[e])
+            if t == 0 or t <= self.last_tick[e]:
+                self.reset([e])
+            self.last_tick[e] = t
+            owner = kind = army = None
+            for j, p in enumerate(self.seats[e]):
+                self.last_emitted[e][j] = []
+                bot = self.bots[e][j]
+                if bot is None:
+                    bot = self.bots[e][j] = FloBot(p, W, H)
+                q = self.queues[e][j]
+                if t >= 1:
+                    v = env.api_view(e, p)
+                    gens = v["generals"]
+                    if p < len(gens) and gens[p] != -1:
+                        t0 = perf()
+                        em = bot.update(t, v["armies"], v["terrain"], v["cities"], gens)
+                        self.update_time += perf() - t0
+                        self.n_updates += 1
+                        self.last_emitted[e][j] = em
+                        q.extend(em)
+                if not q:
+                    continue
+                if owner is None:
+                    owner = env.owner[e].reshape(-1)
+                    kind = env.kind[e].reshape(-1)
+                    army = env.army[e].reshape(-1)
+                while q:
+                    s, d = q.popleft()
+                    if s is None or d is None or not (0 <= s < size) or not (0 <= d < size):
+                        continue
+                    if owner[s] != p or army[s] < 2 or kind[d] == ge.MOUNTAIN:
+                        continue
+                    diff = d - s
+                    if diff == -W:
+                        direction = ge.UP
+                    elif diff == W:
+                        direction = ge.DOWN
+                    elif diff == 1 and s % W != W - 1:
+                        direction = ge.RIGHT
+                    elif diff == -1 and s % W != 0:
+                        direction = ge.LEFT
+                    else:
+                        continue
+                    out[e, j] = ge.encode_action(s // W, s % W, direction, 0, W)
+                    break
+        self.last_actions = out.copy()
+        return out
+
+
+# --------------------------------------------------------------------------------------
+# evaluation and CLI
+# --------------------------------------------------------------------------------------
+def wilson(k, n, z=1.959963984540054):
+    """95% Wilson score interval for k successes out of n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    den = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / den
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+@dataclasses.dataclass
+class PlayConfig:
+    games: int = 100
+    opponent: str = "random"
+    preset: str | None = None
+    seed: int = 0
+    gif: str | None = None
+    n_envs: int = 50
+    max_ticks: int | None = None
+    alternate: bool = True
+
+    def validate(self):
+        if self.games <= 0:
+            raise ValueError(f"--games must be a positive integer, got {self.games}")
+        if self.opponent not in ("flobot", "random", "idle"):
+            raise ValueError(f"unknown opponent {self.opponent!r}; "
+                             "choose from flobot, random, idle")
+        if self.n_envs <= 0:
+            raise ValueError("--n-envs must be positive")
+        if self.max_ticks is not None and self.max_ticks <= 0:
+            raise ValueError("--max-ticks must be positive")
+
+
+def make_env(n_envs, preset=None, seed=None, max_ticks=None, autoreset=False):
+    import generals_env as ge
+    kw = dict(seed=seed, autoreset=autoreset)
+    if preset:
+        kw["preset"] = preset
+    if max_ticks is not None:
+        kw["max_ticks"] = max_ticks
+    return ge.GeneralsEnv(n_envs, **kw)
+
+
+def play_games(cfg: PlayConfig, progress=False):
+    """Play ``cfg.games`` games of FloBot against ``cfg.opponent`` (12x12 by default).
+
+    Games run in batches of ``cfg.n_envs`` (no autoreset); in batch ``b`` (maps seeded with
+    ``cfg.seed + b``) game ``i`` has FloBot in seat ``i % 2`` when ``cfg.alternate``, else
+    in seat 0.  For ``flobot`` vs ``flobot`` both seats are FloBots and win/loss are from
+    seat 0's point of view.  Returns a dict: win, draw, loss, games, lengths (ticks),
+    captured (ended by a general capture), truncated (hit the tick cap: a draw),
+    seat0_wins, seat1_wins; with ``cfg.gif`` the first game is saved as an animated GIF."""
+    cfg.validate()
+    res = dict(win=0, draw=0, loss=0, lengths=[], captured=0, truncated=0,
+               seat0_wins=0, seat1_wins=0, games=0)
+    batch = 0
+    remaining = cfg.games
+    while remaining > 0:
+        n = min(cfg.n_envs, remaining)
+        env = make_env(n, cfg.preset, cfg.seed + batch, cfg.max_ticks)
+        obs, info = env.reset(seed=cfg.seed + batch)
+        fb_seat = np.array([(i % 2) if cfg.alternate else 0 for i in range(n)])
+        if cfg.opponent == "flobot":
+            fb, opp = FloBotAgent(n, [0, 1]), None
+        elif cfg.opponent == "random":
+            fb = FloBotAgent(n, fb_seat[:, None])
+            opp = RandomAgent(n, (1 - fb_seat)[:, None], seed=cfg.seed + 1000 + batch)
+        else:
+            fb = FloBotAgent(n, fb_seat[:, None])
+            opp = IdleAgent(n, (1 - fb_seat)[:, None])
+        done = np.zeros(n, bool)
+        frames = [] if (cfg.gif and batch == 0) else None
+        while not done.all():
+            active = ~done
+            full = np.full((n, env.n_players), env.pass_action, dtype=np.int64)
+            fb.place(fb.act(env, obs, info["action_mask"], active=active), full)
+            if opp is not None:
+                opp.place(opp.act(env, obs, info["action_mask"], active=active), full)
+            if frames is not None and not done[0]:
+                frames.append(dict(kind=env.kind[0].copy(), owner=env.owner[0].copy(),
+                                   army=env.army[0].copy(), tick=int(env.tick[0])))
+            obs, rew, term, trunc, info = env.step(full)
+            ended = (np.asarray(term) | np.asarray(trunc)) & active
+            for i in np.flatnonzero(ended):
+                w = int(info["winner"][i])
+                res["games"] += 1
+                res["lengths"].append(int(env.tick[i]))
+                res["captured" if term[i] else "truncated"] += 1
+                if w >= 0:
+                    res["seat0_wins" if w == 0 else "seat1_wins"] += 1
+                me = 0 if cfg.opponent == "flobot" else int(fb_seat[i])
+                res["draw" if w < 0 else ("win" if w == me else "loss")] += 1
+                if i == 0 and frames is not None:
+                    frames.append(dict(kind=env.kind[0].copy(), owner=env.owner[0].copy(),
+                                       army=env.army[0].copy(), tick=int(env.tick[0])))
+            done |= ended
+            if progress:
+                print(f"\rbatch {batch}: {int(done.sum())}/{n} games over, "
+                      f"tick {int(env.tick.max())}", end="", file=sys.stderr)
+        if progress:
+            print(file=sys.stderr)
+        if frames is not None:
+            save_game_gif(frames, cfg.gif)
+        remaining -= n
+        batch += 1
+    return res
+
+
+def save_game_gif(boards, path, every=2, max_frames=400, fps=8.0):
+    """Render board dicts (kind, owner, army, tick) with the engine's ``render_rgb`` and
+    write an animated GIF with its ``save_gif`` (every ``every``-th tick, plus the last)."""
+    import generals_env as ge
+    sel = boards[::every]
+    if sel[-1] is not boards[-1]:
+        sel.append(boards[-1])
+    if len(sel) > max_frames:
+        step = math.ceil(len(sel) / max_frames)
+        sel = sel[::step] + [sel[-1]]
+    ge.save_gif([ge.render_rgb(b) for b in sel], path, fps=fps)
+
+
+def format_results(cfg, res):
+    n = res["games"]
+    lines = []
+    lines.append(f"FloBot vs {cfg.opponent}: {n} games, preset={cfg.preset or 'default 12x12'}, "
+                 f"seed={cfg.seed}" + (", seats alternated" if cfg.alternate else ""))
+    for k in ("win", "draw", "loss"):
+        lo, hi = wilson(res[k], n)
+        lines.append(f"  {k:5s} {res[k]:5d}  {res[k] / n:6.1%}  95% CI [{lo:.1%}, {hi:.1%}]")
+    L = res["lengths"]
+    lines.append(f"  mean game length {sum(L) / len(L):.1f} ticks (min {min(L)}, max {max(L)}); "
+                 f"ended by capture {res['captured']}, by tick cap {res['truncated']}")
+    if cfg.opponent == "flobot":
+        lines.append(f"  (flobot vs flobot: win = seat 0) seat0 wins {res['seat0_wins']}, "
+                     f"seat1 wins {res['seat1_wins']}")
+    return "\n".join(lines)
+
+
+def bench(seconds=3.0, presets=(None, "1v1"), seed=0, n_envs=8):
+    """Time ``FloBot.update`` in FloBot-vs-FloBot games (``n_envs`` games in parallel, new
+    games as old ones end, for about ``seconds`` per preset).  Only the time spent inside
+    ``update`` is counted (not the engine, ``api_view`` or the queue handling).
+    Returns ``{name: (updates_per_s, n_updates, height, width)}``."""
+    out = {}
+    for preset in presets:
+        env = make_env(n_envs, preset, seed, autoreset=True)
+        env.reset(seed=seed)
+        agent = FloBotAgent(n_envs, [0, 1])
+        t_end = time.perf_counter() + seconds
+        while time.perf_counter() < t_end:
+            full = np.zeros((n_envs, env.n_players), dtype=np.int64)
+            agent.place(agent.act(env), full)
+            env.step(full)  # autoreset: the agent sees tick 0 and starts fresh bots
+        t_upd, n_upd = agent.update_time, agent.n_updates
+        out[preset or "12x12"] = (n_upd / t_upd if t_upd > 0 else float("nan"), n_upd,
+                                  int(env.height), int(env.width))
+    return out
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "bench":
+        p = argparse.ArgumentParser(prog="flobot.py bench",
+                                    description="FloBot updates per second")
+        p.add_argument("--seconds", type=float, default=3.0)
+        p.add_argument("--seed", type=int, default=0)
+        a = p.parse_args(argv[1:])
+        if a.seconds <= 0:
+            p.error("--seconds must be positive")
+        for name, (ups, n, H, W) in bench(a.seconds, seed=a.seed).items():
+            print(f"{name:6s} ({H}x{W}): {ups:8.0f} FloBot updates/s (1 core, {n} updates timed)")
+        return 0
+    p = argparse.ArgumentParser(prog="flobot.py",
+                                description="Play FloBot (2017 port) against an opponent.")
+    p.add_argument("--games", type=int, default=PlayConfig.games)
+    p.add_argument("--opponent", default=PlayConfig.opponent,
+                   help="flobot, random or idle")
+    p.add_argument("--preset", default=None, help="map preset, e.g. 1v1 (default: 12x12)")
+    p.add_argument("--seed", type=int, default=PlayConfig.seed)
+    p.add_argument("--gif", default=None, help="save the first game as an animated GIF")
+    p.add_argument("--n-envs", type=int, default=PlayConfig.n_envs,
+                   help="games played in parallel")
+    p.add_argument("--max-ticks", type=int, default=None,
+                   help="tick cap per game (default: the engine's)")
+    p.add_argument("--no-alternate", action="store_true",
+                   help="keep FloBot in seat 0 (default: alternate seats across games)")
+    a = p.parse_args(argv)
+    cfg = PlayConfig(games=a.games, opponent=a.opponent, preset=a.preset, seed=a.seed,
+                     gif=a.gif, n_envs=a.n_envs, max_ticks=a.max_ticks,
+                     alternate=not a.no_alternate)
+    try:
+        cfg.validate()
+    except ValueError as ex:
+        p.error(str(ex))
+    try:
+        res = play_games(cfg, progress=sys.stderr.isatty())
+    except ImportError as ex:
+        print(f"error: the engine is not available ({ex})", file=sys.stderr)
+        return 2
+    except ValueError as ex:  # e.g. unknown preset
+        print(f"error: {ex}", file=sys.stderr)
+        return 2
+    print(format_results(cfg, res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
