@@ -1,0 +1,682 @@
+"""PPO on batched multi-player environments, shared by iterated RPS and generals.
+
+Read top to bottom, this file is the whole algorithm, in the order CleanRL's
+``ppo.py`` tells it: networks, the masked categorical, agents that play the other
+seats, the rollout, GAE, the clipped-surrogate update, then behavioural cloning,
+checkpoints, and the command line helpers that ``csp.py``, ``hasp.py`` and
+``plots.py`` share. Nothing runs at import; ``python ppo.py bench`` times the
+generals training loop against its network-only bound.
+
+Environment interface (``rps_env.RPSEnv`` and ``generals_env.GeneralsEnv``)::
+
+    obs, info = env.reset(seed)                   # obs (n_envs, n_players, *obs_shape)
+    obs, reward, terminated, truncated, info = env.step(actions)   # actions (n_envs, n_players)
+    reward (n_envs, n_players) float32, terminated / truncated (n_envs,) bool,
+    info["action_mask"] (n_envs, n_players, n_actions) bool, info["winner"] (n_envs,) int, -1 = none.
+
+Envs reset themselves: after a game ends, ``obs`` already holds the first
+observation of the next game while ``reward``/``terminated``/``truncated`` describe
+the game that ended. Truncation at the tick cap is part of the training game's
+definition (a draw worth 0), so it ends the return exactly like termination:
+PPO never bootstraps across either.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import math
+import os
+import sys
+import tempfile
+import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+# --------------------------------------------------------------------------- networks
+
+NETWORKS: dict[str, type[nn.Module]] = {}
+
+
+def register_network(cls):
+    """Class decorator: lets checkpoints name ``cls`` and rebuild it from its kwargs."""
+    NETWORKS[cls.__name__] = cls
+    return cls
+
+
+def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Module:
+    """Orthogonal weights, constant bias (CleanRL): keeps the initial policy near uniform."""
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+@register_network
+class MLPPolicy(nn.Module):
+    """Separate tanh MLPs for policy and value (CleanRL's default for small vector games).
+
+    forward(obs (B, obs_dim), any dtype) -> logits (B, n_actions) float32, value (B,) float32.
+    """
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 64):
+        super().__init__()
+        self.kwargs = dict(obs_dim=obs_dim, n_actions=n_actions, hidden=hidden)
+
+        def trunk(out: int, out_std: float) -> nn.Sequential:
+            return nn.Sequential(
+                layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+                layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+                layer_init(nn.Linear(hidden, out), std=out_std))
+
+        self.actor = trunk(n_actions, 0.01)  # small last layer: near-uniform start
+        self.critic = trunk(1, 1.0)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = obs.float()
+        return self.actor(x), self.critic(x).squeeze(-1)
+
+
+@register_network
+class ConvPolicy(nn.Module):
+    """The paper's fully convolutional generals network (section 3.1, figure 3).
+
+    ``n_shared`` 3x3 conv layers are shared by the policy and value heads (the paper
+    shares 3); each head adds ``n_head`` 3x3 conv layers of its own. The policy head ends
+    in a 1x1 conv with 8 channels per cell (channel = direction*2 + half) and a pass
+    logit read from globally pooled features; the value head pools globally. Padding
+    keeps the board size, so one network plays any height x width.
+
+    forward(obs (B, in_channels, H, W), int16 planes) ->
+        logits (B, H*W*8 + 1) with index ((row*W + col)*4 + direction)*2 + half and the
+        last index = pass; value (B,).
+    """
+
+    def __init__(self, in_channels: int, channels: int = 32, n_shared: int = 3, n_head: int = 1):
+        super().__init__()
+        if n_shared < 1 or n_head < 0:
+            raise ValueError(f"ConvPolicy needs n_shared >= 1 and n_head >= 0, got {n_shared}, {n_head}")
+        self.kwargs = dict(in_channels=in_channels, channels=channels, n_shared=n_shared, n_head=n_head)
+
+        def convs(n: int, first_in: int) -> list[nn.Module]:
+            layers = []
+            for i in range(n):
+                layers += [layer_init(nn.Conv2d(first_in if i == 0 else channels, channels, 3, padding=1)), nn.ReLU()]
+            return layers
+
+        self.shared = nn.Sequential(*convs(n_shared, in_channels))
+        self.policy_trunk = nn.Sequential(*convs(n_head, channels))
+        self.value_trunk = nn.Sequential(*convs(n_head, channels))
+        self.move_logits = layer_init(nn.Conv2d(channels, 8, 1), std=0.01)
+        self.pass_logit = layer_init(nn.Linear(channels, 1), std=0.01)
+        self.value_head = nn.Sequential(layer_init(nn.Linear(2 * channels, channels)), nn.ReLU(),
+                                        layer_init(nn.Linear(channels, 1), std=1.0))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = obs.float()
+        x = torch.log1p(x.clamp(min=0))  # army counts reach thousands, flags are 0/1
+        h = self.shared(x)
+        p = self.policy_trunk(h)
+        move = self.move_logits(p).permute(0, 2, 3, 1).flatten(1)  # (B, H*W*8), channel fastest
+        pass_ = self.pass_logit(p.mean(dim=(2, 3)))
+        v = self.value_trunk(h)
+        pooled = torch.cat([v.mean(dim=(2, 3)), v.amax(dim=(2, 3))], dim=1)
+        return torch.cat([move, pass_], dim=1), self.value_head(pooled).squeeze(-1)
+
+
+# --------------------------------------------------------------------------- masked categorical
+
+# A large finite logit for illegal actions: exp() underflows to exactly 0 so they are never
+# sampled, yet log-probabilities and entropy stay finite (0 * -1e8 = 0, where -inf gives NaN).
+MASKED_LOGIT = -1e8
+
+
+def masked_log_probs(logits: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+    """(B, A) logits, (B, A) bool mask -> (B, A) normalised log-probabilities."""
+    return torch.log_softmax(torch.where(action_mask, logits, MASKED_LOGIT), dim=-1)
+
+
+def sample_actions(log_probs: torch.Tensor) -> torch.Tensor:
+    """Gumbel-max sample, one action per row: (B, A) -> (B,) long. Masked rows' -1e8 never wins."""
+    gumbel = -torch.log(-torch.log(torch.rand_like(log_probs)))
+    return (log_probs + gumbel).argmax(dim=-1)
+
+
+def entropy(log_probs: torch.Tensor) -> torch.Tensor:
+    """(B, A) log-probabilities -> (B,) entropy in nats."""
+    return -(log_probs.exp() * log_probs).sum(dim=-1)
+
+
+# --------------------------------------------------------------------------- agents for the other seats
+
+
+class Agent(Protocol):
+    """Plays one seat for every env at once. Agents that need the game state (a scripted
+    bot such as FloBot) keep a reference to the env they were built with."""
+
+    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        """obs (n_envs, *obs_shape), action_mask (n_envs, A) -> actions (n_envs,) long."""
+
+    def games_ended(self, ended: np.ndarray) -> None:
+        """Called after every step with the (n_envs,) bool mask of games that just ended."""
+
+
+class PolicyAgent:
+    """A frozen network, sampling from its masked policy (argmax when ``greedy``)."""
+
+    def __init__(self, net: nn.Module, device: str | torch.device = "cpu", greedy: bool = False):
+        self.net = net.to(device).eval().requires_grad_(False)
+        self.greedy = greedy
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        log_probs = masked_log_probs(self.net(obs)[0], action_mask)
+        return log_probs.argmax(-1) if self.greedy else sample_actions(log_probs)
+
+    def games_ended(self, ended: np.ndarray) -> None:
+        pass
+
+
+class PoolAgent:
+    """An opponent pool: each game is played by one member drawn with ``weights`` at its start.
+
+    Members act only on the envs assigned to them, so each member costs one batched call
+    per step however many envs there are.
+    """
+
+    def __init__(self, members: Sequence[Agent], weights: Sequence[float], n_envs: int, seed: int = 0):
+        w = np.asarray(weights, dtype=np.float64)
+        if len(members) == 0 or w.shape != (len(members),) or (w < 0).any() or not np.isclose(w.sum(), 1.0):
+            raise ValueError(f"PoolAgent needs one non-negative weight per member summing to 1, got {weights}")
+        self.members, self.weights = list(members), w
+        self.rng = np.random.default_rng(seed)
+        self.assignment = self.rng.choice(len(members), size=n_envs, p=w)  # (n_envs,) member per game
+
+    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        actions = torch.zeros(obs.shape[0], dtype=torch.long, device=obs.device)
+        for j, member in enumerate(self.members):
+            idx = torch.as_tensor(np.flatnonzero(self.assignment == j), device=obs.device)
+            if len(idx):
+                actions[idx] = member.act(obs[idx], action_mask[idx])
+        return actions
+
+    def games_ended(self, ended: np.ndarray) -> None:
+        for member in self.members:
+            member.games_ended(ended)
+        self.assignment[ended] = self.rng.choice(len(self.members), size=int(ended.sum()), p=self.weights)
+
+
+# --------------------------------------------------------------------------- PPO
+
+
+@dataclass
+class PPOConfig:
+    seed: int = field(default=1, metadata={"help": "seeds torch and the env; CPU runs are reproducible"})
+    device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
+    iterations: int = field(default=100, metadata={"help": "rollout + update cycles"})
+    n_steps: int = field(default=16, metadata={"help": "steps per env per rollout"})
+    lr: float = field(default=2.5e-4, metadata={"help": "Adam learning rate"})
+    anneal_lr: bool = field(default=True, metadata={"help": "linearly anneal the learning rate to 0"})
+    gamma: float = field(default=0.99, metadata={"help": "discount"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    n_minibatches: int = field(default=4, metadata={"help": "minibatches per epoch"})
+    update_epochs: int = field(default=4, metadata={"help": "passes over each rollout"})
+    norm_adv: bool = field(default=True, metadata={"help": "normalise advantages per minibatch"})
+    clip_coef: float = field(default=0.2, metadata={"help": "surrogate clipping"})
+    clip_vloss: bool = field(default=True, metadata={"help": "clip the value loss like the policy"})
+    ent_coef: float = field(default=0.01, metadata={"help": "entropy bonus"})
+    vf_coef: float = field(default=0.5, metadata={"help": "value loss weight"})
+    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
+    target_kl: typing.Optional[float] = field(default=None, metadata={"help": "stop an update early above this KL"})
+
+
+def gae(rewards: torch.Tensor, values: torch.Tensor, ended: torch.Tensor, next_value: torch.Tensor,
+        gamma: float, gae_lambda: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimation over a rollout.
+
+    rewards, values, ended: (T, N); ended[t] marks that the game ended at step t (terminated
+    or truncated), so neither the value nor the advantage of the next game leaks back.
+    next_value: (N,) value of the observation after the last step.
+    Returns advantages and returns (= advantages + values), both (T, N).
+    """
+    T = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(T)):
+        following = next_value if t == T - 1 else values[t + 1]
+        alive = 1.0 - ended[t].to(rewards.dtype)
+        delta = rewards[t] + gamma * following * alive - values[t]
+        last = delta + gamma * gae_lambda * alive * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+RewardFn = Callable[[object, np.ndarray, np.ndarray, np.ndarray, dict], np.ndarray]
+
+
+def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0,),
+          opponents: dict[int, Agent] | None = None, reward_fn: RewardFn | None = None,
+          log_path: str | Path | None = None, desc: str = "ppo", progress: bool = True) -> list[dict]:
+    """Train ``net`` in place with PPO and return one metrics dict per iteration.
+
+    The learner plays ``learner_seats`` (both seats = self-play; every seat's trajectory is
+    training data, all in one forward pass); ``opponents`` maps each other seat to an Agent.
+    ``reward_fn(env, reward, terminated, truncated, info) -> reward`` reshapes the
+    (n_envs, n_players) reward the learner trains on (achievement bonuses, per-tick
+    penalty); win rates and returns in the metrics always use the env's own reward.
+    ``log_path``: CSV of the metrics, rewritten atomically every iteration.
+    """
+    opponents = dict(opponents or {})
+    seats = list(learner_seats)
+    if sorted(seats + list(opponents)) != list(range(env.n_players)):
+        raise ValueError(f"learner seats {seats} and opponent seats {sorted(opponents)} must cover "
+                         f"each of the {env.n_players} seats exactly once")
+    device = torch.device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    net.to(device).train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+
+    n_envs, k = env.n_envs, len(seats)
+    N = n_envs * k  # learner samples per step: env-major, seat-minor
+    batch_size = cfg.n_steps * N
+    if batch_size < cfg.n_minibatches:
+        raise ValueError(f"rollout of {batch_size} samples cannot fill {cfg.n_minibatches} minibatches")
+    minibatch_size = batch_size // cfg.n_minibatches
+
+    obs_np, info = env.reset(seed=cfg.seed)
+    obs_shape, n_actions = obs_np.shape[2:], info["action_mask"].shape[-1]
+    buf_obs = torch.zeros((cfg.n_steps, N, *obs_shape), dtype=torch.as_tensor(obs_np).dtype, device=device)
+    buf_mask = torch.zeros((cfg.n_steps, N, n_actions), dtype=torch.bool, device=device)
+    buf_actions = torch.zeros((cfg.n_steps, N), dtype=torch.long, device=device)
+    buf_logp, buf_rewards, buf_values, buf_ended = (torch.zeros((cfg.n_steps, N), device=device) for _ in range(4))
+
+    game_return = np.zeros((n_envs, k))  # running true return of each learner seat's current game
+    history, progress_bar = [], tqdm(range(1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
+    for iteration in progress_bar:
+        start = time.perf_counter()
+        if cfg.anneal_lr:
+            optimizer.param_groups[0]["lr"] = cfg.lr * (1.0 - (iteration - 1) / cfg.iterations)
+        finished_returns, finished_scores = [], []
+
+        # ---- rollout: one batched forward pass for all learner seats, one per opponent
+        for t in range(cfg.n_steps):
+            obs = torch.as_tensor(obs_np, device=device)
+            mask = torch.as_tensor(info["action_mask"], device=device)
+            buf_obs[t] = obs[:, seats].reshape(N, *obs_shape)
+            buf_mask[t] = mask[:, seats].reshape(N, n_actions)
+            with torch.no_grad():
+                logits, value = net(buf_obs[t])
+                log_probs = masked_log_probs(logits, buf_mask[t])
+                action = sample_actions(log_probs)
+            buf_actions[t], buf_values[t] = action, value
+            buf_logp[t] = log_probs.gather(1, action[:, None]).squeeze(1)
+
+            actions = np.zeros((n_envs, env.n_players), dtype=np.int64)
+            actions[:, seats] = action.view(n_envs, k).cpu().numpy()
+            for seat, agent in opponents.items():
+                actions[:, seat] = agent.act(obs[:, seat], mask[:, seat]).cpu().numpy()
+
+            obs_np, reward, terminated, truncated, info = env.step(actions)
+            ended = terminated | truncated
+            train_reward = reward if reward_fn is None else reward_fn(env, reward, terminated, truncated, info)
+            buf_rewards[t] = torch.as_tensor(np.asarray(train_reward)[:, seats].reshape(N), device=device)
+            buf_ended[t] = torch.as_tensor(np.repeat(ended, k), device=device)
+            for agent in opponents.values():
+                agent.games_ended(ended)
+
+            game_return += reward[:, seats]
+            if ended.any():
+                winner = info["winner"][ended][:, None]
+                finished_scores.append(np.where(winner == np.array(seats), 1.0, np.where(winner == -1, 0.5, 0.0)))
+                finished_returns.append(game_return[ended].copy())
+                game_return[ended] = 0.0
+
+        # ---- advantages
+        with torch.no_grad():
+            next_obs = torch.as_tensor(obs_np, device=device)[:, seats].reshape(N, *obs_shape)
+            next_value = net(next_obs)[1]
+        advantages, returns = gae(buf_rewards, buf_values, buf_ended, next_value, cfg.gamma, cfg.gae_lambda)
+
+        # ---- update: several epochs of shuffled minibatches of the flattened rollout
+        b_obs, b_mask = buf_obs.flatten(0, 1), buf_mask.flatten(0, 1)
+        b_actions, b_logp = buf_actions.flatten(), buf_logp.flatten()
+        b_adv, b_returns, b_values = advantages.flatten(), returns.flatten(), buf_values.flatten()
+        clip_fracs, stats = [], {}
+        for epoch in range(cfg.update_epochs):
+            order = torch.randperm(batch_size, device=device)
+            for start_i in range(0, minibatch_size * cfg.n_minibatches, minibatch_size):
+                mb = order[start_i:start_i + minibatch_size]
+                logits, new_value = net(b_obs[mb])
+                log_probs = masked_log_probs(logits, b_mask[mb])
+                new_logp = log_probs.gather(1, b_actions[mb, None]).squeeze(1)
+                log_ratio = new_logp - b_logp[mb]
+                ratio = log_ratio.exp()
+                with torch.no_grad():
+                    approx_kl = ((ratio - 1) - log_ratio).mean()  # low-variance KL estimator
+                    clip_fracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
+
+                mb_adv = b_adv[mb]
+                if cfg.norm_adv and len(mb) > 1:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_loss = torch.max(-mb_adv * ratio,
+                                    -mb_adv * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+
+                if cfg.clip_vloss:
+                    v_clipped = b_values[mb] + (new_value - b_values[mb]).clamp(-cfg.clip_coef, cfg.clip_coef)
+                    v_loss = 0.5 * torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
+                else:
+                    v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
+                ent = entropy(log_probs).mean()
+                loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
+                optimizer.step()
+                stats = dict(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=ent.item(),
+                             approx_kl=approx_kl.item())
+            if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
+                break
+
+        var_returns = b_returns.var().item()
+        explained_var = float("nan") if var_returns == 0 else 1 - (b_returns - b_values).var().item() / var_returns
+        scores = np.concatenate(finished_scores) if finished_scores else np.zeros((0, k))
+        rets = np.concatenate(finished_returns) if finished_returns else np.zeros((0, k))
+        elapsed = time.perf_counter() - start
+        row = dict(iteration=iteration, samples=iteration * batch_size, samples_per_s=batch_size / elapsed,
+                   lr=optimizer.param_groups[0]["lr"], **stats, clip_frac=float(np.mean(clip_fracs)),
+                   explained_var=explained_var, games=len(scores),
+                   mean_return=float(rets.mean()) if rets.size else float("nan"),
+                   win_rate=float(scores.mean()) if scores.size else float("nan"))
+        history.append(row)
+        progress_bar.set_postfix(win=f"{row['win_rate']:.2f}", ent=f"{row['entropy']:.2f}")
+        if log_path is not None:
+            write_csv(log_path, history)
+    return history
+
+
+# --------------------------------------------------------------------------- behavioural cloning
+
+
+def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, actions: torch.Tensor, *,
+            epochs: int = 10, batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.1,
+            seed: int = 0, device: str = "cpu", desc: str = "imitate", progress: bool = True) -> dict:
+    """Behavioural cloning: minimise cross-entropy of the masked policy on expert actions.
+
+    obs (M, *obs_shape), action_mask (M, A) bool, actions (M,) long (each legal under its mask).
+    A seeded ``val_fraction`` of the samples is held out. Returns dict(train_loss,
+    val_loss, val_accuracy) measured after the last epoch (val_* NaN when nothing is held out).
+    """
+    M = len(actions)
+    if not (len(obs) == len(action_mask) == M) or M == 0:
+        raise ValueError(f"imitate needs equally many observations, masks and actions, got "
+                         f"{len(obs)}, {len(action_mask)}, {M}")
+    if not action_mask.gather(1, actions.long()[:, None]).all():
+        raise ValueError("imitate: some expert actions are illegal under their action mask")
+    generator = torch.Generator().manual_seed(seed)
+    order = torch.randperm(M, generator=generator)
+    n_val = int(M * val_fraction)
+    val_idx, train_idx = order[:n_val], order[n_val:]
+    torch.manual_seed(seed)
+    net.to(device).train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+
+    def loss_and_hits(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        o, m, a = obs[idx].to(device), action_mask[idx].to(device), actions[idx].to(device).long()
+        log_probs = masked_log_probs(net(o)[0], m)
+        return F.nll_loss(log_probs, a, reduction="sum"), (log_probs.argmax(-1) == a).sum()
+
+    train_loss = float("nan")
+    for _ in tqdm(range(epochs), desc=desc, disable=not progress, leave=False):
+        total = 0.0
+        for mb in train_idx[torch.randperm(len(train_idx), generator=generator)].split(batch_size):
+            loss, _ = loss_and_hits(mb)
+            optimizer.zero_grad()
+            (loss / len(mb)).backward()
+            optimizer.step()
+            total += loss.item()
+        train_loss = total / max(len(train_idx), 1)
+    val_loss = val_accuracy = float("nan")
+    if n_val:
+        with torch.no_grad():
+            sums = [loss_and_hits(mb) for mb in val_idx.split(batch_size)]
+        val_loss = sum(s[0].item() for s in sums) / n_val
+        val_accuracy = sum(s[1].item() for s in sums) / n_val
+    return dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy)
+
+
+# --------------------------------------------------------------------------- files and checkpoints
+
+CHECKPOINT_FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that exists but cannot be used; the message names file and problem."""
+
+
+def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], None]) -> None:
+    """Write via a temp file in the same folder, then os.replace: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; results are for sharing
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_csv(path: str | Path, rows: list[dict]) -> None:
+    """Rows of equal keys -> CSV file, atomically."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write(path, lambda f: f.write(text.getvalue().encode()))
+
+
+def save_checkpoint(path: str | Path, net: nn.Module, metadata: dict) -> None:
+    """Save ``net`` (a registered class with ``.kwargs``) and plain-data ``metadata``
+    (config, seed, iterations, metrics) so load_checkpoint can rebuild it anywhere."""
+    name = type(net).__name__
+    if NETWORKS.get(name) is not type(net):
+        raise ValueError(f"{name} is not a registered network class; decorate it with @register_network")
+    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    checkpoint = dict(format_version=CHECKPOINT_FORMAT, network_class=name, network_kwargs=dict(net.kwargs),
+                      state_dict=state, metadata=metadata)
+    atomic_write(path, lambda f: torch.save(checkpoint, f))
+
+
+def load_checkpoint(path: str | Path, expected_class: str | None = None,
+                    device: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
+    """Rebuild the network saved at ``path``; returns (net, metadata).
+
+    Raises FileNotFoundError when the file is missing and CheckpointError when it is not
+    a readable checkpoint, has another format version, names an unknown or unexpected
+    class, or its weights do not fit the class built from its kwargs.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint: {e}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format_version") != CHECKPOINT_FORMAT:
+        found = checkpoint.get("format_version") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise CheckpointError(f"checkpoint {path} has format version {found!r}, expected {CHECKPOINT_FORMAT}")
+    name = checkpoint.get("network_class")
+    if name not in NETWORKS:
+        raise CheckpointError(f"checkpoint {path} holds unknown network class {name!r} "
+                              f"(known: {sorted(NETWORKS)})")
+    if expected_class is not None and name != expected_class:
+        raise CheckpointError(f"checkpoint {path} holds a {name}, expected a {expected_class}")
+    try:
+        net = NETWORKS[name](**checkpoint["network_kwargs"])
+        net.load_state_dict(checkpoint["state_dict"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path} does not fit {name}: {e}") from None
+    return net.to(device), checkpoint.get("metadata", {})
+
+
+# --------------------------------------------------------------------------- command line helpers
+
+
+def config_parser(config_cls, description: str) -> argparse.ArgumentParser:
+    """An argparse parser with one ``--flag-name`` per field of the dataclass ``config_cls``
+    (bools as --flag / --no-flag, Optional[x] as x), help from each field's metadata."""
+    parser = argparse.ArgumentParser(description=description,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(config_cls)
+    for f in dataclasses.fields(config_cls):
+        kind = hints[f.name]
+        args = typing.get_args(kind)
+        if type(None) in args:  # Optional[x]
+            kind = next(a for a in args if a is not type(None))
+        flag = "--" + f.name.replace("_", "-")
+        extra = dict(choices=f.metadata["choices"]) if "choices" in f.metadata else {}
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=f.metadata.get("help", ""))
+        else:
+            parser.add_argument(flag, type=kind, default=f.default, help=f.metadata.get("help", ""), **extra)
+    return parser
+
+
+def parse_config(config_cls, argv: Sequence[str] | None, description: str = ""):
+    """Parse ``argv`` into a ``config_cls`` instance (argparse exits with a message on bad flags)."""
+    return config_cls(**vars(config_parser(config_cls, description).parse_args(argv)))
+
+
+def run_games(argv: Sequence[str] | None, games: dict[str, Callable[[list[str]], None] | None],
+              description: str) -> int:
+    """Shared entry point of csp.py, hasp.py and plots.py.
+
+    ``--game NAME`` runs one game's stage with the remaining flags; without it every
+    implemented game runs in order with default flags. A game mapped to None is not
+    implemented yet. User mistakes (missing or bad files, bad values) print one line to
+    stderr and return 1 instead of a traceback.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=description, add_help=False)
+    parser.add_argument("--game", choices=list(games))
+    known, rest = parser.parse_known_args(argv)
+    if known.game is None and any(a in ("-h", "--help") for a in rest):
+        print(f"{description}\nusage: --game {{{','.join(games)}}} [flags]; "
+              f"--game NAME --help lists a game's flags")
+        return 0
+    chosen = [known.game] if known.game else list(games)
+    try:
+        for name in chosen:
+            if games[name] is None:
+                message = f"--game {name} is not implemented yet"
+                if known.game:
+                    print(f"error: {message}", file=sys.stderr)
+                    return 2
+                print(f"note: {message}; ran {', '.join(g for g in chosen if games[g])} only")
+                continue
+            games[name](rest)
+    except (FileNotFoundError, CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+@dataclass
+class BenchConfig:
+    n_envs: int = field(default=64, metadata={"help": "parallel 12x12 self-play games"})
+    n_steps: int = field(default=32, metadata={"help": "steps per env per rollout"})
+    iterations: int = field(default=4, metadata={"help": "timed PPO iterations (after one warm-up)"})
+    channels: int = field(default=32, metadata={"help": "ConvPolicy width"})
+    device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
+    seed: int = field(default=1, metadata={"help": "seed"})
+
+
+def bench(cfg: BenchConfig) -> dict:
+    """End-to-end PPO self-play samples/s on 12x12 generals beside the network-only bound:
+    the same network's rollout forward passes and update forward+backward passes on the
+    same batch sizes and real observations. The two are timed alternately, one PPO
+    iteration then one bound iteration, so load from other processes hits both alike;
+    medians after one warm-up round of each."""
+    import generals_env  # the benchmark is about the generals loop; RPS is too small to matter
+
+    def timed(fn) -> float:
+        if cfg.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        fn()
+        if cfg.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        return time.perf_counter() - start
+
+    device = torch.device(cfg.device)
+    env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed)
+    torch.manual_seed(cfg.seed)
+    net = ConvPolicy(generals_env.N_CHANNELS, channels=cfg.channels).to(device)
+    ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps)
+    samples = cfg.n_steps * cfg.n_envs * 2
+    minibatch = samples // ppo_cfg.n_minibatches
+
+    obs, info = env.reset(seed=cfg.seed)
+    for _ in range(20):  # a few ticks in, so the planes are not all empty
+        obs, _, _, _, info = env.step(np.full((cfg.n_envs, 2), generals_env.pass_action(12, 12)))
+    step_obs = torch.as_tensor(obs, device=device).flatten(0, 1)
+    step_mask = torch.as_tensor(info["action_mask"], device=device).flatten(0, 1)
+    reps = -(-minibatch // len(step_obs))
+    mb_obs, mb_mask = step_obs.repeat(reps, 1, 1, 1)[:minibatch], step_mask.repeat(reps, 1)[:minibatch]
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-4)
+
+    def network_only():
+        with torch.no_grad():
+            for _ in range(cfg.n_steps):
+                sample_actions(masked_log_probs(net(step_obs)[0], step_mask))
+        for _ in range(ppo_cfg.update_epochs * ppo_cfg.n_minibatches):
+            logits, value = net(mb_obs)
+            loss = masked_log_probs(logits, mb_mask).mean() + value.mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+
+    ppo_times, bound_times = [], []
+    for _ in tqdm(range(cfg.iterations + 1), desc="bench: PPO iteration, then the bound"):
+        ppo_times.append(timed(lambda: train(env, net, ppo_cfg, learner_seats=(0, 1), progress=False)))
+        bound_times.append(timed(network_only))
+    end_to_end = samples / float(np.median(ppo_times[1:]))
+    bound = samples / float(np.median(bound_times[1:]))
+    return dict(end_to_end_samples_per_s=end_to_end, network_bound_samples_per_s=bound,
+                fraction_of_bound=end_to_end / bound, n_envs=cfg.n_envs, n_steps=cfg.n_steps,
+                batch=samples, minibatch=minibatch, device=cfg.device, threads=torch.get_num_threads())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] != "bench":
+        print("usage: python ppo.py bench [flags]   (ppo.py is a library; csp.py and hasp.py train)")
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    cfg = parse_config(BenchConfig, argv[1:], "Time PPO self-play on 12x12 generals against the network-only bound.")
+    result = bench(cfg)
+    print(f"end to end: {result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound: "
+          f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
+          f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "
+          f"{result['threads']} threads)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""The shared PPO core: GAE, masking, learning, networks, cloning, checkpoints, CLI helpers."""
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import ppo  # noqa: E402
+import rps_env  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny nets: threads only add contention
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_gae_matches_plain_loop():
+    rng = np.random.default_rng(0)
+    T, N, gamma, lam = 7, 5, 0.9, 0.8
+    rewards, values = rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    ended, next_value = rng.random((T, N)) < 0.3, rng.normal(size=N)
+    expected = np.zeros((T, N))
+    for n in range(N):
+        running = 0.0
+        for t in reversed(range(T)):
+            v_next = next_value[n] if t == T - 1 else values[t + 1, n]
+            alive = 0.0 if ended[t, n] else 1.0
+            delta = rewards[t, n] + gamma * v_next * alive - values[t, n]
+            running = delta + gamma * lam * alive * running
+            expected[t, n] = running
+    adv, ret = ppo.gae(*(torch.tensor(a) for a in (rewards, values, ended, next_value)), gamma, lam)
+    np.testing.assert_allclose(adv.numpy(), expected, rtol=1e-12)
+    np.testing.assert_allclose(ret.numpy(), expected + values, rtol=1e-12)
+
+
+def test_masking_never_samples_masked_and_entropy_stays_finite():
+    torch.manual_seed(0)
+    B, A = 4096, 7
+    logits = torch.randn(B, A) * 5
+    logits[:, 0] = 50.0  # the most likely action is masked out everywhere but row 0
+    mask = torch.rand(B, A) < 0.4
+    mask[torch.arange(B), torch.randint(1, A, (B,))] = True  # at least one legal action per row
+    mask[1:, 0] = False
+    mask[0] = False
+    mask[0, 3] = True  # a row with a single legal action
+    logits.requires_grad_(True)
+    log_probs = ppo.masked_log_probs(logits, mask)
+    for _ in range(5):
+        actions = ppo.sample_actions(log_probs.detach())
+        assert mask[torch.arange(B), actions].all()
+    assert torch.isfinite(log_probs).all() and log_probs[~mask].max() < -1e7
+    ent = ppo.entropy(log_probs)
+    assert torch.isfinite(ent).all() and abs(ent[0].item()) < 1e-6
+    assert (ent <= torch.log(mask.sum(1).float()) + 1e-5).all()
+    ent.sum().backward()
+    assert torch.isfinite(logits.grad).all()
+
+
+def test_sampling_follows_the_distribution():
+    torch.manual_seed(1)
+    probs = torch.tensor([0.1, 0.6, 0.3])
+    actions = ppo.sample_actions(probs.log().expand(40000, 3))
+    freq = torch.bincount(actions, minlength=3).float() / 40000
+    assert torch.allclose(freq, probs, atol=4 * (0.25 / 40000) ** 0.5)
+
+
+def test_ppo_learns_to_beat_rock_only():
+    torch.manual_seed(0)
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")))
+    cfg = ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3)
+    history = ppo.train(rps_env.RPSEnv(128), net, cfg, opponents={1: rock}, progress=False)
+    assert rps_env.win_rate(rps_env.network_table(net), rps_env.scripted_table("rock_only")) > 0.95
+    assert history[-1]["win_rate"] > 0.95 and history[0]["win_rate"] < 0.8
+    assert [r["iteration"] for r in history] == list(range(1, 31))
+
+
+def test_training_is_reproducible_and_logs_csv(tmp_path):
+    def run():
+        torch.manual_seed(3)
+        net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, hidden=16)
+        cfg = ppo.PPOConfig(seed=3, iterations=3, n_steps=4, target_kl=0.5)
+        ppo.train(rps_env.RPSEnv(8), net, cfg, learner_seats=(0, 1), log_path=tmp_path / "log.csv",
+                  progress=False)
+        return torch.cat([p.flatten() for p in net.parameters()])
+    assert torch.equal(run(), run())
+    lines = (tmp_path / "log.csv").read_text().splitlines()
+    assert len(lines) == 4 and "approx_kl" in lines[0] and "win_rate" in lines[0]
+
+
+def test_train_rejects_seats_that_do_not_cover_the_game():
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+    with pytest.raises(ValueError, match="seat"):
+        ppo.train(rps_env.RPSEnv(4), net, ppo.PPOConfig(iterations=1), learner_seats=(0,), progress=False)
+
+
+class RecordingEnv(rps_env.RPSEnv):
+    def step(self, actions):
+        self.last_actions = np.asarray(actions)
+        return super().step(actions)
+
+
+def test_reward_fn_changes_what_is_learned():
+    """A shaping hook paying 2 per scissors move must beat the true reward's pull to paper."""
+    torch.manual_seed(0)
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")))
+    history = ppo.train(RecordingEnv(128), net, ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3),
+                        opponents={1: rock}, reward_fn=lambda env, reward, *_: reward + 2.0 * (env.last_actions == 2),
+                        progress=False)
+    assert rps_env.network_table(net).turn1[2] > 0.9
+    assert history[-1]["mean_return"] < 0.5  # metrics keep the true reward: scissors draws or loses to rock
+
+
+def test_pool_agent_keeps_one_member_per_game():
+    class Constant:
+        def __init__(self, move):
+            self.move = move
+
+        def act(self, obs, mask):
+            return torch.full((obs.shape[0],), self.move, dtype=torch.long)
+
+        def games_ended(self, ended):
+            pass
+
+    pool = ppo.PoolAgent([Constant(0), Constant(1), Constant(2)], [0.2, 0.5, 0.3], n_envs=3000, seed=0)
+    obs, mask = torch.zeros(3000, 8), torch.ones(3000, 3, dtype=torch.bool)
+    first = pool.act(obs, mask)
+    assert torch.equal(first, pool.act(obs, mask))  # same member while the game runs
+    freq = torch.bincount(first, minlength=3).float() / 3000
+    assert torch.allclose(freq, torch.tensor([0.2, 0.5, 0.3]), atol=0.04)
+    ended = np.zeros(3000, dtype=bool)
+    ended[:1500] = True
+    pool.games_ended(ended)
+    second = pool.act(obs, mask)
+    assert torch.equal(second[1500:], first[1500:]) and not torch.equal(second[:1500], first[:1500])
+    with pytest.raises(ValueError, match="weight"):
+        ppo.PoolAgent([Constant(0)], [0.5], n_envs=2)
+
+
+@pytest.mark.parametrize("height,width", [(12, 12), (7, 9)])
+def test_conv_policy_shapes_and_action_index(height, width):
+    torch.manual_seed(0)
+    net = ppo.ConvPolicy(in_channels=5, channels=8)
+    obs = torch.randint(0, 3000, (3, 5, height, width), dtype=torch.int16)
+    logits, value = net(obs)
+    assert logits.shape == (3, height * width * 8 + 1) and value.shape == (3,)
+    # index ((row*w + col)*4 + direction)*2 + half must read channel direction*2 + half at (row, col)
+    h = net.policy_trunk(net.shared(torch.log1p(obs.float())))
+    cells = net.move_logits(h)
+    row, col, direction, half = 2, 5, 3, 1
+    index = ((row * width + col) * 4 + direction) * 2 + half
+    assert torch.allclose(logits[:, index], cells[:, direction * 2 + half, row, col])
+    assert torch.allclose(logits[:, -1], net.pass_logit(h.mean(dim=(2, 3))).squeeze(-1))
+    assert len(list(net.shared.children())) == 2 * 3  # the paper's 3 shared conv layers
+
+
+def test_imitate_clones_counter():
+    torch.manual_seed(0)
+    env = rps_env.RPSEnv(2000)
+    obs, _ = env.reset()
+    obs, *_ = env.step(np.random.default_rng(0).integers(0, 3, (2000, 2)))  # every turn-2 history
+    expert = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("counter_1")))
+    seat_obs = torch.as_tensor(obs[:, 0])
+    mask = torch.ones(2000, 3, dtype=torch.bool)
+    actions = expert.act(seat_obs, mask)
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, hidden=32)
+    metrics = ppo.imitate(net, seat_obs, mask, actions, epochs=15, batch_size=128, lr=3e-3, progress=False)
+    assert metrics["val_accuracy"] > 0.99 and metrics["train_loss"] < 0.1
+    learned = rps_env.network_table(net).turn2.argmax(-1)
+    assert (learned == rps_env.scripted_table("counter_1").turn2.argmax(-1)).all()
+    with pytest.raises(ValueError, match="illegal"):
+        ppo.imitate(net, seat_obs, torch.zeros_like(mask), actions, progress=False)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    nets = [ppo.MLPPolicy(rps_env.OBS_DIM, 3, hidden=16), ppo.ConvPolicy(4, channels=8, n_head=2),
+            rps_env.SymmetricPolicy(hidden=8), rps_env.TablePolicy.of(rps_env.scripted_table("counter_2"))]
+    metadata = {"config": {"lr": 0.1, "name": "x"}, "seed": 3, "iterations": 7, "metrics": {"win_rate": 0.9}}
+    for net in nets:
+        path = tmp_path / f"{type(net).__name__}.pt"
+        ppo.save_checkpoint(path, net, metadata)
+        loaded, meta = ppo.load_checkpoint(path, expected_class=type(net).__name__)
+        assert type(loaded) is type(net) and meta == metadata
+        obs = torch.randint(0, 2, (2, 4, 5, 6) if isinstance(net, ppo.ConvPolicy) else (2, rps_env.OBS_DIM),
+                            dtype=torch.int16)
+        for a, b in zip(net(obs), loaded(obs)):
+            assert torch.equal(a, b)
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files
+
+
+def test_checkpoint_errors_name_file_and_problem(tmp_path):
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, 3, hidden=16)
+    good = tmp_path / "good.pt"
+    ppo.save_checkpoint(good, net, {})
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        ppo.load_checkpoint(tmp_path / "missing.pt")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(good.read_bytes()[:100])
+    with pytest.raises(ppo.CheckpointError, match="corrupt.pt.*corrupt"):
+        ppo.load_checkpoint(corrupt)
+    with pytest.raises(ppo.CheckpointError, match="good.pt holds a MLPPolicy, expected a ConvPolicy"):
+        ppo.load_checkpoint(good, expected_class="ConvPolicy")
+
+    def saved_with(path, **changes):
+        checkpoint = torch.load(good, weights_only=True)
+        checkpoint.update(changes)
+        torch.save(checkpoint, path)
+        return path
+    with pytest.raises(ppo.CheckpointError, match="old.pt has format version 0"):
+        ppo.load_checkpoint(saved_with(tmp_path / "old.pt", format_version=0))
+    with pytest.raises(ppo.CheckpointError, match="unknown network class 'Nope'"):
+        ppo.load_checkpoint(saved_with(tmp_path / "unknown.pt", network_class="Nope"))
+    with pytest.raises(ppo.CheckpointError, match="wide.pt does not fit MLPPolicy"):
+        ppo.load_checkpoint(saved_with(tmp_path / "wide.pt", network_kwargs=dict(net.kwargs, hidden=32)))
+
+
+@dataclasses.dataclass
+class _Flags:
+    lr: float = dataclasses.field(default=0.1, metadata={"help": "rate"})
+    anneal: bool = True
+    kl: "float | None" = None
+    mode: str = dataclasses.field(default="a", metadata={"choices": ["a", "b"]})
+
+
+def test_config_flags_from_dataclass(capsys):
+    cfg = ppo.parse_config(_Flags, ["--lr", "0.5", "--no-anneal", "--kl", "0.02", "--mode", "b"])
+    assert cfg == _Flags(lr=0.5, anneal=False, kl=0.02, mode="b")
+    assert ppo.parse_config(_Flags, []) == _Flags()
+    for bad in (["--lr", "fast"], ["--mode", "c"], ["--nope"]):
+        with pytest.raises(SystemExit):
+            ppo.parse_config(_Flags, bad)
+        assert "error:" in capsys.readouterr().err
+
+
+def test_run_games_reports_user_errors_cleanly(capsys):
+    def broken(argv):
+        raise FileNotFoundError("checkpoint runs/x.pt does not exist")
+    assert ppo.run_games(["--game", "a"], {"a": broken, "b": None}, "d") == 1
+    assert "error: checkpoint runs/x.pt does not exist" in capsys.readouterr().err
+    assert ppo.run_games(["--game", "b"], {"a": broken, "b": None}, "d") == 2
+    assert "not implemented yet" in capsys.readouterr().err
+    ran = []
+    assert ppo.run_games(["--x", "1"], {"a": ran.append, "b": None}, "d") == 0
+    assert ran == [["--x", "1"]] and "ran a only" in capsys.readouterr().out
