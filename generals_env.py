@@ -70,12 +70,10 @@ N_CHANNELS = len(OBS_PLANES)
 OBS_DTYPE = np.int16
 _INT16_MAX = 32767
 
-# Batches of at least this many games use all numba threads. The "workqueue" threading layer
-# does not spin-wait between kernels, so it leaves the cores to torch in a training loop
-# (OpenMP's spinning threads slowed both down); set NUMBA_THREADING_LAYER to override.
+# Batches of at least this many games use all numba threads; smaller ones run on one thread,
+# where starting threads would cost more than it saves. On a machine shared with other busy
+# processes, NUMBA_THREADING_LAYER=workqueue degrades more gracefully than the default OpenMP.
 PARALLEL_MIN_ENVS = 64
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = "workqueue"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -381,92 +379,65 @@ def _step_kernel_serial(kind, owner, army, tick, general, actions, active, H, W,
                    city_regen, reward, terminated, truncated, winner, illegal)
 
 
-def _direction_patterns():
-    """_MASK_PATTERN[bits] = the 8 mask bytes of one tile (4 directions x full/half) as one
-    int64, for a 4-bit set of open directions; writing 8 bytes at once keeps the mask cheap.
-    (int64, not uint64: numba would unify uint64 with an int literal through float64.)"""
-    patterns = np.zeros(16, dtype=np.int64)
-    for bits in range(16):
-        for d in range(4):
-            if bits >> d & 1:
-                patterns[bits] |= 0x0101 << (16 * d)
-    return patterns
-
-
-_MASK_PATTERN = _direction_patterns()
-
-
 @numba.njit(cache=True)
 def _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask):
     """Observations and masks of game e (see _observe_kernel_parallel)."""
     P = general.shape[1]
     N = H * W
-    k_e, o_e, a_e = kind[e], owner[e], army[e]
+    own, row_visible, visible = np.empty((3, N), dtype=np.int16)
     total_army = np.zeros(P, dtype=np.int64)
     land = np.zeros(P, dtype=np.int64)
-    army16, mountain, city, is_general = np.empty((4, N), dtype=np.int16)
     for i in range(N):
-        o = o_e[i]
+        o = owner[e, i]
         if o >= 0:
-            total_army[o] += a_e[i]
+            total_army[o] += army[e, i]
             land[o] += 1
-        army16[i] = min(a_e[i], _INT16_MAX)
-        mountain[i] = k_e[i] == MOUNTAIN
-        city[i] = k_e[i] == CITY
-        is_general[i] = k_e[i] == GENERAL
-    # Open directions per tile (on the board and not into a mountain), as 4 bits.
-    open_dirs = np.zeros(N, dtype=np.int64)
-    for i in range(N):
-        r, c = i // W, i % W
-        if r > 0 and mountain[i - W] == 0:
-            open_dirs[i] |= 1
-        if c < W - 1 and mountain[i + 1] == 0:
-            open_dirs[i] |= 2
-        if r < H - 1 and mountain[i + W] == 0:
-            open_dirs[i] |= 4
-        if c > 0 and mountain[i - 1] == 0:
-            open_dirs[i] |= 8
     all_army, all_land = total_army.sum(), land.sum()
     first = 0 if tick[e] % 2 == 0 else P - 1
-    own, row_visible, visible = np.empty((3, N), dtype=np.int16)
     for p in range(P):
-        _mark_visible(o_e, p, H, W, own, row_visible, visible)
+        _mark_visible(owner[e], p, H, W, own, row_visible, visible)
         x = obs[e, p]
+        own_total = min(total_army[p], _INT16_MAX)
+        enemy_total = min(all_army - total_army[p], _INT16_MAX)
+        own_land = min(land[p], _INT16_MAX)
+        enemy_land = min(all_land - land[p], _INT16_MAX)
+        phase = tick[e] % FARM_RATE
+        moves_first = 1 if p == first else 0
         for i in range(N):
-            x[0, i] = army16[i] * own[i]
-        for i in range(N):
-            enemy = visible[i] & (o_e[i] >= 0) & (1 - own[i])
-            x[1, i] = army16[i] * enemy
-            x[4, i] = enemy
-            x[11, i] = enemy & is_general[i]
-        for i in range(N):
-            neutral = visible[i] & (o_e[i] < 0)
-            x[2, i] = army16[i] * neutral
-            x[5, i] = neutral & (1 - mountain[i])
-        for i in range(N):
-            x[3, i] = own[i]
-            x[6, i] = visible[i] & mountain[i]
-            x[7, i] = visible[i] & city[i]
-            x[8, i] = (1 - visible[i]) & (mountain[i] | city[i])
-            x[9, i] = 1 - visible[i]
-            x[10, i] = own[i] & is_general[i]
-        x[12, :] = min(total_army[p], _INT16_MAX)
-        x[13, :] = min(all_army - total_army[p], _INT16_MAX)
-        x[14, :] = min(land[p], _INT16_MAX)
-        x[15, :] = min(all_land - land[p], _INT16_MAX)
-        x[16, :] = tick[e] % FARM_RATE
-        x[17, :] = 1 if p == first else 0
-        tile_masks = mask[e, p, :N * 8].view(np.int64)
-        for i in range(N):
-            tile_masks[i] = _MASK_PATTERN[open_dirs[i]] if own[i] and a_e[i] >= 2 else 0
+            o, k, v = owner[e, i], kind[e, i], visible[i] == 1
+            a = min(army[e, i], _INT16_MAX)
+            x[0, i] = a if o == p else 0
+            x[1, i] = a if v and o >= 0 and o != p else 0
+            x[2, i] = a if v and o < 0 else 0
+            x[3, i] = o == p
+            x[4, i] = v and o >= 0 and o != p
+            x[5, i] = v and o < 0 and k != MOUNTAIN
+            x[6, i] = v and k == MOUNTAIN
+            x[7, i] = v and k == CITY
+            x[8, i] = (not v) and (k == MOUNTAIN or k == CITY)
+            x[9, i] = not v
+            x[10, i] = k == GENERAL and o == p
+            x[11, i] = v and k == GENERAL and o != p
+            x[12, i] = own_total
+            x[13, i] = enemy_total
+            x[14, i] = own_land
+            x[15, i] = enemy_land
+            x[16, i] = phase
+            x[17, i] = moves_first
+            movable = o == p and army[e, i] >= 2
+            r, c = i // W, i % W
+            for d in range(4):
+                rr = r + DIRECTION_ROW[d]
+                cc = c + DIRECTION_COL[d]
+                ok = movable and 0 <= rr < H and 0 <= cc < W and kind[e, rr * W + cc] != MOUNTAIN
+                mask[e, p, i * 8 + 2 * d] = ok
+                mask[e, p, i * 8 + 2 * d + 1] = ok
         mask[e, p, N * 8] = True
 
 
 @numba.njit(cache=True, parallel=True)
 def _observe_kernel_parallel(kind, owner, army, tick, general, H, W, obs, mask):
-    """Write every player's observation (n, P, C, N) int16 and action mask (n, P, N*8+1) bool.
-
-    Each plane is its own loop of branch-free int16 arithmetic so that it vectorises."""
+    """Write every player's observation (n, P, C, N) int16 and action mask (n, P, N*8+1) bool."""
     for e in numba.prange(general.shape[0]):
         _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask)
 
