@@ -217,9 +217,12 @@ def generate_maps(spec: MapSpec, count: int, n_players: int, rng: np.random.Gene
         owner = np.full((batch, N), NEUTRAL, dtype=np.int8)
         army = np.where(city, rng.integers(spec.city_army[0], spec.city_army[1] + 1,
                                            size=(batch, N)), 0).astype(np.int32)
-        for p in range(n_players):
-            index = (np.arange(batch), generals[:, p])
-            kind[index], owner[index], army[index] = GENERAL, p, 1
+        # Generals are placed in sequence (the first uniformly, the next far from it), so which
+        # player gets which spawn is shuffled: no seat is favoured by the map distribution.
+        seat_of_spawn = np.argsort(rng.random((batch, n_players)), axis=1)
+        for k in range(n_players):
+            index = (np.arange(batch), generals[:, k])
+            kind[index], owner[index], army[index] = GENERAL, seat_of_spawn[:, k], 1
         take = np.flatnonzero(ok)[:count - have]
         kinds.append(kind[take])
         owners.append(owner[take])
