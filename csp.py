@@ -168,12 +168,13 @@ class GeneralsConfig:
     progress: bool = field(default=True, metadata={"help": "show tqdm progress bars"})
 
     def resolved(self) -> "GeneralsConfig":
-        """The budgets actually used: --quick replaces them by tiny ones, --scale multiplies them."""
+        """The budgets actually used: --quick replaces them by tiny ones (and one torch thread: the
+        nets are tiny, and spare threads only spin), --scale multiplies them."""
         cfg = dataclasses.replace(self)
         if cfg.quick:
             cfg = dataclasses.replace(cfg, max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2,
                                       bc_epochs=1, n_envs=8, n_steps=16, iterations=2, n_subpolicies=3,
-                                      selfplay_seeds=1, eval_games=8)
+                                      selfplay_seeds=1, eval_games=8, threads=1)
         if cfg.scale != 1.0:
             cfg = dataclasses.replace(cfg, iterations=max(1, round(cfg.iterations * cfg.scale)),
                                       demo_games=max(1, round(cfg.demo_games * cfg.scale)),

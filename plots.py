@@ -1,15 +1,21 @@
 """Tables and figures of the paper, ours beside the paper's.
 
     python plots.py --game rps        # after csp.py and hasp.py --game rps
-    python plots.py --game generals   # not implemented yet
-    python plots.py                   # every implemented game in turn
+    python plots.py --game generals   # after csp.py and hasp.py --game generals
+    python plots.py                   # both games in turn, RPS first
 
 RPS writes to the run directory: ``tables.md`` (Table 1, Table 2 and the sub-policy
 chain, also printed), ``tsne.png`` (t-SNE of the sub-policies' behaviour, section 4.2)
 and ``payoff.png`` (the payoff matrix the Nash mixture was solved on).
+
+Generals writes ``tables.md`` (Tables 3, 4 and 5 and the win rates against FloBot, the
+paper's numbers beside ours), ``tsne.png`` (the sub-policies' action distributions on a
+fixed, seeded set of probe states), ``learning_curves.png`` (each CSP generation) and
+``hasp_vs_flobot.gif`` (one game of HASP against FloBot).
 """
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from dataclasses import dataclass, field
@@ -20,8 +26,11 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display needed
 import matplotlib.pyplot as plt
 import numpy as np
+import torch
 from sklearn.manifold import TSNE
 
+import flobot
+import generals_env
 import hasp
 import ppo
 import rps_env
@@ -173,8 +182,197 @@ def run_rps(argv: list[str]) -> None:
     print(f"wrote {run_dir / 'tables.md'}, {run_dir / 'tsne.png'}, {run_dir / 'payoff.png'}")
 
 
+# =========================================================================== generals.io
+
+# The paper's generals numbers (section 4.3), quoted for comparison only.
+PAPER_TABLE3 = {"trained vs. all": [-0.67, -0.87, -0.73], "best sub-policy": [-0.45, -0.73, -0.58]}
+PAPER_TABLE4 = {  # reward [spread] against expand_left, expand_right, expand_more, FloBot, min
+    "HASP": ["-0.63 [0.04]", "-0.44 [0.02]", "-0.33 [0.08]", "-0.23 [0.1]", "-0.63 [0.4]"],
+    "Random-Ens": ["-0.64", "-0.46", "-0.36", "-0.22", "-0.64"],
+    "Self-Play": ["-0.75 [0.11]", "-0.64 [0.11]", "-0.34 [0.04]", "-0.034 [0.05]", "-0.77 [0.08]"],
+}
+PAPER_TABLE5 = [0.14, 0.2, 0.18, 0.22, 0.12, 0.14]
+PAPER_FLOBOT_WIN_RATE = 0.77
+
+
+@dataclass
+class GeneralsConfig:
+    run_dir: str = field(default="runs/generals", metadata={"help": "where csp.py and hasp.py --game generals wrote"})
+    seed: int = field(default=0, metadata={"help": "seeds the probe states, t-SNE and the GIF game"})
+    probe_states: int = field(default=64, metadata={"help": "probe states behind the t-SNE"})
+    tsne_points: int = field(default=8, metadata={"help": "t-SNE points per sub-policy (probe states split into groups)"})
+    gif_ticks: int = field(default=300, metadata={"help": "longest GIF game, in ticks"})
+
+
+def read_json(path: Path, made_by: str) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist; run {made_by} first")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
+
+
+def generals_tables(csp_results: dict, results: dict) -> str:
+    table3 = csp_results["table3"]
+    t3 = markdown_table(["reward", "1", "2", "3"], [
+        ["trained vs. all (paper)"] + PAPER_TABLE3["trained vs. all"],
+        ["trained vs. all (ours)"] + [f"{table3[j]['trained_vs_all']:+.2f}" for j in "123"],
+        ["best sub-policy (paper)"] + PAPER_TABLE3["best sub-policy"],
+        ["best sub-policy (ours)"] + [f"{table3[j]['best_subpolicy']:+.2f} (csp_{table3[j]['best_subpolicy_index']})"
+                                      for j in "123"]])
+    opponents = ["expand_left", "expand_right", "expand_more", "FloBot"]
+    table4 = results["table4"]
+
+    def cell(r):
+        return f"{r['reward']:+.2f} [{r['reward_spread']:.2f}]"
+    rows = []
+    for method in ("HASP", "Random-Ens", "Self-Play"):
+        rows += [[f"{method} (paper)"] + PAPER_TABLE4[method],
+                 [f"{method} (ours)"] + [cell(table4[method][o]) for o in opponents + ["min"]]]
+    t4 = markdown_table(["reward achieved"] + opponents + ["min"], rows)
+    win_rows = [[method] + [f"{100 * table4[method][o]['win_rate']:.1f} ({100 * table4[method][o]['win_ci'][0]:.1f}-"
+                            f"{100 * table4[method][o]['win_ci'][1]:.1f})" for o in opponents]
+                for method in ("HASP", "Random-Ens", "Self-Play")]
+    wins = markdown_table(["win rate % (95% CI)"] + opponents, win_rows)
+    freq = results["table5"]["expand_left"]
+    n = max(len(freq), len(PAPER_TABLE5))
+    t5 = markdown_table(["sub-policies"] + [str(i + 1) for i in range(n)], [
+        ["paper"] + [f"{p:.2f}" for p in PAPER_TABLE5] + [""] * (n - len(PAPER_TABLE5)),
+        ["ours"] + [f"{p:.2f}" for p in freq] + [""] * (n - len(freq))])
+    flobot_row = table4["HASP"]["FloBot"]
+    games = results["evaluations"]
+    per_pair = next(iter(games.values()))["FloBot"]["games"]
+    return "\n\n".join([
+        "### Table 3: reward of an agent trained against sub-policies 1-3 together, and of the best sub-policy",
+        "Reward = the paper's (+1 win, -1 loss, -0.005 per other tick), mean over games; column j = "
+        "against sub-policy j (`csp_j.pt`).", t3,
+        "### Table 4: reward against the held-out agents and FloBot",
+        f"Mean reward per game, [spread] = standard deviation over training seeds; {per_pair} games per "
+        "agent and opponent, seats alternated, the same seeded maps for every agent.", t4,
+        "Win rates, pooled over seeds, with 95% Wilson intervals:", wins,
+        f"**HASP against FloBot: {100 * flobot_row['win_rate']:.1f}% wins (95% CI {100 * flobot_row['win_ci'][0]:.1f}-"
+        f"{100 * flobot_row['win_ci'][1]:.1f}%, {flobot_row['games']} games); paper: {100 * PAPER_FLOBOT_WIN_RATE:.0f}%.**",
+        "### Table 5: how often HASP picks each sub-policy against `expand_left`",
+        "Sub-policy k is `csp_{k-1}.pt` (1 = the achievement-seeded sub-policy); mean over HASP seeds.", t5]) + "\n"
+
+
+def probe_observations(subs: list, cfg: GeneralsConfig, max_ticks: int) -> np.ndarray:
+    """A fixed, seeded set of game states: games between randomly chosen sub-policies, with
+    seat 0's observation taken at spread-out ticks. Returns (probe_states, C, H, W) int16."""
+    rng = np.random.default_rng(cfg.seed)
+    bank = hasp.SubPolicyBank(subs)
+    env = generals_env.GeneralsEnv(cfg.probe_states, max_ticks=max_ticks, seed=cfg.seed)
+    obs, info = env.reset()
+    take_at = rng.integers(20, 150, size=cfg.probe_states)
+    probes = np.zeros((cfg.probe_states, *obs.shape[2:]), dtype=obs.dtype)
+    torch.manual_seed(cfg.seed)
+    for tick in range(int(take_at.max()) + 1):
+        hit = take_at == tick
+        probes[hit] = obs[hit, 0]
+        choice = rng.integers(len(subs), size=2 * cfg.probe_states)
+        actions = bank.act(obs.reshape(-1, *obs.shape[2:]), info["action_mask"].reshape(2 * cfg.probe_states, -1), choice)
+        obs, _, _, _, info = env.step(actions.reshape(cfg.probe_states, 2))
+    return probes
+
+
+def plot_generals_tsne(path: Path, subs: list, probes: np.ndarray, cfg: GeneralsConfig) -> None:
+    """Each point: one sub-policy's action distributions on one group of probe states."""
+    env = generals_env.GeneralsEnv(len(probes), height=probes.shape[2], width=probes.shape[3])
+    groups = np.array_split(np.arange(len(probes)), cfg.tsne_points)
+    points, labels = [], []
+    with torch.no_grad():
+        for k, net in enumerate(subs):
+            probs = torch.softmax(net.eval()(torch.as_tensor(probes))[0], dim=-1).numpy()
+            for g in groups:
+                points.append(probs[g].reshape(-1))
+                labels.append(k + 1)
+    points, labels = np.array(points), np.array(labels)
+    embedding = TSNE(n_components=2, perplexity=min(10.0, (len(points) - 1) / 3), init="pca",
+                     random_state=cfg.seed).fit_transform(points)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    colours = plt.get_cmap("tab10")
+    for k in range(1, len(subs) + 1):
+        e = embedding[labels == k]
+        ax.scatter(e[:, 0], e[:, 1], s=22, color=colours((k - 1) % 10), label=str(k))
+        for x, y in e:
+            ax.annotate(str(k), (x, y), fontsize=6, ha="center", va="bottom")
+    ax.set_title(f"t-SNE of the generals sub-policies ({cfg.tsne_points} points each: action distributions "
+                 f"on {len(probes) // cfg.tsne_points} probe states)", fontsize=8)
+    ax.legend(title="sub-policy", fontsize=7, title_fontsize=7)
+    ax.set_xticks([]), ax.set_yticks([])
+    fig.tight_layout()
+    ppo.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=130))
+    plt.close(fig)
+    del env
+
+
+def plot_learning_curves(path: Path, run_dir: Path, n_subs: int) -> None:
+    """Training win rate (against the frozen predecessor) and mean true return per PPO iteration."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for i in range(1, n_subs):
+        log = run_dir / "logs" / f"csp_{i}.csv"
+        if not log.is_file():
+            continue
+        with open(log) as f:
+            rows = list(csv.DictReader(f))
+        samples = [int(r["samples"]) for r in rows]
+        axes[0].plot(samples, [float(r["win_rate"]) for r in rows], label=f"csp_{i} vs csp_{i - 1}")
+        axes[1].plot(samples, [float(r["mean_return"]) for r in rows], label=f"csp_{i}")
+    axes[0].set_ylabel("win rate in training games (wins + draws/2)")
+    axes[1].set_ylabel("mean game return (+1 win, -1 loss)")
+    for ax in axes:
+        ax.set_xlabel("training samples")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("Counter Self-Play generations on 12x12 generals", fontsize=10)
+    fig.tight_layout()
+    ppo.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+
+
+def hasp_vs_flobot_gif(path: Path, meta, subs: list, cfg: GeneralsConfig, max_ticks: int) -> dict:
+    """One seeded game of HASP (seat 0) against FloBot (seat 1), every second tick, as a GIF."""
+    env = generals_env.GeneralsEnv(1, max_ticks=min(max_ticks, cfg.gif_ticks), seed=cfg.seed, autoreset=False)
+    torch.manual_seed(cfg.seed)
+    player = hasp.HASPPlayer(meta, hasp.SubPolicyBank(subs), 1, 0, seed=cfg.seed)
+    bot = flobot.FloBotAgent(1, 1)
+    obs, info = env.reset()
+    frames = [env.render_rgb(0)]
+    while info["active"][0]:
+        actions = np.full((1, 2), env.pass_action, dtype=np.int64)
+        player.place(player.act(env, obs, info["action_mask"]), actions)
+        bot.place(bot.act(env, obs, info["action_mask"]), actions)
+        obs, _, terminated, truncated, info = env.step(actions)
+        if env.tick[0] % 2 == 0 or not info["active"][0]:
+            frames.append(env.render_rgb(0))
+    generals_env.save_gif(frames, str(path), fps=12)
+    return dict(winner=int(info["winner"][0]), ticks=int(info["episode_ticks"][0]))
+
+
+def run_generals(argv: list[str]) -> None:
+    cfg = ppo.parse_config(GeneralsConfig, argv, "Tables 3-5, the t-SNE figure, learning curves and a GIF for generals.")
+    if cfg.probe_states < cfg.tsne_points or cfg.tsne_points < 2:
+        raise ValueError("need --tsne-points >= 2 and --probe-states >= --tsne-points")
+    run_dir = Path(cfg.run_dir)
+    csp_results = read_json(run_dir / "csp_results.json", "python csp.py --game generals")
+    results = read_json(run_dir / "results.json", "python hasp.py --game generals")
+    subs, _, csp_config = hasp.load_generals_artefacts(run_dir)
+    text = generals_tables(csp_results, results)
+    ppo.atomic_write(run_dir / "tables.md", lambda f: f.write(text.encode()))
+    probes = probe_observations(subs, cfg, csp_config["max_ticks"])
+    plot_generals_tsne(run_dir / "tsne.png", subs, probes, cfg)
+    plot_learning_curves(run_dir / "learning_curves.png", run_dir, len(subs))
+    meta = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")[0]
+    game = hasp_vs_flobot_gif(run_dir / "hasp_vs_flobot.gif", meta, subs, cfg, csp_config["max_ticks"])
+    print(text)
+    outcome = {0: "HASP won", 1: "FloBot won", -1: "a draw"}[game["winner"]]
+    print(f"GIF game: {outcome} after {game['ticks']} ticks")
+    print(f"wrote {run_dir / 'tables.md'}, tsne.png, learning_curves.png, hasp_vs_flobot.gif in {run_dir}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    return ppo.run_games(argv, {"rps": run_rps, "generals": None}, "Tables and figures of the paper.")
+    return ppo.run_games(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.")
 
 
 if __name__ == "__main__":

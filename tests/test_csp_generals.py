@@ -91,9 +91,8 @@ def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
         csp.load_demonstrations(path)
 
 
-def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(tmp_path):
-    run_dir = tmp_path / "run"
-    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_generals_run):
+    run_dir = quick_generals_run
     names = ["bc", "csp_0", "csp_1", "csp_2", "csp_3", "heldout_expand_left", "heldout_expand_right",
              "heldout_expand_more", "selfplay_0", "vs_csp123"]
     cfg = csp.GeneralsConfig(quick=True, progress=False).resolved()

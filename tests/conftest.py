@@ -1,0 +1,11 @@
+import pytest
+
+import csp
+
+
+@pytest.fixture(scope="session")
+def quick_generals_run(tmp_path_factory):
+    """The generals pipeline of csp.py with --quick budgets, run once for the whole session."""
+    run_dir = tmp_path_factory.mktemp("generals_quick")
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    return run_dir

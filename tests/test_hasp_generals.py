@@ -1,0 +1,100 @@
+"""HASP for generals (hasp.py) and the generals figures (plots.py), on the --quick artefacts."""
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import generals_env as ge
+import hasp
+import plots
+import ppo
+
+
+class FixedLogits(nn.Module):
+    """A stand-in sub-policy: pass (prefer_pass) or never pass; counts the rows it is run on."""
+
+    def __init__(self, prefer_pass: bool):
+        super().__init__()
+        self.prefer_pass, self.rows_seen = prefer_pass, 0
+
+    def forward(self, obs):
+        self.rows_seen += len(obs)
+        logits = torch.zeros(len(obs), obs.shape[2] * obs.shape[3] * 8 + 1)
+        logits[:, -1] = 100.0 if self.prefer_pass else -100.0
+        return logits, torch.zeros(len(obs))
+
+
+def test_bank_runs_each_sub_policy_only_on_the_samples_that_chose_it():
+    nets = [FixedLogits(True), FixedLogits(False)]
+    bank = hasp.SubPolicyBank(nets)
+    env = ge.GeneralsEnv(16, seed=0)
+    obs, info = env.reset()
+    for _ in range(30):   # some armies to move
+        obs, _, _, _, info = env.step(np.full((16, 2), env.pass_action))
+    choice = np.arange(32) % 2
+    actions = bank.act(obs.reshape(32, *obs.shape[2:]), info["action_mask"].reshape(32, -1), choice)
+    assert (actions[choice == 0] == env.pass_action).all()
+    assert (actions[choice == 1] != env.pass_action).all()
+    assert info["action_mask"].reshape(32, -1)[np.arange(32), actions].all()
+    assert nets[0].rows_seen == 16 and nets[1].rows_seen == 16
+
+
+def test_hasp_env_has_the_engine_interface_over_sub_policy_choices():
+    env = hasp.HASPEnv(ge.GeneralsEnv(4, seed=1), hasp.SubPolicyBank([FixedLogits(True), FixedLogits(False)]))
+    obs, info = env.reset(seed=1)
+    assert obs.shape == (4, 2, ge.N_CHANNELS, 12, 12) and info["action_mask"].shape == (4, 2, 2)
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(np.zeros((4, 2), dtype=np.int64))
+    owned_army = (env.env.army * (env.env.owner >= 0)).sum(axis=(1, 2))
+    assert env.env.tick.tolist() == [3] * 4 and (owned_army == 2 * 2).all()  # both passed: only growth
+    with pytest.raises(ValueError, match="sub-policy indices"):
+        env.step(np.full((4, 2), 2))
+
+
+@pytest.mark.parametrize("side", [6, 12])
+def test_meta_policy_shapes(side):
+    meta = hasp.MetaPolicy(ge.N_CHANNELS, 5, channels=8)
+    logits, value = meta(torch.zeros(3, ge.N_CHANNELS, side, side, dtype=torch.int16))
+    assert logits.shape == (3, 5) and value.shape == (3,)
+
+
+def test_random_ensemble_picks_uniformly():
+    bank = hasp.SubPolicyBank([FixedLogits(True), FixedLogits(False), FixedLogits(True)])
+    env = ge.GeneralsEnv(64, seed=2)
+    obs, info = env.reset()
+    player = hasp.HASPPlayer(None, bank, 64, 0, seed=0)
+    for _ in range(50):
+        player.act(env, obs, info["action_mask"])
+    share = player.choices / player.choices.sum()
+    assert np.abs(share - 1 / 3).max() < 0.03
+
+
+def test_hasp_and_plots_on_quick_artefacts(quick_generals_run):
+    run_dir = quick_generals_run
+    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
+    assert meta.kwargs["n_options"] == 4 and metadata["iterations"] == 2
+    results = json.loads((run_dir / "results.json").read_text())
+    assert set(results["table4"]) == {"HASP", "Random-Ens", "Self-Play"}
+    for method, rows in results["table4"].items():
+        assert set(rows) == {"expand_left", "expand_right", "expand_more", "FloBot", "min"}
+        assert 0 <= rows["FloBot"]["win_rate"] <= 1 and rows["FloBot"]["games"] == 8 * (method != "Random-Ens" or 1)
+    assert len(results["table5"]["expand_left"]) == 4 and abs(sum(results["table5"]["expand_left"]) - 1) < 1e-9
+    # --eval-only reuses the checkpoint and gives the same evaluation (same seeds, same maps).
+    before = (run_dir / "hasp_0.pt").stat().st_mtime_ns
+    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--eval-only", "--run-dir", str(run_dir)]) == 0
+    assert (run_dir / "hasp_0.pt").stat().st_mtime_ns == before
+    assert json.loads((run_dir / "results.json").read_text())["table4"] == results["table4"]
+    assert plots.main(["--game", "generals", "--run-dir", str(run_dir), "--probe-states", "16",
+                       "--tsne-points", "4", "--gif-ticks", "40"]) == 0
+    tables = (run_dir / "tables.md").read_text()
+    assert "Table 3" in tables and "Table 4" in tables and "Table 5" in tables and "paper: 77%" in tables
+    for name in ("tsne.png", "learning_curves.png", "hasp_vs_flobot.gif"):
+        assert (run_dir / name).stat().st_size > 1000
+
+
+def test_missing_artefacts_give_a_clear_error(tmp_path, capsys):
+    assert hasp.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 1
+    assert "csp.py --game generals" in capsys.readouterr().err
