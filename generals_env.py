@@ -421,12 +421,6 @@ def _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask):
             x[9, i] = not v
             x[10, i] = k == GENERAL and o == p
             x[11, i] = v and k == GENERAL and o != p
-            x[12, i] = own_total
-            x[13, i] = enemy_total
-            x[14, i] = own_land
-            x[15, i] = enemy_land
-            x[16, i] = phase
-            x[17, i] = moves_first
             movable = o == p and army[e, i] >= 2
             r, c = i // W, i % W
             for d in range(4):
@@ -435,6 +429,13 @@ def _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask):
                 ok = movable and 0 <= rr < H and 0 <= cc < W and kind[e, rr * W + cc] != MOUNTAIN
                 mask[e, p, i * 8 + 2 * d] = ok
                 mask[e, p, i * 8 + 2 * d + 1] = ok
+        # the public numbers and the tick phase are constant planes: filled in one go
+        x[12, :] = own_total
+        x[13, :] = enemy_total
+        x[14, :] = own_land
+        x[15, :] = enemy_land
+        x[16, :] = phase
+        x[17, :] = moves_first
         mask[e, p, N * 8] = True
 
 
