@@ -151,6 +151,8 @@ class GeneralsConfig:
     demo_random_games: int = field(default=100, metadata={"help": "FloBot vs random-mover demonstration games (FloBot's seat recorded)"})
     bc_epochs: int = field(default=4, metadata={"help": "behavioural cloning epochs"})
     bc_lr: float = field(default=1e-3, metadata={"help": "behavioural cloning learning rate"})
+    bc_value_coef: float = field(default=0.0, metadata={
+        "help": "weight of fitting the value head to FloBot's returns during BC (0: policy only)"})
     n_envs: int = field(default=32, metadata={"help": "games per PPO rollout step"})
     n_steps: int = field(default=64, metadata={"help": "PPO rollout steps per game"})
     iterations: int = field(default=30, metadata={"help": "PPO iterations per policy (every policy gets the same)"})
@@ -158,6 +160,7 @@ class GeneralsConfig:
     ent_coef: float = field(default=0.003, metadata={"help": "PPO entropy bonus"})
     n_subpolicies: int = field(default=6, metadata={"help": "CSP generations after the seed sub-policy (the paper: 6)"})
     step_penalty: float = field(default=0.005, metadata={"help": "the paper's reward per tick that ends no game"})
+    gamma: float = field(default=0.995, metadata={"help": "discount (PPO, and the value targets of the BC warm start)"})
     achievement_coef: float = field(default=0.02, metadata={"help": "achievement bonus per tile gained in the rewarded area"})
     selfplay_seeds: int = field(default=3, metadata={"help": "self-play baseline runs"})
     selfplay_bc_weight: float = field(default=0.2, metadata={"help": "share of self-play games against the FloBot imitator"})
@@ -314,14 +317,25 @@ def describe(result: dict) -> str:
 
 # --------------------------------------------------------------------------- demonstrations and BC
 
-DEMO_KEYS = ("kind", "owner", "army", "tick", "actions", "expert")
+DEMO_KEYS = ("kind", "owner", "army", "tick", "actions", "expert", "returns")
+
+
+def discounted_returns(ticks_left: np.ndarray, last_reward: np.ndarray, step_penalty: float,
+                       gamma: float) -> np.ndarray:
+    """The paper's discounted return from a tick with ``ticks_left`` rewards still to come:
+    -step_penalty on each but the last, ``last_reward`` (+-1 at a capture, else -step_penalty)
+    on the last. Arrays broadcast."""
+    n = ticks_left.astype(np.float64)
+    return -step_penalty * (1 - gamma ** (n - 1)) / (1 - gamma) + gamma ** (n - 1) * last_reward
 
 
 def collect_demonstrations(cfg: GeneralsConfig) -> dict:
     """FloBot's games, one record per tick of every running game: the state before the tick
-    (kind, owner, army (M, H, W), tick (M,)), both seats' executed actions (M, 2) (pass included)
-    and which seats FloBot played (M, 2) bool. FloBot vs FloBot records both seats; FloBot vs the
-    random mover records FloBot's seat, which alternates between games."""
+    (kind, owner, army (M, H, W), tick (M,)), both seats' executed actions (M, 2) (pass included),
+    which seats FloBot played (M, 2) bool, and each seat's discounted return from that tick on
+    (M, 2) float32 (the paper's reward, ``cfg.gamma``), the value targets of the warm start.
+    FloBot vs FloBot records both seats; FloBot vs the random mover records FloBot's seat, which
+    alternates between games."""
     parts = {k: [] for k in DEMO_KEYS}
     plan = [("flobot", cfg.demo_games), ("random", cfg.demo_random_games)]
     bar = tqdm(total=sum(n for _, n in plan), desc="demonstrations", disable=not cfg.progress, leave=False)
@@ -338,6 +352,7 @@ def collect_demonstrations(cfg: GeneralsConfig) -> dict:
                            flobot.RandomAgent(n, (1 - flo_seat)[:, None], seed=cfg.seed + first)]
                 expert = np.stack([flo_seat == 0, flo_seat == 1], axis=1)
             obs, info = env.reset()
+            game_of_record, length, last_reward = [], np.zeros(n, dtype=np.int64), np.zeros((n, 2))
             while info["active"].any():
                 active = info["active"]
                 actions = np.full((n, 2), env.pass_action, dtype=np.int64)
@@ -347,8 +362,16 @@ def collect_demonstrations(cfg: GeneralsConfig) -> dict:
                 for key, value in (("kind", env.kind), ("owner", env.owner), ("army", env.army),
                                    ("tick", env.tick), ("actions", actions), ("expert", expert)):
                     parts[key].append(np.array(value[games]))
-                obs, _, terminated, truncated, info = env.step(actions)
-                bar.update(int((terminated | truncated).sum()))
+                game_of_record.append(games)
+                obs, reward, terminated, truncated, info = env.step(actions)
+                ended = terminated | truncated
+                length[ended] = info["episode_ticks"][ended]
+                last_reward[ended] = np.where(terminated[ended, None], reward[ended], -cfg.step_penalty)
+                bar.update(int(ended.sum()))
+            game = np.concatenate(game_of_record)
+            ticks_left = (length[game] - np.concatenate(parts["tick"][-len(game_of_record):]))[:, None]
+            parts["returns"].append(discounted_returns(ticks_left, last_reward[game], cfg.step_penalty,
+                                                       cfg.gamma).astype(np.float32))
     bar.close()
     return {k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()}
 
@@ -372,9 +395,10 @@ def load_demonstrations(path: Path) -> tuple[dict, dict]:
     return demos, key
 
 
-def expert_samples(demos: dict, chunk: int = 512) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The observations (M, C, H, W) int16, masks (M, A) and actions (M,) of every FloBot seat,
-    rebuilt from the recorded states by the engine (so the dataset file stays compact)."""
+def expert_samples(demos: dict, chunk: int = 512) -> tuple[torch.Tensor, ...]:
+    """The observations (M, C, H, W) int16, masks (M, A), actions (M,) and returns (M,) of every
+    FloBot seat, observations rebuilt from the recorded states by the engine (so the dataset
+    file stays compact)."""
     kind, owner, army, tick = (demos[k].numpy() for k in ("kind", "owner", "army", "tick"))
     H, W = kind.shape[1:]
     obs_parts, mask_parts = [], []
@@ -385,8 +409,9 @@ def expert_samples(demos: dict, chunk: int = 512) -> tuple[torch.Tensor, torch.T
         expert = demos["expert"][start:stop].numpy()
         obs_parts.append(obs[expert])
         mask_parts.append(info["action_mask"][expert])
-    actions = demos["actions"][demos["expert"]]
-    return torch.from_numpy(np.concatenate(obs_parts)), torch.from_numpy(np.concatenate(mask_parts)), actions
+    expert = demos["expert"]
+    return (torch.from_numpy(np.concatenate(obs_parts)), torch.from_numpy(np.concatenate(mask_parts)),
+            demos["actions"][expert], demos["returns"][expert])
 
 
 def new_conv_policy(cfg: GeneralsConfig, seed: int) -> ppo.ConvPolicy:
@@ -404,7 +429,7 @@ def train_generals_policy(cfg: GeneralsConfig, start: nn.Module, seed: int, desc
     net = copy.deepcopy(start)
     iterations = iterations or cfg.iterations
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=0.995)
+                            lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed)
     seats, opponents = ((0, 1), {}) if opponent is None else ((0,), {1: opponent})
     reward_fn = GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0)
@@ -446,7 +471,8 @@ def run_generals(argv: list[str]) -> None:
         return result
 
     # 1. demonstrations
-    demo_path, demo_key = run_dir / "demos.pt", {k: key[k] for k in ("seed", "max_ticks", "demo_games", "demo_random_games")}
+    demo_path, demo_key = run_dir / "demos.pt", {k: key[k] for k in ("seed", "max_ticks", "demo_games", "demo_random_games",
+                                                                           "step_penalty", "gamma")}
     demos = None
     if demo_path.exists() and not cfg.force:
         demos, stored = load_demonstrations(demo_path)
@@ -465,28 +491,29 @@ def run_generals(argv: list[str]) -> None:
 
     # 2. behavioural cloning
     def build_bc():
-        obs, mask, actions = expert_samples(demos)
+        obs, mask, actions, returns = expert_samples(demos)
         net = new_conv_policy(cfg, cfg.seed)
         t0 = time.perf_counter()
-        metrics = ppo.imitate(net, obs, mask, actions, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
+        metrics = ppo.imitate(net, obs, mask, actions, value_targets=returns if cfg.bc_value_coef else None,
+                              vf_coef=cfg.bc_value_coef, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
                               device=cfg.device, desc="behavioural cloning", progress=cfg.progress)
         pass_share = float((actions == generals_env.pass_action(*obs.shape[2:])).float().mean())
         return net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed, samples=len(actions),
                                pass_share=pass_share, seconds=time.perf_counter() - t0, metrics=metrics)
-    bc, rebuilt = cached_stage(run_dir / "bc.pt", key, cfg.force, build_bc)
+    bc, bc_rebuilt = cached_stage(run_dir / "bc.pt", key, cfg.force, build_bc)
     bc_meta = ppo.load_checkpoint(run_dir / "bc.pt")[1]
     print(f"bc: held-out action accuracy {bc_meta['metrics']['val_accuracy']:.1%} on {bc_meta['samples']} "
           f"samples ({bc_meta['pass_share']:.0%} of FloBot's actions are passes)")
     results["bc"] = dict(bc_meta["metrics"], samples=bc_meta["samples"], pass_share=bc_meta["pass_share"])
-    if rebuilt or "bc_vs_flobot" not in results.get("evaluations", {}):
+    if bc_rebuilt or "bc_vs_flobot" not in results.get("evaluations", {}):
         evaluate("bc_vs_flobot", agent_factory("net", bc, cfg.device), agent_factory("flobot"), "bc vs FloBot")
         evaluate("bc_vs_random", agent_factory("net", bc, cfg.device), agent_factory("random", seed=cfg.seed),
                  "bc vs random mover")
 
     # 3-4. the seed sub-policy, then Counter Self-Play
-    previous, rebuilt = cached_stage(run_dir / "csp_0.pt", key, cfg.force or rebuilt, lambda: train_generals_policy(
+    # every later stage starts from the BC weights, so a new BC invalidates all of them
+    previous, chain_rebuilt = cached_stage(run_dir / "csp_0.pt", key, cfg.force or bc_rebuilt, lambda: train_generals_policy(
         cfg, bc, cfg.seed, "csp_0: self-play + top-half achievement", logs / "csp_0.csv", region="top"))
-    chain_rebuilt = rebuilt
     for i in range(1, cfg.n_subpolicies + 1):
         against = previous
         net, chain_rebuilt = cached_stage(run_dir / f"csp_{i}.pt", key, cfg.force or chain_rebuilt,
@@ -499,7 +526,7 @@ def run_generals(argv: list[str]) -> None:
 
     # 5. held-out test agents
     for name, region in (("expand_left", "left"), ("expand_right", "right"), ("expand_more", "all")):
-        cached_stage(run_dir / f"heldout_{name}.pt", key, cfg.force or rebuilt, lambda: train_generals_policy(
+        cached_stage(run_dir / f"heldout_{name}.pt", key, cfg.force or bc_rebuilt, lambda: train_generals_policy(
             cfg, bc, cfg.seed + 100 + REGIONS.index(region), f"{name}: self-play + achievement",
             logs / f"heldout_{name}.csv", region=region))
 
@@ -517,7 +544,7 @@ def run_generals(argv: list[str]) -> None:
                                                       logs / f"selfplay_{k}_round{r}.csv", opponent=pool)
                 total += metadata["samples"]
             return net, dict(metadata, rounds=rounds, samples=total, seconds=time.perf_counter() - t0)
-        cached_stage(run_dir / f"selfplay_{k}.pt", key, cfg.force or rebuilt, build_selfplay)
+        cached_stage(run_dir / f"selfplay_{k}.pt", key, cfg.force or bc_rebuilt, build_selfplay)
 
     # 7. Table 3: one agent trained against sub-policies 1-3 together
     subs = {i: ppo.load_checkpoint(run_dir / f"csp_{i}.pt")[0] for i in range(cfg.n_subpolicies + 1)}

@@ -431,18 +431,24 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
 
 
 def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, actions: torch.Tensor, *,
+            value_targets: torch.Tensor | None = None, vf_coef: float = 0.5,
             epochs: int = 10, batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.1,
             seed: int = 0, device: str = "cpu", desc: str = "imitate", progress: bool = True) -> dict:
     """Behavioural cloning: minimise cross-entropy of the masked policy on expert actions.
 
     obs (M, *obs_shape), action_mask (M, A) bool, actions (M,) long (each legal under its mask).
-    A seeded ``val_fraction`` of the samples is held out. Returns dict(train_loss,
-    val_loss, val_accuracy) measured after the last epoch (val_* NaN when nothing is held out).
+    With ``value_targets`` (M,) (the expert's discounted returns), the value head is fitted to
+    them too (``vf_coef`` x mean squared error), so that PPO starts from the clone with a critic
+    that already knows the game instead of advantages that are pure noise.
+    A seeded ``val_fraction`` of the samples is held out. Returns dict(train_loss, val_loss,
+    val_accuracy, val_value_mse) measured after the last epoch (val_* NaN when nothing is held out).
     """
     M = len(actions)
     if not (len(obs) == len(action_mask) == M) or M == 0:
         raise ValueError(f"imitate needs equally many observations, masks and actions, got "
                          f"{len(obs)}, {len(action_mask)}, {M}")
+    if value_targets is not None and value_targets.shape != (M,):
+        raise ValueError(f"imitate: value_targets must have shape ({M},), got {tuple(value_targets.shape)}")
     if not action_mask.gather(1, actions.long()[:, None]).all():
         raise ValueError("imitate: some expert actions are illegal under their action mask")
     generator = torch.Generator().manual_seed(seed)
@@ -453,28 +459,34 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     net.to(device).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
 
-    def loss_and_hits(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def losses(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Summed cross-entropy, correct predictions and summed squared value error over idx."""
         o, m, a = obs[idx].to(device), action_mask[idx].to(device), actions[idx].to(device).long()
-        log_probs = masked_log_probs(net(o)[0], m)
-        return F.nll_loss(log_probs, a, reduction="sum"), (log_probs.argmax(-1) == a).sum()
+        logits, value = net(o)
+        log_probs = masked_log_probs(logits, m)
+        value_se = (torch.zeros((), device=device) if value_targets is None
+                    else ((value - value_targets[idx].to(device)) ** 2).sum())
+        return F.nll_loss(log_probs, a, reduction="sum"), (log_probs.argmax(-1) == a).sum(), value_se
 
     train_loss = float("nan")
     for _ in tqdm(range(epochs), desc=desc, disable=not progress, leave=False):
         total = 0.0
         for mb in train_idx[torch.randperm(len(train_idx), generator=generator)].split(batch_size):
-            loss, _ = loss_and_hits(mb)
+            loss, _, value_se = losses(mb)
             optimizer.zero_grad()
-            (loss / len(mb)).backward()
+            ((loss + vf_coef * value_se) / len(mb)).backward()
             optimizer.step()
             total += loss.item()
         train_loss = total / max(len(train_idx), 1)
-    val_loss = val_accuracy = float("nan")
+    val_loss = val_accuracy = val_value_mse = float("nan")
     if n_val:
         with torch.no_grad():
-            sums = [loss_and_hits(mb) for mb in val_idx.split(batch_size)]
+            sums = [losses(mb) for mb in val_idx.split(batch_size)]
         val_loss = sum(s[0].item() for s in sums) / n_val
         val_accuracy = sum(s[1].item() for s in sums) / n_val
-    return dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy)
+        if value_targets is not None:
+            val_value_mse = sum(s[2].item() for s in sums) / n_val
+    return dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy, val_value_mse=val_value_mse)
 
 
 # --------------------------------------------------------------------------- files and checkpoints

@@ -63,6 +63,22 @@ def test_play_games_alternates_seats_and_counts_the_papers_reward():
     assert np.allclose(weak["rewards"], -1 - 0.005 * (np.array(weak["ticks"]) - 1))
 
 
+def test_discounted_returns_match_a_plain_sum():
+    for n, last in ((1, 1.0), (5, -1.0), (40, -0.005)):
+        rewards = [-0.005] * (n - 1) + [last]
+        expected = sum(0.99 ** k * r for k, r in enumerate(rewards))
+        assert np.isclose(csp.discounted_returns(np.array(n), np.array(last), 0.005, 0.99), expected)
+
+
+def test_demonstration_value_targets_are_the_games_returns():
+    cfg = csp.GeneralsConfig(demo_games=1, demo_random_games=0, max_ticks=400, gamma=0.99, progress=False)
+    demos = csp.collect_demonstrations(cfg)
+    returns = demos["returns"].numpy()
+    assert (np.diff(demos["tick"].numpy()) == 1).all()          # one game, tick by tick
+    assert sorted(returns[-1].round(6).tolist()) == [-1.0, 1.0]  # FloBot captured FloBot
+    assert np.allclose(returns[:-1], -0.005 + 0.99 * returns[1:], atol=1e-5)
+
+
 def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
     cfg = csp.GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False)
     demos = csp.collect_demonstrations(cfg)
@@ -72,9 +88,10 @@ def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
     early = (demos["tick"] < 24)[:, None] & demos["expert"]
     assert (demos["actions"][early] == ge.pass_action(12, 12)).all()
     assert (demos["actions"][~early & demos["expert"]] != ge.pass_action(12, 12)).any()
-    obs, mask, actions = csp.expert_samples(demos, chunk=37)
-    assert len(obs) == len(actions) == int(demos["expert"].sum()) and obs.shape[1:] == (ge.N_CHANNELS, 12, 12)
-    assert mask.gather(1, actions[:, None]).all()
+    obs, mask, actions, returns = csp.expert_samples(demos, chunk=37)
+    assert len(obs) == len(actions) == len(returns) == int(demos["expert"].sum())
+    assert obs.shape[1:] == (ge.N_CHANNELS, 12, 12) and mask.gather(1, actions[:, None]).all()
+
     # Replaying the first game's recorded states gives the same planes as a direct observation.
     env = ge.GeneralsEnv(1, seed=0)
     i = int(np.flatnonzero(demos["tick"].numpy() == 30)[0])

@@ -179,6 +179,24 @@ def test_imitate_clones_counter():
         ppo.imitate(net, seat_obs, torch.zeros_like(mask), actions, progress=False)
 
 
+def test_imitate_fits_value_targets():
+    """The value head learns a known function of the observation (the own turn-1 move)."""
+    torch.manual_seed(0)
+    env = rps_env.RPSEnv(3000)
+    env.reset()
+    obs, *_ = env.step(np.random.default_rng(0).integers(0, 3, (3000, 2)))
+    seat_obs = torch.as_tensor(obs[:, 0])
+    targets = seat_obs[:, 2:5].argmax(1).float() - 1.0       # -1, 0, +1 for rock, paper, scissors
+    mask = torch.ones(3000, 3, dtype=torch.bool)
+    actions = torch.zeros(3000, dtype=torch.long)
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, hidden=32)
+    metrics = ppo.imitate(net, seat_obs, mask, actions, value_targets=targets, epochs=20, lr=3e-3,
+                          progress=False)
+    assert metrics["val_value_mse"] < 0.01
+    with pytest.raises(ValueError, match="value_targets"):
+        ppo.imitate(net, seat_obs, mask, actions, value_targets=targets[:10], progress=False)
+
+
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
     nets = [ppo.MLPPolicy(rps_env.OBS_DIM, 3, hidden=16), ppo.ConvPolicy(4, channels=8, n_head=2),
