@@ -148,7 +148,8 @@ class GeneralsConfig:
     n_shared: int = field(default=3, metadata={"help": "conv layers shared by policy and value (the paper: 3)"})
     n_head: int = field(default=2, metadata={"help": "conv layers of each head"})
     demo_games: int = field(default=300, metadata={"help": "FloBot vs FloBot demonstration games (both seats recorded)"})
-    demo_random_games: int = field(default=100, metadata={"help": "FloBot vs random-mover demonstration games (FloBot's seat recorded)"})
+    demo_random_games: int = field(default=100, metadata={
+        "help": "FloBot vs random-mover demonstration games (FloBot's seat recorded)"})
     bc_epochs: int = field(default=4, metadata={"help": "behavioural cloning epochs"})
     bc_lr: float = field(default=1e-3, metadata={"help": "behavioural cloning learning rate"})
     bc_value_coef: float = field(default=0.0, metadata={
@@ -184,10 +185,16 @@ class GeneralsConfig:
                                       demo_random_games=round(cfg.demo_random_games * cfg.scale))
         return cfg
 
-    def training_key(self) -> dict:
-        """The fields that decide what is trained (not where, how fast, or how it is evaluated)."""
-        return {k: v for k, v in dataclasses.asdict(self).items()
-                if k not in ("run_dir", "device", "threads", "force", "progress", "eval_games", "quick", "scale")}
+    def stage_key(self, fields: tuple) -> dict:
+        """The config fields a stage's result depends on: a stored result with the same key is kept."""
+        return {name: getattr(self, name) for name in fields}
+
+
+# What each stage depends on: a rerun with other values of the other fields keeps that stage.
+DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma")
+BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "bc_epochs", "bc_lr", "bc_value_coef")
+PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "lr", "ent_coef", "achievement_coef")
+SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
 # --------------------------------------------------------------------------- rewards
@@ -453,7 +460,7 @@ def run_generals(argv: list[str]) -> None:
         raise ValueError("need --n-subpolicies >= 3 (Table 3 uses sub-policies 1-3), --iterations >= 1, "
                          "--eval-games >= 2 and --demo-games >= 1")
     torch.set_num_threads(cfg.threads)
-    run_dir, key = Path(cfg.run_dir), cfg.training_key()
+    run_dir, key = Path(cfg.run_dir), cfg.stage_key(PPO_FIELDS)
     logs = run_dir / "logs"
     results_path = run_dir / "csp_results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() and not cfg.force else {}
@@ -471,8 +478,7 @@ def run_generals(argv: list[str]) -> None:
         return result
 
     # 1. demonstrations
-    demo_path, demo_key = run_dir / "demos.pt", {k: key[k] for k in ("seed", "max_ticks", "demo_games", "demo_random_games",
-                                                                           "step_penalty", "gamma")}
+    demo_path, demo_key = run_dir / "demos.pt", cfg.stage_key(DEMO_FIELDS)
     demos = None
     if demo_path.exists() and not cfg.force:
         demos, stored = load_demonstrations(demo_path)
@@ -500,7 +506,7 @@ def run_generals(argv: list[str]) -> None:
         pass_share = float((actions == generals_env.pass_action(*obs.shape[2:])).float().mean())
         return net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed, samples=len(actions),
                                pass_share=pass_share, seconds=time.perf_counter() - t0, metrics=metrics)
-    bc, bc_rebuilt = cached_stage(run_dir / "bc.pt", key, cfg.force, build_bc)
+    bc, bc_rebuilt = cached_stage(run_dir / "bc.pt", cfg.stage_key(BC_FIELDS), cfg.force, build_bc)
     bc_meta = ppo.load_checkpoint(run_dir / "bc.pt")[1]
     print(f"bc: held-out action accuracy {bc_meta['metrics']['val_accuracy']:.1%} on {bc_meta['samples']} "
           f"samples ({bc_meta['pass_share']:.0%} of FloBot's actions are passes)")
@@ -544,13 +550,16 @@ def run_generals(argv: list[str]) -> None:
                                                       logs / f"selfplay_{k}_round{r}.csv", opponent=pool)
                 total += metadata["samples"]
             return net, dict(metadata, rounds=rounds, samples=total, seconds=time.perf_counter() - t0)
-        cached_stage(run_dir / f"selfplay_{k}.pt", key, cfg.force or bc_rebuilt, build_selfplay)
+        cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or bc_rebuilt,
+                     build_selfplay)
 
     # 7. Table 3: one agent trained against sub-policies 1-3 together
     subs = {i: ppo.load_checkpoint(run_dir / f"csp_{i}.pt")[0] for i in range(cfg.n_subpolicies + 1)}
-    trained_vs_all, rebuilt_t3 = cached_stage(run_dir / "vs_csp123.pt", key, cfg.force or chain_rebuilt, lambda: train_generals_policy(
-        cfg, bc, cfg.seed + 300, "trained vs sub-policies 1-3", logs / "vs_csp123.csv",
-        opponent=ppo.PoolAgent([frozen(subs[j], cfg) for j in (1, 2, 3)], [1 / 3] * 3, cfg.n_envs, seed=cfg.seed + 300)))
+    pool_123 = ppo.PoolAgent([frozen(subs[j], cfg) for j in (1, 2, 3)], [1 / 3] * 3, cfg.n_envs, seed=cfg.seed + 300)
+    trained_vs_all, rebuilt_t3 = cached_stage(run_dir / "vs_csp123.pt", key, cfg.force or chain_rebuilt,
+                                              lambda: train_generals_policy(cfg, bc, cfg.seed + 300,
+                                                                            "trained vs sub-policies 1-3",
+                                                                            logs / "vs_csp123.csv", opponent=pool_123))
     if rebuilt_t3 or "table3" not in results:
         table3 = {}
         for j in (1, 2, 3):

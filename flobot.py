@@ -703,7 +703,8 @@ class ScriptedAgent:
     array ``(n_envs, k)`` of engine action indices for the agent's seats, in the order of
     ``seats``; ``active`` (bool ``(n_envs,)``, optional) limits the work to those games and
     gives a pass elsewhere (e.g. games already over in a batch without autoreset).
-    ``agent.place(actions, full)`` writes them into an ``(n_envs, n_players)`` array.  ``agent.reset(env_indices=None)`` forgets per-game state (all games when None).
+    ``agent.place(actions, full)`` writes them into an ``(n_envs, n_players)`` array.
+    ``agent.reset(env_indices=None)`` forgets per-game state (all games when None).
     ``agent.seats`` is the normalised list of per-game seat tuples.
     """
 

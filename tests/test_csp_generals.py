@@ -128,3 +128,11 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
     # A rerun finds every stage done and retrains nothing.
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
     assert all(os.stat(run_dir / f"{n}.pt").st_mtime_ns == t for n, t in mtimes.items())
+
+
+def test_stage_keys_name_real_config_fields_and_nest():
+    names = {f.name for f in csp.dataclasses.fields(csp.GeneralsConfig)}
+    chain = [csp.DEMO_FIELDS, csp.BC_FIELDS, csp.PPO_FIELDS, csp.SELFPLAY_FIELDS]
+    assert all(set(fields) <= names for fields in chain)
+    assert all(set(a) < set(b) for a, b in zip(chain, chain[1:]))   # a later stage depends on the earlier ones
+    assert "eval_games" not in csp.SELFPLAY_FIELDS and "device" not in csp.SELFPLAY_FIELDS
