@@ -316,6 +316,32 @@ def play_games(make_a, make_b, n_games: int, cfg: GeneralsConfig, seed: int, bat
                 mean_ticks=float(lengths.mean()), rewards=rewards.round(4).tolist(), ticks=lengths.tolist())
 
 
+def land_shares(make_player, n_games: int, cfg: GeneralsConfig, seed: int, batch: int = 100) -> dict:
+    """Where an agent expands: the share of its land in each half of the board (left, right,
+    top, bottom), averaged over every tick of self-play games (the agent in both seats)."""
+    H = W = 12
+    halves = {"left": region_mask("left", H, W), "right": region_mask("right", H, W),
+              "top": region_mask("top", H, W), "bottom": ~region_mask("top", H, W)}
+    totals, land_ticks = dict.fromkeys(halves, 0.0), 0.0
+    torch.manual_seed(seed)
+    for first in range(0, n_games, batch):
+        n = min(batch, n_games - first)
+        env = generals_env.GeneralsEnv(n, max_ticks=cfg.max_ticks, seed=seed * 100003 + first, autoreset=False)
+        players = [make_player(n, np.full((n, 1), seat)) for seat in (0, 1)]
+        obs, info = env.reset()
+        while info["active"].any():
+            active = info["active"]
+            actions = np.full((n, 2), env.pass_action, dtype=np.int64)
+            for player in players:
+                player.place(player.act(env, obs, info["action_mask"], active), actions)
+            obs, _, _, _, info = env.step(actions)
+            owned = env.owner[active] >= 0   # both seats are the agent: all owned land is its land
+            land_ticks += owned.sum()
+            for name, mask in halves.items():
+                totals[name] += (owned & mask).sum()
+    return {name: float(total / land_ticks) for name, total in totals.items()}
+
+
 def describe(result: dict) -> str:
     return (f"score {result['score']:.1%} +- {result['score_ci']:.1%} "
             f"(W/D/L {result['wins']}/{result['draws']}/{result['losses']}), "
@@ -530,11 +556,22 @@ def run_generals(argv: list[str]) -> None:
                      agent_factory("net", against, cfg.device), f"csp_{i} vs csp_{i - 1}")
         previous = net
 
-    # 5. held-out test agents
+    # 5. held-out test agents, and where each expands
+    heldout_rebuilt = False
     for name, region in (("expand_left", "left"), ("expand_right", "right"), ("expand_more", "all")):
-        cached_stage(run_dir / f"heldout_{name}.pt", key, cfg.force or bc_rebuilt, lambda: train_generals_policy(
-            cfg, bc, cfg.seed + 100 + REGIONS.index(region), f"{name}: self-play + achievement",
-            logs / f"heldout_{name}.csv", region=region))
+        heldout_rebuilt |= cached_stage(
+            run_dir / f"heldout_{name}.pt", key, cfg.force or bc_rebuilt, lambda: train_generals_policy(
+                cfg, bc, cfg.seed + 100 + REGIONS.index(region), f"{name}: self-play + achievement",
+                logs / f"heldout_{name}.csv", region=region))[1]
+    if heldout_rebuilt or "heldout_land" not in results:
+        results["heldout_land"] = {name: land_shares(agent_factory("net", ppo.load_checkpoint(
+            run_dir / f"heldout_{name}.pt")[0], cfg.device), cfg.eval_games, cfg, seed=cfg.seed + 1)
+            for name in ("expand_left", "expand_right", "expand_more")}
+        results["heldout_land"]["bc"] = land_shares(agent_factory("net", bc, cfg.device), cfg.eval_games, cfg,
+                                                    seed=cfg.seed + 1)
+        save_results()
+    for name, shares in results["heldout_land"].items():
+        print(f"  {name}: land " + ", ".join(f"{half} {share:.0%}" for half, share in shares.items()))
 
     # 6. conventional self-play, with the FloBot imitator in the opponent pool
     rounds = cfg.n_subpolicies + 1  # as many samples as the seed and CSP sub-policies together

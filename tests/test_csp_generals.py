@@ -124,6 +124,8 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
     results = json.loads((run_dir / "csp_results.json").read_text())
     assert {"bc_vs_flobot", "bc_vs_random", "csp_1_vs_csp_0", "csp_3_vs_csp_2"} <= set(results["evaluations"])
     assert set(results["table3"]) == {"1", "2", "3"}
+    for shares in results["heldout_land"].values():
+        assert abs(shares["left"] + shares["right"] - 1) < 1e-9 and abs(shares["top"] + shares["bottom"] - 1) < 1e-9
     assert (run_dir / "logs" / "csp_1.csv").exists()
     # A rerun finds every stage done and retrains nothing.
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0

@@ -68,8 +68,8 @@ def test_rps_pipeline_end_to_end(tmp_path, capsys):
 
 
 def test_cli_errors_are_clean_messages(tmp_path, capsys):
-    assert csp.main(["--game", "generals"]) == 2
-    assert "not implemented yet" in capsys.readouterr().err
+    assert csp.main(["--game", "generals", "--n-subpolicies", "2", "--run-dir", str(tmp_path)]) == 1
+    assert "--n-subpolicies >= 3" in capsys.readouterr().err
     assert hasp.main(["--game", "rps", "--run-dir", str(tmp_path)]) == 1
     assert "run python csp.py --game rps first" in capsys.readouterr().err
     assert plots.main(["--game", "rps", "--run-dir", str(tmp_path)]) == 1
