@@ -214,30 +214,6 @@ class PoolAgent:
         self.assignment[ended] = self.rng.choice(len(self.members), size=int(ended.sum()), p=self.weights)
 
 
-class ScriptedSeat:
-    """One seat played by a scripted agent that reads the game itself (flobot.py's API:
-    ``agent.act(env, obs, action_mask) -> (n_envs, 1)`` actions, built for a single seat).
-
-    It plays every env of ``env`` at once, so it cannot be a PoolAgent member."""
-
-    def __init__(self, agent, env):
-        seats = {s for row in agent.seats for s in row}
-        if agent.k != 1 or len(seats) != 1 or agent.n_envs != env.n_envs:
-            raise ValueError("ScriptedSeat needs an agent built for one seat of every env of env")
-        self.agent, self.env, self.seat = agent, env, seats.pop()
-
-    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        if obs.shape[0] != self.env.n_envs:
-            raise ValueError("ScriptedSeat plays all envs at once; it cannot act on a subset")
-        full_mask = np.zeros((self.env.n_envs, self.env.n_players, action_mask.shape[-1]), dtype=bool)
-        full_mask[:, self.seat] = action_mask.cpu().numpy()
-        actions = self.agent.act(self.env, action_mask=full_mask)[:, 0]
-        return torch.as_tensor(actions, dtype=torch.long, device=obs.device)
-
-    def games_ended(self, ended: np.ndarray) -> None:
-        self.agent.reset(np.flatnonzero(ended))
-
-
 # --------------------------------------------------------------------------- PPO
 
 
