@@ -278,7 +278,6 @@ def probe_observations(subs: list, cfg: GeneralsConfig, max_ticks: int) -> np.nd
 
 def plot_generals_tsne(path: Path, subs: list, probes: np.ndarray, cfg: GeneralsConfig) -> None:
     """Each point: one sub-policy's action distributions on one group of probe states."""
-    env = generals_env.GeneralsEnv(len(probes), height=probes.shape[2], width=probes.shape[3])
     groups = np.array_split(np.arange(len(probes)), cfg.tsne_points)
     points, labels = [], []
     with torch.no_grad():
@@ -304,7 +303,6 @@ def plot_generals_tsne(path: Path, subs: list, probes: np.ndarray, cfg: Generals
     fig.tight_layout()
     ppo.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=130))
     plt.close(fig)
-    del env
 
 
 def plot_learning_curves(path: Path, run_dir: Path, n_subs: int) -> None:
