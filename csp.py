@@ -319,14 +319,14 @@ def play_games(make_a, make_b, n_games: int, cfg: GeneralsConfig, seed: int, bat
 def land_shares(make_player, n_games: int, cfg: GeneralsConfig, seed: int, batch: int = 100) -> dict:
     """Where an agent expands: the share of its land in each half of the board (left, right,
     top, bottom), averaged over every tick of self-play games (the agent in both seats)."""
-    H = W = 12
-    halves = {"left": region_mask("left", H, W), "right": region_mask("right", H, W),
-              "top": region_mask("top", H, W), "bottom": ~region_mask("top", H, W)}
-    totals, land_ticks = dict.fromkeys(halves, 0.0), 0.0
+    totals, land_ticks = dict.fromkeys(("left", "right", "top", "bottom"), 0.0), 0.0
     torch.manual_seed(seed)
     for first in range(0, n_games, batch):
         n = min(batch, n_games - first)
         env = generals_env.GeneralsEnv(n, max_ticks=cfg.max_ticks, seed=seed * 100003 + first, autoreset=False)
+        H, W = env.height, env.width
+        halves = {"left": region_mask("left", H, W), "right": region_mask("right", H, W),
+                  "top": region_mask("top", H, W), "bottom": ~region_mask("top", H, W)}
         players = [make_player(n, np.full((n, 1), seat)) for seat in (0, 1)]
         obs, info = env.reset()
         while info["active"].any():
