@@ -156,13 +156,15 @@ class GeneralsConfig:
         "help": "weight of fitting the value head to FloBot's returns during BC (0: policy only)"})
     n_envs: int = field(default=32, metadata={"help": "games per PPO rollout step"})
     n_steps: int = field(default=64, metadata={"help": "PPO rollout steps per game"})
-    iterations: int = field(default=30, metadata={"help": "PPO iterations per policy (every policy gets the same)"})
+    iterations: int = field(default=80, metadata={"help": "PPO iterations per policy (every policy gets the same)"})
+    update_epochs: int = field(default=2, metadata={
+        "help": "PPO passes over each rollout (2 trains about as well per second as 4, at 1.7x the samples/s)"})
     lr: float = field(default=3e-4, metadata={"help": "PPO Adam learning rate, annealed linearly"})
     ent_coef: float = field(default=0.003, metadata={"help": "PPO entropy bonus"})
     n_subpolicies: int = field(default=6, metadata={"help": "CSP generations after the seed sub-policy (the paper: 6)"})
     step_penalty: float = field(default=0.005, metadata={"help": "the paper's reward per tick that ends no game"})
     gamma: float = field(default=0.995, metadata={"help": "discount (PPO, and the value targets of the BC warm start)"})
-    achievement_coef: float = field(default=0.02, metadata={"help": "achievement bonus per tile gained in the rewarded area"})
+    achievement_coef: float = field(default=0.1, metadata={"help": "achievement bonus per tile gained in the rewarded area"})
     selfplay_seeds: int = field(default=3, metadata={"help": "self-play baseline runs"})
     selfplay_bc_weight: float = field(default=0.2, metadata={"help": "share of self-play games against the FloBot imitator"})
     eval_games: int = field(default=200, metadata={"help": "games per evaluated pair (seats alternated)"})
@@ -193,7 +195,7 @@ class GeneralsConfig:
 # What each stage depends on: a rerun with other values of the other fields keeps that stage.
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma")
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "bc_epochs", "bc_lr", "bc_value_coef")
-PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "lr", "ent_coef", "achievement_coef")
+PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
@@ -276,7 +278,7 @@ def agent_factory(kind: str, net: nn.Module | None = None, device: str = "cpu", 
     return scripted[kind]
 
 
-def play_games(make_a, make_b, n_games: int, cfg: GeneralsConfig, seed: int, batch: int = 100,
+def play_games(make_a, make_b, n_games: int, cfg: GeneralsConfig, seed: int, batch: int = 500,
                desc: str | None = None) -> dict:
     """Play n_games of A against B on seeded 12x12 maps, A in seat 0 in even-numbered games.
 
@@ -316,7 +318,7 @@ def play_games(make_a, make_b, n_games: int, cfg: GeneralsConfig, seed: int, bat
                 mean_ticks=float(lengths.mean()), rewards=rewards.round(4).tolist(), ticks=lengths.tolist())
 
 
-def land_shares(make_player, n_games: int, cfg: GeneralsConfig, seed: int, batch: int = 100) -> dict:
+def land_shares(make_player, n_games: int, cfg: GeneralsConfig, seed: int, batch: int = 500) -> dict:
     """Where an agent expands: the share of its land in each half of the board (left, right,
     top, bottom), averaged over every tick of self-play games (the agent in both seats)."""
     totals, land_ticks = dict.fromkeys(("left", "right", "top", "bottom"), 0.0), 0.0
@@ -462,7 +464,7 @@ def train_generals_policy(cfg: GeneralsConfig, start: nn.Module, seed: int, desc
     net = copy.deepcopy(start)
     iterations = iterations or cfg.iterations
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
+                            update_epochs=cfg.update_epochs, lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed)
     seats, opponents = ((0, 1), {}) if opponent is None else ((0,), {1: opponent})
     reward_fn = GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0)
@@ -573,24 +575,7 @@ def run_generals(argv: list[str]) -> None:
     for name, shares in results["heldout_land"].items():
         print(f"  {name}: land " + ", ".join(f"{half} {share:.0%}" for half, share in shares.items()))
 
-    # 6. conventional self-play, with the FloBot imitator in the opponent pool
-    rounds = cfg.n_subpolicies + 1  # as many samples as the seed and CSP sub-policies together
-    for k in range(cfg.selfplay_seeds):
-        seed = cfg.seed + 200 + k
-
-        def build_selfplay(seed=seed, k=k):
-            net, total, t0 = bc, 0, time.perf_counter()
-            for r in range(rounds):
-                pool = ppo.PoolAgent([frozen(net, cfg), frozen(bc, cfg)],
-                                     [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg.n_envs, seed=seed + r)
-                net, metadata = train_generals_policy(cfg, net, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
-                                                      logs / f"selfplay_{k}_round{r}.csv", opponent=pool)
-                total += metadata["samples"]
-            return net, dict(metadata, rounds=rounds, samples=total, seconds=time.perf_counter() - t0)
-        cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or bc_rebuilt,
-                     build_selfplay)
-
-    # 7. Table 3: one agent trained against sub-policies 1-3 together
+    # 6. Table 3: one agent trained against sub-policies 1-3 together
     subs = {i: ppo.load_checkpoint(run_dir / f"csp_{i}.pt")[0] for i in range(cfg.n_subpolicies + 1)}
     pool_123 = ppo.PoolAgent([frozen(subs[j], cfg) for j in (1, 2, 3)], [1 / 3] * 3, cfg.n_envs, seed=cfg.seed + 300)
     trained_vs_all, rebuilt_t3 = cached_stage(run_dir / "vs_csp123.pt", key, cfg.force or chain_rebuilt,
@@ -609,6 +594,25 @@ def run_generals(argv: list[str]) -> None:
             table3[str(j)] = dict(trained_vs_all=trained["mean_reward"], best_subpolicy=best[best_i],
                                   best_subpolicy_index=best_i)
         results["table3"] = table3
+        save_results()
+
+    # 7. conventional self-play, with the FloBot imitator in the opponent pool (last: the longest stage)
+    rounds = cfg.n_subpolicies + 1  # as many samples as the seed and CSP sub-policies together
+    for k in range(cfg.selfplay_seeds):
+        seed = cfg.seed + 200 + k
+
+        def build_selfplay(seed=seed, k=k):
+            net, total, t0 = bc, 0, time.perf_counter()
+            for r in range(rounds):
+                pool = ppo.PoolAgent([frozen(net, cfg), frozen(bc, cfg)],
+                                     [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg.n_envs, seed=seed + r)
+                net, metadata = train_generals_policy(cfg, net, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
+                                                      logs / f"selfplay_{k}_round{r}.csv", opponent=pool)
+                total += metadata["samples"]
+            return net, dict(metadata, rounds=rounds, samples=total, seconds=time.perf_counter() - t0)
+        cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or bc_rebuilt,
+                     build_selfplay)
+
     results["csp_seconds"] = results.get("csp_seconds", 0.0) + time.perf_counter() - started
     save_results()
     print(f"wrote {results_path}")
