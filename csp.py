@@ -596,22 +596,27 @@ def run_generals(argv: list[str]) -> None:
         results["table3"] = table3
         save_results()
 
-    # 7. conventional self-play, with the FloBot imitator in the opponent pool (last: the longest stage)
+    # 7. conventional self-play, with the FloBot imitator in the opponent pool (last: the longest stage).
+    # Each round is its own checkpoint (selfplay_<k>_round<r>.pt): a killed run loses one round, and
+    # the rounds give the baseline's strength as a function of its training budget (hasp.py).
     rounds = cfg.n_subpolicies + 1  # as many samples as the seed and CSP sub-policies together
     for k in range(cfg.selfplay_seeds):
-        seed = cfg.seed + 200 + k
-
-        def build_selfplay(seed=seed, k=k):
-            net, total, t0 = bc, 0, time.perf_counter()
-            for r in range(rounds):
-                pool = ppo.PoolAgent([frozen(net, cfg), frozen(bc, cfg)],
-                                     [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg.n_envs, seed=seed + r)
-                net, metadata = train_generals_policy(cfg, net, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
-                                                      logs / f"selfplay_{k}_round{r}.csv", opponent=pool)
-                total += metadata["samples"]
-            return net, dict(metadata, rounds=rounds, samples=total, seconds=time.perf_counter() - t0)
-        cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or bc_rebuilt,
-                     build_selfplay)
+        seed, net, round_rebuilt, total, seconds = cfg.seed + 200 + k, bc, bc_rebuilt, 0, 0.0
+        for r in range(rounds):
+            latest = net
+            pool = ppo.PoolAgent([frozen(latest, cfg), frozen(bc, cfg)],
+                                 [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg.n_envs, seed=seed + r)
+            round_path = run_dir / f"selfplay_{k}_round{r}.pt"
+            net, round_rebuilt = cached_stage(
+                round_path, {**cfg.stage_key(SELFPLAY_FIELDS), "round": r}, cfg.force or round_rebuilt,
+                lambda: train_generals_policy(cfg, latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
+                                              logs / f"selfplay_{k}_round{r}.csv", opponent=pool))
+            metadata = ppo.load_checkpoint(round_path)[1]
+            total, seconds = total + metadata["samples"], seconds + metadata["seconds"]
+        final = dict(metadata, rounds=rounds, samples=total, seconds=seconds)
+        cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or round_rebuilt,
+                     lambda: (net, final))
+        print(f"selfplay_{k}: {rounds} rounds, {total} samples")
 
     results["csp_seconds"] = results.get("csp_seconds", 0.0) + time.perf_counter() - started
     save_results()

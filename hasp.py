@@ -231,6 +231,8 @@ class GeneralsConfig:
     ent_coef: float = field(default=0.01, metadata={"help": "entropy bonus on the choice of sub-policy"})
     meta_channels: int = field(default=16, metadata={"help": "width of the high-level network"})
     eval_games: int = field(default=500, metadata={"help": "games per evaluated pair (seats alternated, same maps for all)"})
+    curve_games: int = field(default=200, metadata={
+        "help": "games against FloBot per point of the budget curve (BC, then self-play seed 0 after each round)"})
     eval_only: bool = field(default=False, metadata={"help": "only re-evaluate the saved checkpoints"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
@@ -241,7 +243,8 @@ class GeneralsConfig:
         if not self.quick:
             return self
         # one torch thread: these nets are tiny, and spare threads only spin
-        return dataclasses.replace(self, hasp_seeds=1, iterations=2, n_envs=8, n_steps=16, eval_games=8, threads=1)
+        return dataclasses.replace(self, hasp_seeds=1, iterations=2, n_envs=8, n_steps=16, eval_games=8,
+                                   curve_games=4, threads=1)
 
 
 HELD_OUT = ("expand_left", "expand_right", "expand_more")
@@ -262,10 +265,32 @@ def load_generals_artefacts(run_dir: Path) -> tuple[list[nn.Module], dict, dict]
     return subs, heldout, csp_config
 
 
+def flobot_budget_curve(run_dir: Path, csp_cfg: csp.GeneralsConfig, games: int, seed: int) -> list[dict]:
+    """FloBot's opposition as a function of training budget: the BC warm start (0 PPO samples),
+    then self-play seed 0 after each of its rounds (``selfplay_0_round<r>.pt``), each played
+    ``games`` times against FloBot. Returns one dict per point: samples (cumulative PPO samples),
+    the policy's file name, and play_games' results without the per-game lists."""
+    points = [(0, run_dir / "bc.pt")]
+    total = 0
+    for path in sorted(run_dir.glob("selfplay_0_round*.pt"), key=lambda p: int(p.stem.rsplit("round", 1)[1])):
+        net_samples = ppo.load_checkpoint(path)[1]["samples"]
+        total += net_samples
+        points.append((total, path))
+    curve = []
+    for samples, path in points:
+        net = ppo.load_checkpoint(path, expected_class="ConvPolicy")[0]
+        result = csp.play_games(csp.agent_factory("net", net, csp_cfg.device), csp.agent_factory("flobot"), games,
+                                csp_cfg, seed=seed, desc=f"{path.stem} vs FloBot")
+        result.pop("rewards"), result.pop("ticks")
+        curve.append(dict(samples=samples, policy=path.stem, **result))
+        print(f"{path.stem:>20} ({samples:>8} samples) vs FloBot: {csp.describe(result)}")
+    return curve
+
+
 def run_generals(argv: list[str]) -> None:
     cfg = ppo.parse_config(GeneralsConfig, argv, "HASP on 12x12 generals.io and the evaluation of Table 4.").resolved()
-    if cfg.hasp_seeds < 1 or cfg.iterations < 1 or cfg.eval_games < 2:
-        raise ValueError("need --hasp-seeds >= 1, --iterations >= 1 and --eval-games >= 2")
+    if cfg.hasp_seeds < 1 or cfg.iterations < 1 or cfg.eval_games < 2 or cfg.curve_games < 2:
+        raise ValueError("need --hasp-seeds >= 1, --iterations >= 1, --eval-games >= 2 and --curve-games >= 2")
     torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.run_dir)
     subs, heldout, csp_config = load_generals_artefacts(run_dir)
@@ -347,9 +372,12 @@ def run_generals(argv: list[str]) -> None:
         per_run_min = [min(r[o]["mean_reward"] for o in opponents) for r in runs]
         rows["min"] = dict(reward=float(np.mean(per_run_min)), reward_spread=float(np.std(per_run_min)))
         table4[method] = rows
+    curve = flobot_budget_curve(run_dir, csp_cfg, cfg.curve_games, seed=cfg.seed + 2)
+    hasp_samples = sum(ppo.load_checkpoint(p)[1].get("samples", 0) for p in run_dir.glob("csp_*.pt"))
+    hasp_samples += np.mean([ppo.load_checkpoint(run_dir / f"hasp_{k}.pt")[1]["samples"] for k in metas])
     results = dict(config=dataclasses.asdict(cfg), sub_policies=len(subs), evaluations=evaluations, table4=table4,
                    table5={o: np.mean(c, axis=0).tolist() for o, c in choice_counts.items()},
-                   seconds=time.perf_counter() - started)
+                   flobot_budget_curve=curve, hasp_total_samples=float(hasp_samples), seconds=time.perf_counter() - started)
     path = run_dir / "results.json"
     ppo.atomic_write(path, lambda f: f.write(json.dumps(results, indent=1).encode()))
     for method, rows in table4.items():

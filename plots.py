@@ -240,6 +240,9 @@ def generals_tables(csp_results: dict, results: dict) -> str:
     t5 = markdown_table(["sub-policies"] + [str(i + 1) for i in range(n)], [
         ["paper"] + [f"{p:.2f}" for p in PAPER_TABLE5] + [""] * (n - len(PAPER_TABLE5)),
         ["ours"] + [f"{p:.2f}" for p in freq] + [""] * (n - len(freq))])
+    curve = markdown_table(["policy", "PPO samples", "W / D / L", "score % (95% CI)"], [
+        [p["policy"], f"{p['samples']:,}", f"{p['wins']} / {p['draws']} / {p['losses']}",
+         f"{100 * p['score']:.1f} +- {100 * p['score_ci']:.1f}"] for p in results["flobot_budget_curve"]])
     flobot_row = table4["HASP"]["FloBot"]
     games = results["evaluations"]
     per_pair = next(iter(games.values()))["FloBot"]["games"]
@@ -254,7 +257,10 @@ def generals_tables(csp_results: dict, results: dict) -> str:
         f"**HASP against FloBot: {100 * flobot_row['win_rate']:.1f}% wins (95% CI {100 * flobot_row['win_ci'][0]:.1f}-"
         f"{100 * flobot_row['win_ci'][1]:.1f}%, {flobot_row['games']} games); paper: {100 * PAPER_FLOBOT_WIN_RATE:.0f}%.**",
         "### Table 5: how often HASP picks each sub-policy against `expand_left`",
-        "Sub-policy k is `csp_{k-1}.pt` (1 = the achievement-seeded sub-policy); mean over HASP seeds.", t5]) + "\n"
+        "Sub-policy k is `csp_{k-1}.pt` (1 = the achievement-seeded sub-policy); mean over HASP seeds.", t5,
+        "### Strength against FloBot as a function of training budget",
+        "The BC warm start, then the self-play baseline (seed 0) after each round; score = (wins + draws/2) / games.",
+        curve]) + "\n"
 
 
 def probe_observations(subs: list, cfg: GeneralsConfig, max_ticks: int) -> np.ndarray:
@@ -329,6 +335,34 @@ def plot_learning_curves(path: Path, run_dir: Path, n_subs: int) -> None:
     plt.close(fig)
 
 
+def plot_flobot_budget(path: Path, results: dict) -> None:
+    """Score against FloBot (wins + draws/2, 95% interval) against PPO training samples: the BC
+    warm start, the self-play baseline after each round, and HASP (all its sub-policies' samples
+    plus its own), beside the paper's 77% win rate."""
+    curve = results["flobot_budget_curve"]
+    samples = np.array([p["samples"] for p in curve], dtype=np.float64)
+    score = np.array([p["score"] for p in curve])
+    ci = np.array([p["score_ci"] for p in curve])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.errorbar(samples, 100 * score, yerr=100 * ci, marker="o", capsize=3,
+                label=f"BC, then self-play seed 0 after each round ({curve[0]['games']} games each)")
+    hasp_row = results["table4"]["HASP"]["FloBot"]
+    low, high = hasp_row["win_ci"]
+    ax.errorbar([results["hasp_total_samples"]], [100 * hasp_row["win_rate"]],
+                yerr=[[100 * (hasp_row["win_rate"] - low)], [100 * (high - hasp_row["win_rate"])]], marker="s",
+                color="tab:red", capsize=3, linestyle="none", label=f"HASP win rate ({hasp_row['games']} games)")
+    ax.axhline(100 * PAPER_FLOBOT_WIN_RATE, color="grey", linestyle="--", label="paper: HASP wins 77%")
+    ax.set_xlabel("PPO training samples")
+    ax.set_ylabel("% against FloBot")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Strength against FloBot as a function of training budget", fontsize=9)
+    fig.tight_layout()
+    ppo.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+
+
 def hasp_vs_flobot_gif(path: Path, meta, subs: list, cfg: GeneralsConfig, max_ticks: int) -> dict:
     """One seeded game of HASP (seat 0) against FloBot (seat 1), every second tick, as a GIF."""
     env = generals_env.GeneralsEnv(1, max_ticks=min(max_ticks, cfg.gif_ticks), seed=cfg.seed, autoreset=False)
@@ -361,12 +395,14 @@ def run_generals(argv: list[str]) -> None:
     probes = probe_observations(subs, cfg, csp_config["max_ticks"])
     plot_generals_tsne(run_dir / "tsne.png", subs, probes, cfg)
     plot_learning_curves(run_dir / "learning_curves.png", run_dir, len(subs))
+    plot_flobot_budget(run_dir / "flobot_budget.png", results)
     meta = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")[0]
     game = hasp_vs_flobot_gif(run_dir / "hasp_vs_flobot.gif", meta, subs, cfg, csp_config["max_ticks"])
     print(text)
     outcome = {0: "HASP won", 1: "FloBot won", -1: "a draw"}[game["winner"]]
     print(f"GIF game: {outcome} after {game['ticks']} ticks")
-    print(f"wrote {run_dir / 'tables.md'}, tsne.png, learning_curves.png, hasp_vs_flobot.gif in {run_dir}")
+    print(f"wrote {run_dir / 'tables.md'}, tsne.png, learning_curves.png, flobot_budget.png, hasp_vs_flobot.gif "
+          f"in {run_dir}")
 
 
 def main(argv: list[str] | None = None) -> int:

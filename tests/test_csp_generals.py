@@ -111,7 +111,7 @@ def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
 def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_generals_run):
     run_dir = quick_generals_run
     names = ["bc", "csp_0", "csp_1", "csp_2", "csp_3", "heldout_expand_left", "heldout_expand_right",
-             "heldout_expand_more", "selfplay_0", "vs_csp123"]
+             "heldout_expand_more", "selfplay_0", "vs_csp123"] + [f"selfplay_0_round{r}" for r in range(4)]
     cfg = csp.GeneralsConfig(quick=True, progress=False).resolved()
     mtimes = {}
     for name in names:
@@ -130,6 +130,14 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
     # A rerun finds every stage done and retrains nothing.
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
     assert all(os.stat(run_dir / f"{n}.pt").st_mtime_ns == t for n, t in mtimes.items())
+    # A self-play run killed in its last round retrains that round and nothing before it.
+    (run_dir / "selfplay_0.pt").unlink()
+    (run_dir / "selfplay_0_round3.pt").unlink()
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    assert all(os.stat(run_dir / f"selfplay_0_round{r}.pt").st_mtime_ns == mtimes[f"selfplay_0_round{r}"]
+               for r in range(3))
+    rounds = [ppo.load_checkpoint(run_dir / f"selfplay_0_round{r}.pt")[1]["samples"] for r in range(4)]
+    assert ppo.load_checkpoint(run_dir / "selfplay_0.pt")[1]["samples"] == sum(rounds)
 
 
 def test_stage_keys_name_real_config_fields_and_nest():

@@ -82,6 +82,10 @@ def test_hasp_and_plots_on_quick_artefacts(quick_generals_run):
         assert set(rows) == {"expand_left", "expand_right", "expand_more", "FloBot", "min"}
         assert 0 <= rows["FloBot"]["win_rate"] <= 1 and rows["FloBot"]["games"] == 8 * (method != "Random-Ens" or 1)
     assert len(results["table5"]["expand_left"]) == 4 and abs(sum(results["table5"]["expand_left"]) - 1) < 1e-9
+    curve = results["flobot_budget_curve"]
+    assert [p["policy"] for p in curve] == ["bc"] + [f"selfplay_0_round{r}" for r in range(4)]
+    assert curve[0]["samples"] == 0 and all(b["samples"] > a["samples"] for a, b in zip(curve, curve[1:]))
+    assert all(p["games"] == 4 for p in curve)
     # --eval-only reuses the checkpoint and gives the same evaluation (same seeds, same maps).
     before = (run_dir / "hasp_0.pt").stat().st_mtime_ns
     assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--eval-only", "--run-dir", str(run_dir)]) == 0
@@ -91,7 +95,7 @@ def test_hasp_and_plots_on_quick_artefacts(quick_generals_run):
                        "--tsne-points", "4", "--gif-ticks", "40"]) == 0
     tables = (run_dir / "tables.md").read_text()
     assert "Table 3" in tables and "Table 4" in tables and "Table 5" in tables and "paper: 77%" in tables
-    for name in ("tsne.png", "learning_curves.png", "hasp_vs_flobot.gif"):
+    for name in ("tsne.png", "learning_curves.png", "flobot_budget.png", "hasp_vs_flobot.gif"):
         assert (run_dir / name).stat().st_size > 1000
 
 
