@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -213,6 +214,37 @@ def read_json(path: Path, made_by: str) -> dict:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
 
 
+def generals_phase1_tables(csp_results: dict) -> str:
+    """The warm start, the CSP chain and the held-out agents' land, from csp_results.json."""
+    evaluations = csp_results["evaluations"]
+
+    def score(r):
+        return f"{100 * r['score']:.1f} +- {100 * r['score_ci']:.1f}"
+
+    def wdl(r):
+        return f"{r['wins']} / {r['draws']} / {r['losses']}"
+    bc = markdown_table(["BC agent against", "games", "W / D / L", "score % (95% CI)", "reward (95% CI)"], [
+        [name, r["games"], wdl(r), score(r), f"{r['mean_reward']:+.2f} +- {r['reward_ci']:.2f}"]
+        for name, r in (("FloBot", evaluations["bc_vs_flobot"]), ("random mover", evaluations["bc_vs_random"]))])
+    chain = sorted((int(m.group(1)), r) for name, r in evaluations.items()
+                   if (m := re.fullmatch(r"csp_(\d+)_vs_csp_(\d+)", name)) and int(m.group(2)) == int(m.group(1)) - 1)
+    chain_table = markdown_table(["generation"] + [f"csp_{i}" for i, _ in chain], [
+        ["score % vs its predecessor (95% CI)"] + [score(r) for _, r in chain],
+        ["W / D / L"] + [wdl(r) for _, r in chain]])
+    land = markdown_table(["agent", "left", "right", "top", "bottom"], [
+        [name] + [f"{100 * shares[half]:.1f}%" for half in ("left", "right", "top", "bottom")]
+        for name, shares in csp_results["heldout_land"].items()])
+    games = chain[0][1]["games"] if chain else 0
+    return "\n\n".join([
+        "### Behavioural cloning warm start",
+        f"Held-out action accuracy {100 * csp_results['bc']['val_accuracy']:.1f}% on "
+        f"{csp_results['bc']['samples']:,} FloBot samples; score = (wins + draws/2) / games.", bc,
+        "### Counter Self-Play: each generation against the one it was trained against",
+        f"{games} games per generation, seats alternated.", chain_table,
+        "### Held-out agents: share of their land in each half of the board",
+        "Averaged over every tick of self-play games (the agent in both seats).", land]) + "\n\n"
+
+
 def generals_tables(csp_results: dict, results: dict) -> str:
     table3 = csp_results["table3"]
     t3 = markdown_table(["reward", "1", "2", "3"], [
@@ -246,7 +278,7 @@ def generals_tables(csp_results: dict, results: dict) -> str:
     flobot_row = table4["HASP"]["FloBot"]
     games = results["evaluations"]
     per_pair = next(iter(games.values()))["FloBot"]["games"]
-    return "\n\n".join([
+    return generals_phase1_tables(csp_results) + "\n\n".join([
         "### Table 3: reward of an agent trained against sub-policies 1-3 together, and of the best sub-policy",
         "Reward = the paper's (+1 win, -1 loss, -0.005 per other tick), mean over games; column j = "
         "against sub-policy j (`csp_j.pt`).", t3,
