@@ -158,7 +158,7 @@ class GeneralsConfig:
     n_steps: int = field(default=64, metadata={"help": "PPO rollout steps per game"})
     iterations: int = field(default=80, metadata={"help": "PPO iterations per policy (every policy gets the same)"})
     update_epochs: int = field(default=2, metadata={
-        "help": "PPO passes over each rollout (2 trains about as well per second as 4, at 1.7x the samples/s)"})
+        "help": "PPO passes over each rollout (on a CPU, 2 run at 1.7x the samples/s of 4)"})
     lr: float = field(default=3e-4, metadata={"help": "PPO Adam learning rate, annealed linearly"})
     ent_coef: float = field(default=0.003, metadata={"help": "PPO entropy bonus"})
     n_subpolicies: int = field(default=6, metadata={"help": "CSP generations after the seed sub-policy (the paper: 6)"})

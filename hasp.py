@@ -266,7 +266,7 @@ def load_generals_artefacts(run_dir: Path) -> tuple[list[nn.Module], dict, dict]
 
 
 def flobot_budget_curve(run_dir: Path, csp_cfg: csp.GeneralsConfig, games: int, seed: int) -> list[dict]:
-    """FloBot's opposition as a function of training budget: the BC warm start (0 PPO samples),
+    """Strength against FloBot as a function of training budget: the BC warm start (0 PPO samples),
     then self-play seed 0 after each of its rounds (``selfplay_0_round<r>.pt``), each played
     ``games`` times against FloBot. Returns one dict per point: samples (cumulative PPO samples),
     the policy's file name, and play_games' results without the per-game lists."""
