@@ -270,15 +270,11 @@ def flobot_budget_curve(run_dir: Path, csp_cfg: csp.GeneralsConfig, games: int, 
     then self-play seed 0 after each of its rounds (``selfplay_0_round<r>.pt``), each played
     ``games`` times against FloBot. Returns one dict per point: samples (cumulative PPO samples),
     the policy's file name, and play_games' results without the per-game lists."""
-    points = [(0, run_dir / "bc.pt")]
-    total = 0
-    for path in sorted(run_dir.glob("selfplay_0_round*.pt"), key=lambda p: int(p.stem.rsplit("round", 1)[1])):
-        net_samples = ppo.load_checkpoint(path)[1]["samples"]
-        total += net_samples
-        points.append((total, path))
-    curve = []
-    for samples, path in points:
-        net = ppo.load_checkpoint(path, expected_class="ConvPolicy")[0]
+    rounds = sorted(run_dir.glob("selfplay_0_round*.pt"), key=lambda p: int(p.stem.rsplit("round", 1)[1]))
+    curve, samples = [], 0
+    for path in [run_dir / "bc.pt"] + rounds:
+        net, metadata = ppo.load_checkpoint(path, expected_class="ConvPolicy")
+        samples += metadata["samples"] if path in rounds else 0  # BC's samples are demonstrations, not PPO's
         result = csp.play_games(csp.agent_factory("net", net, csp_cfg.device), csp.agent_factory("flobot"), games,
                                 csp_cfg, seed=seed, desc=f"{path.stem} vs FloBot")
         result.pop("rewards"), result.pop("ticks")
@@ -373,7 +369,8 @@ def run_generals(argv: list[str]) -> None:
         rows["min"] = dict(reward=float(np.mean(per_run_min)), reward_spread=float(np.std(per_run_min)))
         table4[method] = rows
     curve = flobot_budget_curve(run_dir, csp_cfg, cfg.curve_games, seed=cfg.seed + 2)
-    hasp_samples = sum(ppo.load_checkpoint(p)[1].get("samples", 0) for p in run_dir.glob("csp_*.pt"))
+    # HASP's budget: every sub-policy's PPO samples plus its own (mean over seeds)
+    hasp_samples = sum(ppo.load_checkpoint(p)[1]["samples"] for p in run_dir.glob("csp_*.pt"))
     hasp_samples += np.mean([ppo.load_checkpoint(run_dir / f"hasp_{k}.pt")[1]["samples"] for k in metas])
     results = dict(config=dataclasses.asdict(cfg), sub_policies=len(subs), evaluations=evaluations, table4=table4,
                    table5={o: np.mean(c, axis=0).tolist() for o, c in choice_counts.items()},

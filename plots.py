@@ -214,15 +214,18 @@ def read_json(path: Path, made_by: str) -> dict:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
 
 
+def score(result: dict) -> str:
+    """A play_games result's score in percent with its 95% half-width."""
+    return f"{100 * result['score']:.1f} +- {100 * result['score_ci']:.1f}"
+
+
+def wdl(result: dict) -> str:
+    return f"{result['wins']} / {result['draws']} / {result['losses']}"
+
+
 def generals_phase1_tables(csp_results: dict) -> str:
     """The warm start, the CSP chain and the held-out agents' land, from csp_results.json."""
     evaluations = csp_results["evaluations"]
-
-    def score(r):
-        return f"{100 * r['score']:.1f} +- {100 * r['score_ci']:.1f}"
-
-    def wdl(r):
-        return f"{r['wins']} / {r['draws']} / {r['losses']}"
     bc = markdown_table(["BC agent against", "games", "W / D / L", "score % (95% CI)", "reward (95% CI)"], [
         [name, r["games"], wdl(r), score(r), f"{r['mean_reward']:+.2f} +- {r['reward_ci']:.2f}"]
         for name, r in (("FloBot", evaluations["bc_vs_flobot"]), ("random mover", evaluations["bc_vs_random"]))])
@@ -273,8 +276,7 @@ def generals_tables(csp_results: dict, results: dict) -> str:
         ["paper"] + [f"{p:.2f}" for p in PAPER_TABLE5] + [""] * (n - len(PAPER_TABLE5)),
         ["ours"] + [f"{p:.2f}" for p in freq] + [""] * (n - len(freq))])
     curve = markdown_table(["policy", "PPO samples", "W / D / L", "score % (95% CI)"], [
-        [p["policy"], f"{p['samples']:,}", f"{p['wins']} / {p['draws']} / {p['losses']}",
-         f"{100 * p['score']:.1f} +- {100 * p['score_ci']:.1f}"] for p in results["flobot_budget_curve"]])
+        [p["policy"], f"{p['samples']:,}", wdl(p), score(p)] for p in results["flobot_budget_curve"]])
     flobot_row = table4["HASP"]["FloBot"]
     games = results["evaluations"]
     per_pair = next(iter(games.values()))["FloBot"]["games"]
