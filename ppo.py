@@ -117,8 +117,13 @@ class ConvPolicy(nn.Module):
         self.value_trunk = nn.Sequential(*convs(n_head, channels))
         self.move_logits = layer_init(nn.Conv2d(channels, 8, 1), std=0.01)
         self.pass_logit = layer_init(nn.Linear(channels, 1), std=0.01)
+        # The critic's output layer starts at zero: the value of every state is 0 (an even game)
+        # until PPO fits it. Behavioural cloning without value targets leaves the head untouched,
+        # and a random head reads an arbitrary offset off the cloned features (about -4 with
+        # std 1), which PPO's clipped value loss takes tens of iterations to remove while every
+        # game's last tick gets a large positive advantage, wins and losses alike.
         self.value_head = nn.Sequential(layer_init(nn.Linear(2 * channels, channels)), nn.ReLU(),
-                                        layer_init(nn.Linear(channels, 1), std=1.0))
+                                        layer_init(nn.Linear(channels, 1), std=0.0))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = obs.float()

@@ -197,6 +197,24 @@ def test_imitate_fits_value_targets():
         ppo.imitate(net, seat_obs, mask, actions, value_targets=targets[:10], progress=False)
 
 
+def test_cloned_conv_policy_critic_starts_at_an_even_game():
+    """Cloning without value targets leaves the critic at exactly 0 on every state (PPO then
+    starts from unbiased advantages); with value targets the same head learns."""
+    torch.manual_seed(0)
+    obs = torch.randint(0, 50, (256, 5, 6, 6), dtype=torch.int16)
+    n_actions = 6 * 6 * 8 + 1
+    mask = torch.ones(256, n_actions, dtype=torch.bool)
+    actions = torch.randint(0, n_actions, (256,))
+    net = ppo.ConvPolicy(5, channels=8, n_head=1)
+    ppo.imitate(net, obs, mask, actions, epochs=3, val_fraction=0.0, progress=False)
+    with torch.no_grad():
+        assert net(obs)[1].abs().max().item() == 0.0
+    ppo.imitate(net, obs, mask, actions, value_targets=torch.full((256,), -0.5), vf_coef=1.0, epochs=30,
+                batch_size=64, lr=3e-3, val_fraction=0.0, progress=False)
+    with torch.no_grad():
+        assert abs(net(obs)[1].mean().item() + 0.5) < 0.1
+
+
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
     nets = [ppo.MLPPolicy(rps_env.OBS_DIM, 3, hidden=16), ppo.ConvPolicy(4, channels=8, n_head=2),
