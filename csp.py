@@ -556,6 +556,11 @@ def run_generals(argv: list[str]) -> None:
         if chain_rebuilt or f"csp_{i}_vs_csp_{i - 1}" not in results.get("evaluations", {}):
             evaluate(f"csp_{i}_vs_csp_{i - 1}", agent_factory("net", net, cfg.device),
                      agent_factory("net", against, cfg.device), f"csp_{i} vs csp_{i - 1}")
+        # where the generation started: the BC weights against the same opponent on the same maps,
+        # so the chain table shows what training gained beside what the restart gave away
+        if chain_rebuilt or f"bc_vs_csp_{i - 1}" not in results.get("evaluations", {}):
+            evaluate(f"bc_vs_csp_{i - 1}", agent_factory("net", bc, cfg.device),
+                     agent_factory("net", against, cfg.device), f"bc vs csp_{i - 1}")
         previous = net
 
     # 5. held-out test agents, and where each expands

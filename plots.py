@@ -231,9 +231,12 @@ def generals_phase1_tables(csp_results: dict) -> str:
         for name, r in (("FloBot", evaluations["bc_vs_flobot"]), ("random mover", evaluations["bc_vs_random"]))])
     chain = sorted((int(m.group(1)), r) for name, r in evaluations.items()
                    if (m := re.fullmatch(r"csp_(\d+)_vs_csp_(\d+)", name)) and int(m.group(2)) == int(m.group(1)) - 1)
-    chain_table = markdown_table(["generation"] + [f"csp_{i}" for i, _ in chain], [
-        ["score % vs its predecessor (95% CI)"] + [score(r) for _, r in chain],
-        ["W / D / L"] + [wdl(r) for _, r in chain]])
+    chain_rows = [["score % vs its predecessor (95% CI)"] + [score(r) for _, r in chain],
+                  ["W / D / L"] + [wdl(r) for _, r in chain]]
+    if all(f"bc_vs_csp_{i - 1}" in evaluations for i, _ in chain):  # absent from older runs' results
+        chain_rows.append(["its start (BC) vs the same opponent"] + [score(evaluations[f"bc_vs_csp_{i - 1}"])
+                                                                     for i, _ in chain])
+    chain_table = markdown_table(["generation"] + [f"csp_{i}" for i, _ in chain], chain_rows)
     land = markdown_table(["agent", "left", "right", "top", "bottom"], [
         [name] + [f"{100 * shares[half]:.1f}%" for half in ("left", "right", "top", "bottom")]
         for name, shares in csp_results["heldout_land"].items()])

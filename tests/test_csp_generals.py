@@ -122,7 +122,8 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
         assert result["games"] == 2
         mtimes[name] = os.stat(path).st_mtime_ns
     results = json.loads((run_dir / "csp_results.json").read_text())
-    assert {"bc_vs_flobot", "bc_vs_random", "csp_1_vs_csp_0", "csp_3_vs_csp_2"} <= set(results["evaluations"])
+    assert {"bc_vs_flobot", "bc_vs_random", "csp_1_vs_csp_0", "csp_3_vs_csp_2",
+            "bc_vs_csp_0", "bc_vs_csp_2"} <= set(results["evaluations"])
     assert set(results["table3"]) == {"1", "2", "3"}
     for shares in results["heldout_land"].values():
         assert abs(shares["left"] + shares["right"] - 1) < 1e-9 and abs(shares["top"] + shares["bottom"] - 1) < 1e-9
