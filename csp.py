@@ -535,6 +535,8 @@ def run_generals(argv: list[str]) -> None:
         return net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed, samples=len(actions),
                                pass_share=pass_share, seconds=time.perf_counter() - t0, metrics=metrics)
     bc, bc_rebuilt = cached_stage(run_dir / "bc.pt", cfg.stage_key(BC_FIELDS), cfg.force, build_bc)
+    if bc_rebuilt:  # a new BC retrains every later stage: earlier invocations' time no longer counts
+        results.pop("csp_seconds", None)
     bc_meta = ppo.load_checkpoint(run_dir / "bc.pt")[1]
     print(f"bc: held-out action accuracy {bc_meta['metrics']['val_accuracy']:.1%} on {bc_meta['samples']} "
           f"samples ({bc_meta['pass_share']:.0%} of FloBot's actions are passes)")
