@@ -95,7 +95,8 @@ def test_hasp_and_plots_on_quick_artefacts(quick_generals_run):
                        "--tsne-points", "4", "--gif-ticks", "40"]) == 0
     tables = (run_dir / "tables.md").read_text()
     assert "Table 3" in tables and "Table 4" in tables and "Table 5" in tables and "paper: 77%" in tables
-    assert "| csp_1 | csp_2 | csp_3 |" in tables and "| its start (BC) vs the same opponent |" in tables and "| expand_left |" in tables and "| selfplay_0_round3 |" in tables
+    assert "| csp_1 | csp_2 | csp_3 |" in tables and "| its start (BC) vs the same opponent |" in tables
+    assert "| expand_left |" in tables and "| selfplay_0_round3 |" in tables
     for name in ("tsne.png", "learning_curves.png", "flobot_budget.png", "hasp_vs_flobot.gif"):
         assert (run_dir / name).stat().st_size > 1000
 
