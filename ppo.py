@@ -531,7 +531,10 @@ def load_checkpoint(path: str | Path, expected_class: str | None = None,
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # torch raises many types for truncated or foreign files
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint: {e}") from None
+        # torch's message for a file the safe unpickler refuses advises weights_only=False, which
+        # would run the file's code: keep only what it found
+        reason = str(e).split("WeightsUnpickler error:")[-1].strip().split("\n")[0]
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({reason})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format_version") != CHECKPOINT_FORMAT:
         found = checkpoint.get("format_version") if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise CheckpointError(f"checkpoint {path} has format version {found!r}, expected {CHECKPOINT_FORMAT}")

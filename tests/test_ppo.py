@@ -1,5 +1,6 @@
 """The shared PPO core: GAE, masking, learning, networks, cloning, checkpoints, CLI helpers."""
 import dataclasses
+import fractions
 import sys
 from pathlib import Path
 
@@ -242,6 +243,12 @@ def test_checkpoint_errors_name_file_and_problem(tmp_path):
     corrupt.write_bytes(good.read_bytes()[:100])
     with pytest.raises(ppo.CheckpointError, match="corrupt.pt.*corrupt"):
         ppo.load_checkpoint(corrupt)
+    # a pickle that would run code is refused, and the message does not advise loading it unsafely
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"format_version": ppo.CHECKPOINT_FORMAT, "payload": fractions.Fraction(1, 3)}, foreign)
+    with pytest.raises(ppo.CheckpointError, match="foreign.pt is corrupt or not a checkpoint") as refused:
+        ppo.load_checkpoint(foreign)
+    assert "weights_only" not in str(refused.value)
     with pytest.raises(ppo.CheckpointError, match="good.pt holds a MLPPolicy, expected a ConvPolicy"):
         ppo.load_checkpoint(good, expected_class="ConvPolicy")
 
