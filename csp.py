@@ -167,6 +167,9 @@ class GeneralsConfig:
     achievement_coef: float = field(default=0.1, metadata={"help": "achievement bonus per tile gained in the rewarded area"})
     selfplay_seeds: int = field(default=3, metadata={"help": "self-play baseline runs"})
     selfplay_bc_weight: float = field(default=0.2, metadata={"help": "share of self-play games against the FloBot imitator"})
+    curve_rounds: int = field(default=0, metadata={
+        "help": "extra self-play rounds for seed 0 beyond the baseline's, which extend hasp.py's budget curve "
+                "against FloBot (the baseline checkpoints keep their budget)"})
     eval_games: int = field(default=200, metadata={"help": "games per evaluated pair (seats alternated)"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
@@ -484,9 +487,10 @@ def frozen(net: nn.Module, cfg: GeneralsConfig) -> ppo.PolicyAgent:
 def run_generals(argv: list[str]) -> None:
     cfg = ppo.parse_config(GeneralsConfig, argv, "Counter Self-Play on 12x12 generals.io (paper section 4.3).")
     cfg = cfg.resolved()
-    if cfg.n_subpolicies < 3 or cfg.iterations < 1 or cfg.eval_games < 2 or cfg.demo_games < 1:
+    if (cfg.n_subpolicies < 3 or cfg.iterations < 1 or cfg.eval_games < 2 or cfg.demo_games < 1
+            or cfg.curve_rounds < 0):
         raise ValueError("need --n-subpolicies >= 3 (Table 3 uses sub-policies 1-3), --iterations >= 1, "
-                         "--eval-games >= 2 and --demo-games >= 1")
+                         "--eval-games >= 2, --demo-games >= 1 and --curve-rounds >= 0")
     torch.set_num_threads(cfg.threads)
     run_dir, key = Path(cfg.run_dir), cfg.stage_key(PPO_FIELDS)
     logs = run_dir / "logs"
@@ -606,24 +610,28 @@ def run_generals(argv: list[str]) -> None:
     # 7. conventional self-play, with the FloBot imitator in the opponent pool (last: the longest stage).
     # Each round is its own checkpoint (selfplay_<k>_round<r>.pt): a killed run loses one round, and
     # the rounds give the baseline's strength as a function of its training budget (hasp.py).
+    # Seed 0 may go on for --curve-rounds more rounds: they only extend the budget curve.
     rounds = cfg.n_subpolicies + 1  # as many samples as the seed and CSP sub-policies together
     for k in range(cfg.selfplay_seeds):
         seed, net, round_rebuilt, total, seconds = cfg.seed + 200 + k, bc, bc_rebuilt, 0, 0.0
-        for r in range(rounds):
+        all_rounds = rounds + (cfg.curve_rounds if k == 0 else 0)
+        for r in range(all_rounds):
             latest = net
             pool = ppo.PoolAgent([frozen(latest, cfg), frozen(bc, cfg)],
                                  [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg.n_envs, seed=seed + r)
             round_path = run_dir / f"selfplay_{k}_round{r}.pt"
             net, round_rebuilt = cached_stage(
                 round_path, {**cfg.stage_key(SELFPLAY_FIELDS), "round": r}, cfg.force or round_rebuilt,
-                lambda: train_generals_policy(cfg, latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
+                lambda: train_generals_policy(cfg, latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{all_rounds}",
                                               logs / f"selfplay_{k}_round{r}.csv", opponent=pool))
-            metadata = ppo.load_checkpoint(round_path)[1]
-            total, seconds = total + metadata["samples"], seconds + metadata["seconds"]
-        final = dict(metadata, rounds=rounds, samples=total, seconds=seconds)
-        cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or round_rebuilt,
-                     lambda: (net, final))
-        print(f"selfplay_{k}: {rounds} rounds, {total} samples")
+            if r < rounds:
+                metadata = ppo.load_checkpoint(round_path)[1]
+                total, seconds = total + metadata["samples"], seconds + metadata["seconds"]
+            if r == rounds - 1:
+                baseline, final = net, dict(metadata, rounds=rounds, samples=total, seconds=seconds)
+                cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or round_rebuilt,
+                             lambda: (baseline, final))
+                print(f"selfplay_{k}: {rounds} rounds, {total} samples")
 
     results["csp_seconds"] = results.get("csp_seconds", 0.0) + time.perf_counter() - started
     save_results()

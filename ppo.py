@@ -581,14 +581,13 @@ def parse_config(config_cls, argv: Sequence[str] | None, description: str = ""):
     return config_cls(**vars(config_parser(config_cls, description).parse_args(argv)))
 
 
-def run_games(argv: Sequence[str] | None, games: dict[str, Callable[[list[str]], None] | None],
+def run_games(argv: Sequence[str] | None, games: dict[str, Callable[[list[str]], None]],
               description: str) -> int:
     """Shared entry point of csp.py, hasp.py and plots.py.
 
-    ``--game NAME`` runs one game's stage with the remaining flags; without it every
-    implemented game runs in order with default flags. A game mapped to None is not
-    implemented yet. User mistakes (missing or bad files, bad values) print one line to
-    stderr and return 1 instead of a traceback.
+    ``--game NAME`` runs one game's stage with the remaining flags; without it every game
+    runs in order with the remaining flags. User mistakes (missing or bad files, bad values)
+    print one line to stderr and return 1 instead of a traceback.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=description, add_help=False)
@@ -601,13 +600,6 @@ def run_games(argv: Sequence[str] | None, games: dict[str, Callable[[list[str]],
     chosen = [known.game] if known.game else list(games)
     try:
         for name in chosen:
-            if games[name] is None:
-                message = f"--game {name} is not implemented yet"
-                if known.game:
-                    print(f"error: {message}", file=sys.stderr)
-                    return 2
-                print(f"note: {message}; ran {', '.join(g for g in chosen if games[g])} only")
-                continue
             games[name](rest)
     except (FileNotFoundError, CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

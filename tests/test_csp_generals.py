@@ -108,7 +108,7 @@ def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
         csp.load_demonstrations(path)
 
 
-def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_generals_run):
+def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_generals_run, capsys):
     run_dir = quick_generals_run
     names = ["bc", "csp_0", "csp_1", "csp_2", "csp_3", "heldout_expand_left", "heldout_expand_right",
              "heldout_expand_more", "selfplay_0", "vs_csp123"] + [f"selfplay_0_round{r}" for r in range(4)]
@@ -139,6 +139,16 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
                for r in range(3))
     rounds = [ppo.load_checkpoint(run_dir / f"selfplay_0_round{r}.pt")[1]["samples"] for r in range(4)]
     assert ppo.load_checkpoint(run_dir / "selfplay_0.pt")[1]["samples"] == sum(rounds)
+    # --curve-rounds trains seed 0 on past the baseline's rounds and leaves the baseline as it was.
+    baseline_mtime = os.stat(run_dir / "selfplay_0.pt").st_mtime_ns
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir),
+                     "--curve-rounds", "1"]) == 0
+    extra, metadata = ppo.load_checkpoint(run_dir / "selfplay_0_round4.pt", expected_class="ConvPolicy")
+    assert metadata["samples"] == rounds[-1] and not (run_dir / "selfplay_1_round4.pt").exists()
+    assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline_mtime
+    (run_dir / "selfplay_0_round4.pt").unlink()  # the session's shared run goes back to the default rounds
+    assert csp.main(["--game", "generals", "--quick", "--run-dir", str(run_dir), "--curve-rounds", "-1"]) == 1
+    assert "--curve-rounds >= 0" in capsys.readouterr().err
 
 
 def test_stage_keys_name_real_config_fields_and_nest():

@@ -286,10 +286,10 @@ def test_config_flags_from_dataclass(capsys):
 def test_run_games_reports_user_errors_cleanly(capsys):
     def broken(argv):
         raise FileNotFoundError("checkpoint runs/x.pt does not exist")
-    assert ppo.run_games(["--game", "a"], {"a": broken, "b": None}, "d") == 1
-    assert "error: checkpoint runs/x.pt does not exist" in capsys.readouterr().err
-    assert ppo.run_games(["--game", "b"], {"a": broken, "b": None}, "d") == 2
-    assert "not implemented yet" in capsys.readouterr().err
     ran = []
-    assert ppo.run_games(["--x", "1"], {"a": ran.append, "b": None}, "d") == 0
-    assert ran == [["--x", "1"]] and "ran a only" in capsys.readouterr().out
+    assert ppo.run_games(["--game", "a"], {"a": broken, "b": ran.append}, "d") == 1
+    assert "error: checkpoint runs/x.pt does not exist" in capsys.readouterr().err and ran == []
+    assert ppo.run_games(["--x", "1"], {"b": ran.append, "a": broken}, "d") == 1  # every game, in order
+    assert ran == [["--x", "1"]]
+    assert ppo.run_games(["--game", "b", "--x", "2"], {"a": broken, "b": ran.append}, "d") == 0
+    assert ran == [["--x", "1"], ["--x", "2"]]
