@@ -497,7 +497,6 @@ def run_generals(argv: list[str]) -> None:
     results_path = run_dir / "csp_results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() and not cfg.force else {}
     results["config"] = dataclasses.asdict(cfg)
-    started = time.perf_counter()
 
     def save_results():
         ppo.atomic_write(results_path, lambda f: f.write(json.dumps(results, indent=1).encode()))
@@ -539,8 +538,6 @@ def run_generals(argv: list[str]) -> None:
         return net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed, samples=len(actions),
                                pass_share=pass_share, seconds=time.perf_counter() - t0, metrics=metrics)
     bc, bc_rebuilt = cached_stage(run_dir / "bc.pt", cfg.stage_key(BC_FIELDS), cfg.force, build_bc)
-    if bc_rebuilt:  # a new BC retrains every later stage: earlier invocations' time no longer counts
-        results.pop("csp_seconds", None)
     bc_meta = ppo.load_checkpoint(run_dir / "bc.pt")[1]
     print(f"bc: held-out action accuracy {bc_meta['metrics']['val_accuracy']:.1%} on {bc_meta['samples']} "
           f"samples ({bc_meta['pass_share']:.0%} of FloBot's actions are passes)")
@@ -633,7 +630,12 @@ def run_generals(argv: list[str]) -> None:
                              lambda: (baseline, final))
                 print(f"selfplay_{k}: {rounds} rounds, {total} samples")
 
-    results["csp_seconds"] = results.get("csp_seconds", 0.0) + time.perf_counter() - started
+    # Each stage's training time as its checkpoint recorded it, whichever invocation trained it
+    # (selfplay_<k> is the sum of its rounds).
+    results.pop("csp_seconds", None)  # written by earlier versions: invocations' wall time, summed
+    stages = [path for pattern in ("bc", "csp_*", "heldout_*", "vs_csp123", "selfplay_*")
+              for path in sorted(run_dir.glob(pattern + ".pt"))]
+    results["stage_seconds"] = {path.stem: ppo.load_checkpoint(path)[1]["seconds"] for path in stages}
     save_results()
     print(f"wrote {results_path}")
 

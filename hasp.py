@@ -374,7 +374,9 @@ def run_generals(argv: list[str]) -> None:
     hasp_samples += np.mean([ppo.load_checkpoint(run_dir / f"hasp_{k}.pt")[1]["samples"] for k in metas])
     results = dict(config=dataclasses.asdict(cfg), sub_policies=len(subs), evaluations=evaluations, table4=table4,
                    table5={o: np.mean(c, axis=0).tolist() for o, c in choice_counts.items()},
-                   flobot_budget_curve=curve, hasp_total_samples=float(hasp_samples), seconds=time.perf_counter() - started)
+                   flobot_budget_curve=curve, hasp_total_samples=float(hasp_samples),
+                   selfplay_samples=ppo.load_checkpoint(run_dir / "selfplay_0.pt")[1]["samples"],
+                   seconds=time.perf_counter() - started)
     path = run_dir / "results.json"
     ppo.atomic_write(path, lambda f: f.write(json.dumps(results, indent=1).encode()))
     for method, rows in table4.items():

@@ -296,7 +296,9 @@ def generals_tables(csp_results: dict, results: dict) -> str:
         "### Table 5: how often HASP picks each sub-policy against `expand_left`",
         "Sub-policy k is `csp_{k-1}.pt` (1 = the achievement-seeded sub-policy); mean over HASP seeds.", t5,
         "### Strength against FloBot as a function of training budget",
-        "The BC warm start, then the self-play baseline (seed 0) after each round; score = (wins + draws/2) / games.",
+        "The BC warm start, then the self-play baseline (seed 0) after each round" + (
+            f" (rounds past the baseline's {results['selfplay_samples']:,} samples come from `csp.py --curve-rounds`)"
+            if "selfplay_samples" in results else "") + "; score = (wins + draws/2) / games.",
         curve]) + "\n"
 
 
@@ -389,6 +391,8 @@ def plot_flobot_budget(path: Path, results: dict) -> None:
                 yerr=[[100 * (hasp_row["win_rate"] - low)], [100 * (high - hasp_row["win_rate"])]], marker="s",
                 color="tab:red", capsize=3, linestyle="none", label=f"HASP win rate ({hasp_row['games']} games)")
     ax.axhline(100 * PAPER_FLOBOT_WIN_RATE, color="grey", linestyle="--", label="paper: HASP wins 77%")
+    if "selfplay_samples" in results:  # rounds past it come from csp.py --curve-rounds
+        ax.axvline(results["selfplay_samples"], color="tab:green", linestyle=":", label="self-play baseline's budget")
     ax.set_xlabel("PPO training samples")
     ax.set_ylabel("% against FloBot")
     ax.set_ylim(0, 100)

@@ -125,6 +125,7 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
     assert {"bc_vs_flobot", "bc_vs_random", "csp_1_vs_csp_0", "csp_3_vs_csp_2",
             "bc_vs_csp_0", "bc_vs_csp_2"} <= set(results["evaluations"])
     assert set(results["table3"]) == {"1", "2", "3"}
+    assert set(results["stage_seconds"]) == set(names) and all(t > 0 for t in results["stage_seconds"].values())
     for shares in results["heldout_land"].values():
         assert abs(shares["left"] + shares["right"] - 1) < 1e-9 and abs(shares["top"] + shares["bottom"] - 1) < 1e-9
     assert (run_dir / "logs" / "csp_1.csv").exists()

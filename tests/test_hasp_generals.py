@@ -86,6 +86,7 @@ def test_hasp_and_plots_on_quick_artefacts(quick_generals_run):
     assert [p["policy"] for p in curve] == ["bc"] + [f"selfplay_0_round{r}" for r in range(4)]
     assert curve[0]["samples"] == 0 and all(b["samples"] > a["samples"] for a, b in zip(curve, curve[1:]))
     assert all(p["games"] == 4 for p in curve)
+    assert results["selfplay_samples"] == curve[-1]["samples"]  # the quick run has only the baseline's rounds
     # --eval-only reuses the checkpoint and gives the same evaluation (same seeds, same maps).
     before = (run_dir / "hasp_0.pt").stat().st_mtime_ns
     assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--eval-only", "--run-dir", str(run_dir)]) == 0
