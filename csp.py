@@ -629,6 +629,14 @@ def run_generals(argv: list[str]) -> None:
                 cached_stage(run_dir / f"selfplay_{k}.pt", cfg.stage_key(SELFPLAY_FIELDS), cfg.force or round_rebuilt,
                              lambda: (baseline, final))
                 print(f"selfplay_{k}: {rounds} rounds, {total} samples")
+        # Rounds past these on disk (from an earlier, longer --curve-rounds) continued the chain
+        # that was just retrained: they would put another run's points on the budget curve.
+        stale = all_rounds
+        while round_rebuilt and (run_dir / f"selfplay_{k}_round{stale}.pt").exists():
+            (run_dir / f"selfplay_{k}_round{stale}.pt").unlink()
+            (logs / f"selfplay_{k}_round{stale}.csv").unlink(missing_ok=True)
+            print(f"removed selfplay_{k}_round{stale}.pt: it continued an earlier run of the rounds before it")
+            stale += 1
 
     # Each stage's training time as its checkpoint recorded it, whichever invocation trained it
     # (selfplay_<k> is the sum of its rounds).

@@ -147,7 +147,12 @@ def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_general
     extra, metadata = ppo.load_checkpoint(run_dir / "selfplay_0_round4.pt", expected_class="ConvPolicy")
     assert metadata["samples"] == rounds[-1] and not (run_dir / "selfplay_1_round4.pt").exists()
     assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline_mtime
-    (run_dir / "selfplay_0_round4.pt").unlink()  # the session's shared run goes back to the default rounds
+    # Retraining a round drops the extra rounds that continued the old one (and the session's
+    # shared run goes back to the default rounds).
+    (run_dir / "selfplay_0_round3.pt").unlink()
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    assert (run_dir / "selfplay_0_round3.pt").exists() and not (run_dir / "selfplay_0_round4.pt").exists()
+    assert not (run_dir / "logs" / "selfplay_0_round4.csv").exists()
     assert csp.main(["--game", "generals", "--quick", "--run-dir", str(run_dir), "--curve-rounds", "-1"]) == 1
     assert "--curve-rounds >= 0" in capsys.readouterr().err
 
