@@ -18,7 +18,8 @@ Contents
   ``attack(start, end)`` during that update, in order, including self-moves (Q4), the
   phantom ``(None, None)`` after the opening (Q3) and non-adjacent moves (Q14).
 * ``FloBotAgent``, ``RandomAgent``, ``IdleAgent``: batched agents for ``generals_env``
-  with one uniform API (``act(env, obs=None, action_mask=None)``), see their docstrings.
+  speaking the project's agent API (``ppo.Agent``: ``act(env, obs, action_mask, active)``),
+  see their docstrings.
 * A CLI: ``python flobot.py --games N --opponent {flobot,random,idle}`` and
   ``python flobot.py bench``.
 """
@@ -32,6 +33,8 @@ import time
 from collections import deque
 
 import numpy as np
+
+import ppo
 
 # --------------------------------------------------------------------------------------
 # constants (§12)
@@ -678,50 +681,10 @@ class FloBot:
 # --------------------------------------------------------------------------------------
 # agents for generals_env
 # --------------------------------------------------------------------------------------
-def _seats_array(seats, n_envs):
-    """Normalise ``seats`` to an (n_envs, k) int64 array of player indices."""
-    if isinstance(seats, (int,)) or (hasattr(seats, "ndim") and getattr(seats, "ndim") == 0):
-        arr = np.full((n_envs, 1), int(seats), dtype=np.int64)
-    else:
-        arr = np.asarray(seats, dtype=np.int64)
-        if arr.ndim == 1:
-            arr = np.broadcast_to(arr[None, :], (n_envs, arr.shape[0]))
-        if arr.ndim != 2 or arr.shape[0] != n_envs or arr.shape[1] < 1:
-            raise ValueError(f"seats must be an int, a sequence of ints or an (n_envs, k) "
-                             f"array; got shape {arr.shape} for n_envs={n_envs}")
-    return np.ascontiguousarray(arr)
-
-
-class ScriptedAgent:
-    """Common API of the scripted agents.
-
-    ``agent = Agent(n_envs, seats, ...)``: ``seats`` is which player(s) the agent controls:
-    an int (that player in every game), a sequence of k ints (those players in every game),
-    or an ``(n_envs, k)`` array (per game, e.g. to alternate seats across games).
-
-    ``actions = agent.act(env, obs=None, action_mask=None, active=None)`` returns an int64
-    array ``(n_envs, k)`` of engine action indices for the agent's seats, in the order of
-    ``seats``; ``active`` (bool ``(n_envs,)``, optional) limits the work to those games and
-    gives a pass elsewhere (e.g. games already over in a batch without autoreset).
-    ``agent.place(actions, full)`` writes them into an ``(n_envs, n_players)`` array.
-    ``agent.reset(env_indices=None)`` forgets per-game state (all games when None).
-    ``agent.seats`` is the normalised list of per-game seat tuples.
-    """
-
-    def __init__(self, n_envs, seats):
-        self.n_envs = int(n_envs)
-        if self.n_envs <= 0:
-            raise ValueError("n_envs must be positive")
-        self._seat_arr = _seats_array(seats, self.n_envs)
-        self.seats = [tuple(int(p) for p in row) for row in self._seat_arr]
-        self.k = self._seat_arr.shape[1]
-
-    def reset(self, env_indices=None):
-        pass
-
-    def place(self, actions, full):
-        full[np.arange(self.n_envs)[:, None], self._seat_arr] = actions
-        return full
+class ScriptedAgent(ppo.Agent):
+    """The scripted agents: ``ppo.Agent`` (one seat set per game, ``act(env, obs, action_mask,
+    active)`` -> (n_envs, k) actions, ``place``, ``reset``) reading the game state from ``env``;
+    ``obs`` and ``action_mask`` are optional where an agent does not need them."""
 
     def act(self, env, obs=None, action_mask=None, active=None):  # pragma: no cover
         raise NotImplementedError
@@ -751,7 +714,7 @@ class RandomAgent(ScriptedAgent):
         if action_mask is None:
             raise ValueError("RandomAgent.act needs action_mask (info['action_mask'])")
         mask = np.asarray(action_mask)
-        sub = mask[np.arange(self.n_envs)[:, None], self._seat_arr]  # (n_envs, k, n_actions)
+        sub = mask[np.arange(self.n_envs)[:, None], self.seat_array]  # (n_envs, k, n_actions)
         n_act = sub.shape[-1]
         moves = sub[..., :n_act - 1]
         r = self.rng.random(moves.shape)
@@ -872,147 +835,8 @@ class FloBotAgent(ScriptedAgent):
 
 
 # --------------------------------------------------------------------------------------
-# evaluation and CLI
+# benchmark and CLI (games against opponents: python evaluate.py match flobot OPPONENT)
 # --------------------------------------------------------------------------------------
-def wilson(k, n, z=1.959963984540054):
-    """95% Wilson score interval for k successes out of n."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
-@dataclasses.dataclass
-class PlayConfig:
-    games: int = 100
-    opponent: str = "random"
-    preset: str | None = None
-    seed: int = 0
-    gif: str | None = None
-    n_envs: int = 50
-    max_ticks: int | None = None
-    alternate: bool = True
-
-    def validate(self):
-        if self.games <= 0:
-            raise ValueError(f"--games must be a positive integer, got {self.games}")
-        if self.opponent not in ("flobot", "random", "idle"):
-            raise ValueError(f"unknown opponent {self.opponent!r}; "
-                             "choose from flobot, random, idle")
-        if self.n_envs <= 0:
-            raise ValueError("--n-envs must be positive")
-        if self.max_ticks is not None and self.max_ticks <= 0:
-            raise ValueError("--max-ticks must be positive")
-
-
-def make_env(n_envs, preset=None, seed=None, max_ticks=None, autoreset=False):
-    import generals_env as ge
-    kw = dict(seed=seed, autoreset=autoreset)
-    if preset:
-        kw["preset"] = preset
-    if max_ticks is not None:
-        kw["max_ticks"] = max_ticks
-    return ge.GeneralsEnv(n_envs, **kw)
-
-
-def play_games(cfg: PlayConfig, progress=False):
-    """Play ``cfg.games`` games of FloBot against ``cfg.opponent`` (12x12 by default).
-
-    Games run in batches of ``cfg.n_envs`` (no autoreset); in batch ``b`` (maps seeded with
-    ``cfg.seed + b``) game ``i`` has FloBot in seat ``i % 2`` when ``cfg.alternate``, else
-    in seat 0.  For ``flobot`` vs ``flobot`` both seats are FloBots and win/loss are from
-    seat 0's point of view.  Returns a dict: win, draw, loss, games, lengths (ticks),
-    captured (ended by a general capture), truncated (hit the tick cap: a draw),
-    seat0_wins, seat1_wins; with ``cfg.gif`` the first game is saved as an animated GIF."""
-    cfg.validate()
-    res = dict(win=0, draw=0, loss=0, lengths=[], captured=0, truncated=0,
-               seat0_wins=0, seat1_wins=0, games=0)
-    batch = 0
-    remaining = cfg.games
-    while remaining > 0:
-        n = min(cfg.n_envs, remaining)
-        env = make_env(n, cfg.preset, cfg.seed + batch, cfg.max_ticks)
-        obs, info = env.reset(seed=cfg.seed + batch)
-        fb_seat = np.array([(i % 2) if cfg.alternate else 0 for i in range(n)])
-        if cfg.opponent == "flobot":
-            fb, opp = FloBotAgent(n, [0, 1]), None
-        elif cfg.opponent == "random":
-            fb = FloBotAgent(n, fb_seat[:, None])
-            opp = RandomAgent(n, (1 - fb_seat)[:, None], seed=cfg.seed + 1000 + batch)
-        else:
-            fb = FloBotAgent(n, fb_seat[:, None])
-            opp = IdleAgent(n, (1 - fb_seat)[:, None])
-        done = np.zeros(n, bool)
-        frames = [] if (cfg.gif and batch == 0) else None
-        while not done.all():
-            active = ~done
-            full = np.full((n, env.n_players), env.pass_action, dtype=np.int64)
-            fb.place(fb.act(env, obs, info["action_mask"], active=active), full)
-            if opp is not None:
-                opp.place(opp.act(env, obs, info["action_mask"], active=active), full)
-            if frames is not None and not done[0]:
-                frames.append(dict(kind=env.kind[0].copy(), owner=env.owner[0].copy(),
-                                   army=env.army[0].copy(), tick=int(env.tick[0])))
-            obs, rew, term, trunc, info = env.step(full)
-            ended = (np.asarray(term) | np.asarray(trunc)) & active
-            for i in np.flatnonzero(ended):
-                w = int(info["winner"][i])
-                res["games"] += 1
-                res["lengths"].append(int(env.tick[i]))
-                res["captured" if term[i] else "truncated"] += 1
-                if w >= 0:
-                    res["seat0_wins" if w == 0 else "seat1_wins"] += 1
-                me = 0 if cfg.opponent == "flobot" else int(fb_seat[i])
-                res["draw" if w < 0 else ("win" if w == me else "loss")] += 1
-                if i == 0 and frames is not None:
-                    frames.append(dict(kind=env.kind[0].copy(), owner=env.owner[0].copy(),
-                                       army=env.army[0].copy(), tick=int(env.tick[0])))
-            done |= ended
-            if progress:
-                print(f"\rbatch {batch}: {int(done.sum())}/{n} games over, "
-                      f"tick {int(env.tick.max())}", end="", file=sys.stderr)
-        if progress:
-            print(file=sys.stderr)
-        if frames is not None:
-            save_game_gif(frames, cfg.gif)
-        remaining -= n
-        batch += 1
-    return res
-
-
-def save_game_gif(boards, path, every=2, max_frames=400, fps=8.0):
-    """Render board dicts (kind, owner, army, tick) with the engine's ``render_rgb`` and
-    write an animated GIF with its ``save_gif`` (every ``every``-th tick, plus the last)."""
-    import generals_env as ge
-    sel = boards[::every]
-    if sel[-1] is not boards[-1]:
-        sel.append(boards[-1])
-    if len(sel) > max_frames:
-        step = math.ceil(len(sel) / max_frames)
-        sel = sel[::step] + [sel[-1]]
-    ge.save_gif([ge.render_rgb(b) for b in sel], path, fps=fps)
-
-
-def format_results(cfg, res):
-    n = res["games"]
-    lines = []
-    lines.append(f"FloBot vs {cfg.opponent}: {n} games, preset={cfg.preset or 'default 12x12'}, "
-                 f"seed={cfg.seed}" + (", seats alternated" if cfg.alternate else ""))
-    for k in ("win", "draw", "loss"):
-        lo, hi = wilson(res[k], n)
-        lines.append(f"  {k:5s} {res[k]:5d}  {res[k] / n:6.1%}  95% CI [{lo:.1%}, {hi:.1%}]")
-    L = res["lengths"]
-    lines.append(f"  mean game length {sum(L) / len(L):.1f} ticks (min {min(L)}, max {max(L)}); "
-                 f"ended by capture {res['captured']}, by tick cap {res['truncated']}")
-    if cfg.opponent == "flobot":
-        lines.append(f"  (flobot vs flobot: win = seat 0) seat0 wins {res['seat0_wins']}, "
-                     f"seat1 wins {res['seat1_wins']}")
-    return "\n".join(lines)
-
-
 def bench(seconds=3.0, presets=(None, "1v1"), seed=0, n_envs=8):
     """Time ``FloBot.update`` in FloBot-vs-FloBot games (``n_envs`` games in parallel, new
     games as old ones end, for about ``seconds`` per preset).  Only the time spent inside
@@ -1020,7 +844,8 @@ def bench(seconds=3.0, presets=(None, "1v1"), seed=0, n_envs=8):
     Returns ``{name: (updates_per_s, n_updates, height, width)}``."""
     out = {}
     for preset in presets:
-        env = make_env(n_envs, preset, seed, autoreset=True)
+        import generals_env as ge
+        env = ge.GeneralsEnv(n_envs, seed=seed, **({} if preset is None else dict(preset=preset)))
         env.reset(seed=seed)
         agent = FloBotAgent(n_envs, [0, 1])
         t_end = time.perf_counter() + seconds
@@ -1047,38 +872,10 @@ def main(argv=None):
         for name, (ups, n, H, W) in bench(a.seconds, seed=a.seed).items():
             print(f"{name:6s} ({H}x{W}): {ups:8.0f} FloBot updates/s (1 core, {n} updates timed)")
         return 0
-    p = argparse.ArgumentParser(prog="flobot.py",
-                                description="Play FloBot (2017 port) against an opponent.")
-    p.add_argument("--games", type=int, default=PlayConfig.games)
-    p.add_argument("--opponent", default=PlayConfig.opponent,
-                   help="flobot, random or idle")
-    p.add_argument("--preset", default=None, help="map preset, e.g. 1v1 (default: 12x12)")
-    p.add_argument("--seed", type=int, default=PlayConfig.seed)
-    p.add_argument("--gif", default=None, help="save the first game as an animated GIF")
-    p.add_argument("--n-envs", type=int, default=PlayConfig.n_envs,
-                   help="games played in parallel")
-    p.add_argument("--max-ticks", type=int, default=None,
-                   help="tick cap per game (default: the engine's)")
-    p.add_argument("--no-alternate", action="store_true",
-                   help="keep FloBot in seat 0 (default: alternate seats across games)")
-    a = p.parse_args(argv)
-    cfg = PlayConfig(games=a.games, opponent=a.opponent, preset=a.preset, seed=a.seed,
-                     gif=a.gif, n_envs=a.n_envs, max_ticks=a.max_ticks,
-                     alternate=not a.no_alternate)
-    try:
-        cfg.validate()
-    except ValueError as ex:
-        p.error(str(ex))
-    try:
-        res = play_games(cfg, progress=sys.stderr.isatty())
-    except ImportError as ex:
-        print(f"error: the engine is not available ({ex})", file=sys.stderr)
-        return 2
-    except ValueError as ex:  # e.g. unknown preset
-        print(f"error: {ex}", file=sys.stderr)
-        return 2
-    print(format_results(cfg, res))
-    return 0
+    print("usage: python flobot.py bench [--seconds S] [--seed N]   (FloBot updates per second)\n"
+          "to play FloBot: python evaluate.py match flobot {random,idle,flobot,CHECKPOINT} --games N "
+          "[--preset 1v1] [--gif PATH]")
+    return 0 if argv in (["-h"], ["--help"]) else 2
 
 
 if __name__ == "__main__":

@@ -789,9 +789,11 @@ def render_text(board: dict, player_view: int | None = None) -> str:
     return "\n".join(lines)
 
 
-def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36) -> np.ndarray:
+def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36,
+               caption: str | None = None) -> np.ndarray:
     """Draw one board with matplotlib: player colours, crowns for generals, city and mountain
-    symbols, army numbers, dark fog. Returns an RGB uint8 array."""
+    symbols, army numbers, dark fog, and the turn above the board followed by the lines of an
+    optional ``caption`` (e.g. which colour is which agent). Returns an RGB uint8 array."""
     from matplotlib import colors
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -808,8 +810,10 @@ def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36) -
     for p in range(MAX_PLAYERS):
         image[owner == p] = colors.to_rgb(_PLAYER_COLOURS[p])
     image[~visible] = colors.to_rgb("#393939")
-    fig = Figure(figsize=(W * tile_px / 100, (H + 1) * tile_px / 100), dpi=100)
-    ax = fig.add_axes((0, 0, 1, H / (H + 1)))
+    lines = [f"turn {board['tick'] // 2}  (tick {board['tick']})"] + ([] if caption is None else caption.splitlines())
+    header = 1 + 0.5 * (len(lines) - 1)  # header height in tiles: one line each, in a smaller font past the first
+    fig = Figure(figsize=(W * tile_px / 100, (H + header) * tile_px / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, H / (H + header)))
     ax.imshow(image, interpolation="nearest")
     ax.set_xticks(np.arange(-0.5, W), minor=True)
     ax.set_yticks(np.arange(-0.5, H), minor=True)
@@ -829,10 +833,10 @@ def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36) -
             if v and k != MOUNTAIN and (army[r, c] or owner[r, c] >= 0):
                 ax.text(c, r + 0.12, str(int(army[r, c])), ha="center", va="center",
                         fontsize=font, color="w", fontweight="bold")
-    top = fig.add_axes((0, H / (H + 1), 1, 1 / (H + 1)))
+    top = fig.add_axes((0, H / (H + header), 1, header / (H + header)))
     top.axis("off")
-    top.text(0.01, 0.5, f"turn {board['tick'] // 2}  (tick {board['tick']})", va="center",
-             fontsize=font * 1.2)
+    top.text(0.01, 0.5, "\n".join(lines), va="center", fontsize=font * 1.2 if caption is None else font * 1.05,
+             linespacing=1.3)
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
@@ -844,7 +848,8 @@ def save_gif(frames, path: str, fps: float = 8.0):
     if not frames:
         raise ValueError("save_gif: no frames")
     images = [Image.fromarray(f) for f in frames]
-    tmp = f"{path}.tmp"
+    folder, name = os.path.split(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # hidden, like ppo.atomic_write's
     images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                    duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)

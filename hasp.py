@@ -1,44 +1,40 @@
-"""The HASP high-level policy (paper section 3.3) and the evaluation of every agent.
+"""The HASP high-level policy (paper section 3.3, Algorithm 1 lines 10-14) and the evaluation of
+Tables 2, 4 and 5.
 
     python hasp.py --game rps        # after python csp.py --game rps
     python hasp.py --game generals   # after python csp.py --game generals
     python hasp.py                   # both games in turn, RPS first
 
-RPS: the high-level policy is computed once, as the paper does for this game: the exact
-payoff matrix between the Counter Self-Play sub-policies, then its Nash mixture by
-linear programming. HASP plays that mixture (one sub-policy drawn per game), Random
-draws the sub-policy uniformly; both are evaluated through their equivalent
-behavioural tables, exactly, against the scripted test players, as is each self-play
-seed. ``results.json`` in the run directory holds the tables, win rates,
-exploitabilities, the mixture and the payoff matrix.
+RPS: the high-level policy is computed once, as the paper does for this game: the exact payoff
+matrix between the run's Counter Self-Play sub-policies, then its Nash mixture by linear
+programming. HASP plays that mixture (one sub-policy drawn per game), Random draws the
+sub-policy uniformly; both are evaluated exactly, through their equivalent behavioural tables,
+against the scripted test players, as is each self-play seed (Table 2).
 
 Generals: the high-level policy is a small network that picks one of the frozen CSP
-sub-policies every tick from the same observation; it is trained by PPO in self-play (both
-seats play it) with the paper's reward, 3 seeds (``hasp_<k>.pt``). HASP, Random-Ens (a uniformly
-random sub-policy every tick) and the self-play baseline are then evaluated against the
-held-out agents and FloBot on the same seeded maps (Table 4), with HASP's choice frequencies
-(Table 5); ``--eval-only`` re-evaluates saved checkpoints.
+sub-policies every tick from the same observation, trained by PPO in self-play (both seats
+play it) with the paper's reward, one run per seed (``hasp_<k>.pt``; the checkpoint names its
+sub-policies and their digests, so ``evaluate.py match runs/generals/hasp_0.pt flobot`` plays
+it). HASP, Random-Ens (a uniformly random sub-policy every tick) and the self-play baseline are
+then evaluated against the held-out agents and FloBot on the same seeded maps (Table 4), with
+HASP's choice frequencies (Table 5) and one captioned game against FloBot as a GIF.
+``--eval-only`` trains nothing.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
-import re
 import sys
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn as nn
 from scipy.optimize import linprog
 
-import csp
-import flobot
+import evaluate
 import generals_env
 import ppo
 import rps_env
+from evaluate import Run
 
 
 def solve_nash(payoff: np.ndarray) -> tuple[np.ndarray, float]:
@@ -62,99 +58,30 @@ def solve_nash(payoff: np.ndarray) -> tuple[np.ndarray, float]:
     return x / x.sum(), float(result.x[-1])
 
 
-@dataclass
-class RPSConfig:
-    run_dir: str = field(default="runs/rps", metadata={"help": "where csp.py --game rps saved its checkpoints"})
-
-
-def load_tables(run_dir: Path, prefix: str) -> dict[int, rps_env.PolicyTable]:
-    """{index: exact table} of every ``<prefix>_<index>.pt`` in run_dir, by index."""
-    found = {int(m.group(1)): p for p in run_dir.glob(f"{prefix}_*.pt")
-             if (m := re.fullmatch(rf"{prefix}_(\d+)\.pt", p.name))}
-    return {i: rps_env.network_table(ppo.load_checkpoint(found[i])[0]) for i in sorted(found)}
-
-
-def evaluate(table: rps_env.PolicyTable) -> dict:
-    """Exact win rate against each test player of Table 2, and exact exploitability."""
-    return {"policy_table": table.to_json(),
-            "winrate": {name: rps_env.win_rate(table, rps_env.scripted_table(player))
-                        for name, player in rps_env.TEST_OPPONENTS.items()},
-            "exploitability": rps_env.exploitability(table)}
-
-
-def run_rps(argv: list[str]) -> None:
-    cfg = ppo.parse_config(RPSConfig, argv, "Nash mixture of the RPS sub-policies and the Table 2 evaluation.")
-    run_dir = Path(cfg.run_dir)
-    subpolicies = load_tables(run_dir, "csp")
-    if not subpolicies:
-        raise FileNotFoundError(f"no sub-policies csp_<i>.pt in {run_dir}; run python csp.py --game rps first")
-    if list(subpolicies) != list(range(len(subpolicies))):
-        raise ValueError(f"sub-policies in {run_dir} are not numbered 0..n-1: {list(subpolicies)}")
-    tables = list(subpolicies.values())
+def run_rps(run: Run) -> None:
+    """Algorithm 1's lines 10-14 replaced by linear programming, then Table 2."""
+    subs = run.members("sub_policies", "python csp.py --game rps")
+    tables = [rps_env.network_table(ppo.load_checkpoint(run.path(f))[0]) for f in subs]
     payoff = rps_env.payoff_matrix(tables)
     mixture, value = solve_nash(payoff)
-
-    agents = {"HASP": evaluate(rps_env.mixture_table(tables, mixture)),
-              "Random": evaluate(rps_env.mixture_table(tables, np.full(len(tables), 1 / len(tables))))}
-    for seed, table in load_tables(run_dir, "selfplay").items():
-        agents[f"Self-Play seed {seed}"] = evaluate(table)
-    results = {"agents": agents, "mixture": mixture.tolist(), "payoff": payoff.tolist()}
-    ppo.atomic_write(run_dir / "results.json", lambda f: f.write(json.dumps(results, indent=1).encode()))
-
+    agents = {"HASP": evaluate.rps_scores(rps_env.mixture_table(tables, mixture)),
+              "Random": evaluate.rps_scores(rps_env.mixture_table(tables, np.full(len(tables), 1 / len(tables))))}
+    for f in run.members("selfplay", "python csp.py --game rps"):
+        agents[f"Self-Play seed {f.removeprefix('selfplay_').removesuffix('.pt')}"] = evaluate.rps_scores(
+            rps_env.network_table(ppo.load_checkpoint(run.path(f))[0]))
+    sub_policies = [dict(name=f.removesuffix(".pt"), policy_table=t.to_json(),
+                         nearest_scripted=evaluate.nearest_scripted(t)) for f, t in zip(subs, tables)]
+    evaluate.write_json(run.path("results.json"), {"agents": agents, "mixture": mixture.tolist(),
+                                                   "payoff": payoff.tolist(), "sub_policies": sub_policies})
     print(f"Nash mixture over {len(tables)} sub-policies (game value {value:+.4f}): "
           + " ".join(f"{w:.2f}" for w in mixture))
     for name, r in agents.items():
         wins = " ".join(f"{k}={v:.0%}" for k, v in r["winrate"].items())
         print(f"{name:>18}: {wins}  min={min(r['winrate'].values()):.0%}  exploitability={r['exploitability']:.3f}")
-    print(f"wrote {run_dir / 'results.json'} (exact evaluation, no sampling)")
+    print(f"wrote {run.path('results.json')} (exact evaluation, no sampling)")
 
 
 # =========================================================================== generals.io
-
-@ppo.register_network
-class MetaPolicy(nn.Module):
-    """HASP's high-level policy for generals: which sub-policy plays this tick.
-
-    A small conv net over the same observation planes, pooled globally, so it works on any
-    board size. forward(obs (B, C, H, W) int16) -> logits (B, n_options), value (B,).
-    """
-
-    def __init__(self, in_channels: int, n_options: int, channels: int = 16, n_layers: int = 2):
-        super().__init__()
-        self.kwargs = dict(in_channels=in_channels, n_options=n_options, channels=channels, n_layers=n_layers)
-        layers = []
-        for i in range(n_layers):
-            layers += [ppo.layer_init(nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1)), nn.ReLU()]
-        self.trunk = nn.Sequential(*layers)
-        self.policy = ppo.layer_init(nn.Linear(2 * channels, n_options), std=0.01)
-        self.value = nn.Sequential(ppo.layer_init(nn.Linear(2 * channels, channels)), nn.ReLU(),
-                                   ppo.layer_init(nn.Linear(channels, 1), std=1.0))
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.trunk(torch.log1p(obs.float().clamp(min=0)))
-        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
-        return self.policy(pooled), self.value(pooled).squeeze(-1)
-
-
-class SubPolicyBank:
-    """The frozen sub-policies. act() runs each sub-policy only on the samples that chose it,
-    so a HASP tick costs one sub-policy forward pass per sample, not one per sub-policy."""
-
-    def __init__(self, nets: list[nn.Module], device: str = "cpu"):
-        self.nets = [net.to(device).eval().requires_grad_(False) for net in nets]
-        self.device = device
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, action_mask: np.ndarray, choice: np.ndarray) -> np.ndarray:
-        """obs (B, C, H, W), action_mask (B, A), choice (B,) sub-policy index -> actions (B,)."""
-        actions = np.empty(len(choice), dtype=np.int64)
-        for k, net in enumerate(self.nets):
-            rows = np.flatnonzero(choice == k)
-            if len(rows):
-                logits = net(torch.as_tensor(obs[rows], device=self.device))[0]
-                mask = torch.as_tensor(action_mask[rows], device=self.device)
-                actions[rows] = ppo.sample_actions(ppo.masked_log_probs(logits, mask)).cpu().numpy()
-        return actions
 
 
 class HASPEnv:
@@ -163,7 +90,7 @@ class HASPEnv:
     (actions (n_envs, n_players) in 0..K-1, all always legal), so ppo.train trains the
     high-level policy by self-play unchanged."""
 
-    def __init__(self, env: generals_env.GeneralsEnv, bank: SubPolicyBank):
+    def __init__(self, env: generals_env.GeneralsEnv, bank: ppo.SubPolicyBank):
         self.env, self.bank = env, bank
         self.n_envs, self.n_players, self.n_options = env.n_envs, env.n_players, len(bank.nets)
         self.last = None
@@ -181,215 +108,101 @@ class HASPEnv:
             raise ValueError(f"HASP actions must be sub-policy indices 0..{self.n_options - 1} of shape "
                              f"{(self.n_envs, self.n_players)}")
         obs, info = self.last
-        flat = self.bank.act(obs.reshape(-1, *obs.shape[2:]), info["action_mask"].reshape(self.n_envs * self.n_players, -1),
-                             choices.reshape(-1))
+        flat = self.bank.act(obs.reshape(-1, *obs.shape[2:]),
+                             info["action_mask"].reshape(self.n_envs * self.n_players, -1), choices.reshape(-1))
         obs, reward, terminated, truncated, info = self.env.step(flat.reshape(self.n_envs, self.n_players))
         self.last = (obs, info)
         return obs, reward, terminated, truncated, self._meta_info(info)
 
 
-class HASPPlayer(flobot.ScriptedAgent):
-    """HASP (meta network) or Random-Ens (meta None: a uniformly random sub-policy each tick)
-    playing seats of batched games, with the scripted agents' API. ``choices`` counts how often
-    each sub-policy was picked (Table 5)."""
-
-    def __init__(self, meta: nn.Module | None, bank: SubPolicyBank, n_envs: int, seats, device: str = "cpu",
-                 seed: int = 0):
-        super().__init__(n_envs, seats)
-        self.meta = None if meta is None else meta.to(device).eval()
-        self.bank, self.device = bank, device
-        self.rng = np.random.default_rng(seed)
-        self.choices = np.zeros(len(bank.nets), dtype=np.int64)
-
-    @torch.no_grad()
-    def act(self, env, obs=None, action_mask=None, active=None):
-        games = np.arange(self.n_envs) if active is None else np.flatnonzero(active)
-        out = np.full((self.n_envs, 1), env.pass_action, dtype=np.int64)
-        if len(games):
-            seat = self._seat_arr[games, 0]
-            o, m = obs[games, seat], action_mask[games, seat]
-            if self.meta is None:
-                choice = self.rng.integers(len(self.bank.nets), size=len(games))
-            else:
-                logits = self.meta(torch.as_tensor(o, device=self.device))[0]
-                choice = ppo.sample_actions(torch.log_softmax(logits, dim=-1)).cpu().numpy()
-            self.choices += np.bincount(choice, minlength=len(self.bank.nets))
-            out[games, 0] = self.bank.act(o, m, choice)
-        return out
+HASP_FIELDS = ("seed", "max_ticks", "step_penalty", "gamma", "n_envs", "n_steps", "lr", "hasp_iterations",
+               "hasp_update_epochs", "hasp_ent_coef", "meta_channels")
 
 
-@dataclass
-class GeneralsConfig:
-    run_dir: str = field(default="runs/generals", metadata={"help": "where csp.py --game generals saved its checkpoints"})
-    seed: int = field(default=0, metadata={"help": "HASP seed k trains with seed+k; evaluation maps use seed"})
-    quick: bool = field(default=False, metadata={"help": "tiny budgets for a smoke test (use with csp.py --quick artefacts)"})
-    hasp_seeds: int = field(default=3, metadata={"help": "HASP training runs"})
-    iterations: int = field(default=30, metadata={"help": "PPO iterations per HASP run"})
-    n_envs: int = field(default=32, metadata={"help": "games per PPO rollout step"})
-    n_steps: int = field(default=64, metadata={"help": "PPO rollout steps per game"})
-    lr: float = field(default=3e-4, metadata={"help": "PPO Adam learning rate, annealed linearly"})
-    ent_coef: float = field(default=0.01, metadata={"help": "entropy bonus on the choice of sub-policy"})
-    meta_channels: int = field(default=16, metadata={"help": "width of the high-level network"})
-    eval_games: int = field(default=500, metadata={"help": "games per evaluated pair (seats alternated, same maps for all)"})
-    curve_games: int = field(default=200, metadata={
-        "help": "games against FloBot per point of the budget curve (BC, then self-play seed 0 after each round)"})
-    eval_only: bool = field(default=False, metadata={"help": "only re-evaluate the saved checkpoints"})
-    device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
-    threads: int = field(default=2, metadata={"help": "torch CPU threads"})
-    force: bool = field(default=False, metadata={"help": "retrain even when a matching checkpoint exists"})
-    progress: bool = field(default=True, metadata={"help": "show tqdm progress bars"})
-
-    def resolved(self) -> "GeneralsConfig":
-        if not self.quick:
-            return self
-        # one torch thread: these nets are tiny, and spare threads only spin
-        return dataclasses.replace(self, hasp_seeds=1, iterations=2, n_envs=8, n_steps=16, eval_games=8,
-                                   curve_games=4, threads=1)
-
-
-HELD_OUT = ("expand_left", "expand_right", "expand_more")
-
-
-def load_generals_artefacts(run_dir: Path) -> tuple[list[nn.Module], dict, dict]:
-    """(sub-policies csp_0.., held-out agents by name, the csp.py config) from a run directory."""
-    found = sorted((int(m.group(1)), p) for p in run_dir.glob("csp_*.pt")
-                   if (m := re.fullmatch(r"csp_(\d+)\.pt", p.name)))
-    if not found:
-        raise FileNotFoundError(f"no sub-policies csp_<i>.pt in {run_dir}; run python csp.py --game generals first")
-    if [i for i, _ in found] != list(range(len(found))):
-        raise ValueError(f"sub-policies in {run_dir} are not numbered 0..n-1: {[i for i, _ in found]}")
-    subs = [ppo.load_checkpoint(p, expected_class="ConvPolicy")[0] for _, p in found]
-    heldout = {name: ppo.load_checkpoint(run_dir / f"heldout_{name}.pt", expected_class="ConvPolicy")[0]
-               for name in HELD_OUT}
-    csp_config = ppo.load_checkpoint(found[0][1])[1]["config"]
-    return subs, heldout, csp_config
-
-
-def flobot_budget_curve(run_dir: Path, csp_cfg: csp.GeneralsConfig, games: int, seed: int) -> list[dict]:
-    """Strength against FloBot as a function of training budget: the BC warm start (0 PPO samples),
-    then self-play seed 0 after each of its rounds (``selfplay_0_round<r>.pt``), each played
-    ``games`` times against FloBot. Returns one dict per point: samples (cumulative PPO samples),
-    the policy's file name, and play_games' results without the per-game lists."""
-    rounds = sorted(run_dir.glob("selfplay_0_round*.pt"), key=lambda p: int(p.stem.rsplit("round", 1)[1]))
-    curve, samples = [], 0
-    for path in [run_dir / "bc.pt"] + rounds:
-        net, metadata = ppo.load_checkpoint(path, expected_class="ConvPolicy")
-        samples += metadata["samples"] if path in rounds else 0  # BC's samples are demonstrations, not PPO's
-        result = csp.play_games(csp.agent_factory("net", net, csp_cfg.device), csp.agent_factory("flobot"), games,
-                                csp_cfg, seed=seed, desc=f"{path.stem} vs FloBot")
-        result.pop("rewards"), result.pop("ticks")
-        curve.append(dict(samples=samples, policy=path.stem, **result))
-        print(f"{path.stem:>20} ({samples:>8} samples) vs FloBot: {csp.describe(result)}")
-    return curve
-
-
-def run_generals(argv: list[str]) -> None:
-    cfg = ppo.parse_config(GeneralsConfig, argv, "HASP on 12x12 generals.io and the evaluation of Table 4.").resolved()
-    if cfg.hasp_seeds < 1 or cfg.iterations < 1 or cfg.eval_games < 2 or cfg.curve_games < 2:
-        raise ValueError("need --hasp-seeds >= 1, --iterations >= 1, --eval-games >= 2 and --curve-games >= 2")
-    torch.set_num_threads(cfg.threads)
-    run_dir = Path(cfg.run_dir)
-    subs, heldout, csp_config = load_generals_artefacts(run_dir)
-    csp_cfg = dataclasses.replace(csp.GeneralsConfig(**csp_config), eval_games=cfg.eval_games,
-                                  device=cfg.device, progress=cfg.progress)
-    bank = SubPolicyBank(subs, cfg.device)
+def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
+    """Algorithm 1, lines 11-14: a fresh high-level policy trained by self-play over the frozen sub-policies."""
+    cfg, seed, name = run.cfg, run.cfg.seed + k, f"hasp_{k}.pt"
+    bank = ppo.SubPolicyBank([ppo.load_checkpoint(run.path(f), "ConvPolicy")[0] for f in subs], cfg.device)
+    torch.manual_seed(seed)
+    meta = ppo.MetaPolicy(generals_env.N_CHANNELS, len(subs), channels=cfg.meta_channels)
+    env = HASPEnv(generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed), bank)
+    ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.hasp_iterations, n_steps=cfg.n_steps,
+                            update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
+                            gamma=cfg.gamma)
     started = time.perf_counter()
+    history = ppo.train(env, meta, ppo_cfg, learner_seats=(0, 1), reward_fn=evaluate.GeneralsReward(cfg.step_penalty),
+                        log_path=run.path(f"logs/hasp_{k}.csv"), desc=f"hasp_{k}", progress=cfg.progress)
+    seconds, samples = time.perf_counter() - started, history[-1]["samples"]
+    ppo.save_checkpoint(run.path(name), meta.cpu(), dict(
+        config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed,
+        iterations=cfg.hasp_iterations, seconds=seconds, samples=samples, metrics=history[-1],
+        sub_policies=list(subs), sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
+    return dict(files=[name], seconds=seconds, samples=samples)
 
-    # High-level policies, trained by self-play over the frozen sub-policies (Algorithm 1, lines 11-14).
-    key = dict(dataclasses.asdict(cfg), sub_policies=len(subs), max_ticks=csp_cfg.max_ticks,
-               step_penalty=csp_cfg.step_penalty)
-    for name in ("run_dir", "device", "threads", "force", "progress", "eval_games", "eval_only", "quick"):
-        key.pop(name)
-    metas = {}
-    for k in range(cfg.hasp_seeds):
-        path, seed = run_dir / f"hasp_{k}.pt", cfg.seed + k
+
+def hasp_policies(run: Run, subs: list[str]) -> list[str]:
+    cfg, names = run.cfg, [f"hasp_{k}.pt" for k in range(run.cfg.hasp_seeds)]
+    for k, name in enumerate(names):
         if cfg.eval_only:
-            metas[k] = ppo.load_checkpoint(path, expected_class="MetaPolicy")[0]
+            if f"hasp_{k}" not in run.manifest["stages"] or not run.path(name).is_file():
+                raise FileNotFoundError(f"--eval-only: {run.path(name)} is not in the run; train it without --eval-only")
             continue
+        key = {f: getattr(cfg, f) for f in HASP_FIELDS}
+        run.stage(f"hasp_{k}", key, subs, lambda: train_hasp(run, k, subs))
+    run.set_members(hasp=names)
+    return names
 
-        def build(seed=seed, k=k):
-            torch.manual_seed(seed)
-            meta = MetaPolicy(generals_env.N_CHANNELS, len(subs), channels=cfg.meta_channels)
-            env = HASPEnv(generals_env.GeneralsEnv(cfg.n_envs, max_ticks=csp_cfg.max_ticks, seed=seed), bank)
-            ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.iterations, n_steps=cfg.n_steps,
-                                    lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=0.995)
-            t0 = time.perf_counter()
-            history = ppo.train(env, meta, ppo_cfg, learner_seats=(0, 1), reward_fn=csp.GeneralsReward(csp_cfg.step_penalty),
-                                log_path=run_dir / "logs" / f"hasp_{k}.csv", desc=f"hasp_{k}", progress=cfg.progress)
-            return meta.cpu(), dict(config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed,
-                                    iterations=cfg.iterations, seconds=time.perf_counter() - t0,
-                                    samples=history[-1]["samples"], metrics=history[-1])
-        metas[k] = csp.cached_stage(path, key, cfg.force, build)[0]
-    selfplay = {int(m.group(1)): ppo.load_checkpoint(p, expected_class="ConvPolicy")[0]
-                for p in sorted(run_dir.glob("selfplay_*.pt")) if (m := re.fullmatch(r"selfplay_(\d+)\.pt", p.name))}
-    if not selfplay:
-        raise FileNotFoundError(f"no self-play baseline selfplay_<k>.pt in {run_dir}; run python csp.py --game generals")
 
-    # Evaluation: every agent against every test opponent on the same seeded maps.
-    def hasp_factory(meta, counts, seed):
-        def make(n_envs, seats):
-            player = HASPPlayer(meta, bank, n_envs, seats, cfg.device, seed=seed)
-            counts.append(player)
-            return player
-        return make
+def evaluate_table4(run: Run, hasp: list[str]) -> dict:
+    """Every agent of Table 4 against every held-out agent and FloBot, on the same seeded maps."""
+    cfg = run.cfg
+    opponents = {**run.members("heldout", "python csp.py --game generals"), "FloBot": "flobot"}
+    agents = {f"HASP seed {k}": name for k, name in enumerate(hasp)}
+    agents["Random-Ens"] = "random-ens"
+    agents.update({f"Self-Play seed {k}": name
+                   for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))})
+    evaluations = {agent: {o: run.evaluate(f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
+                           for o, opponent in opponents.items()} for agent, spec in agents.items()}
+    methods = {m: [a for a in agents if a.startswith(m)] for m in ("HASP", "Random-Ens", "Self-Play")}
+    table5 = {o: np.mean([evaluations[a][o]["choices"] for a in methods["HASP"]], axis=0).tolist() for o in opponents}
+    return dict(table4=evaluate.table4(evaluations, methods), table5=table5)
 
-    agents = {f"HASP seed {k}": ("HASP", k, metas[k]) for k in metas}
-    agents["Random-Ens"] = ("Random-Ens", 0, None)
-    agents.update({f"Self-Play seed {k}": ("Self-Play", k, net) for k, net in selfplay.items()})
-    opponents = {name: csp.agent_factory("net", net, cfg.device) for name, net in heldout.items()}
-    opponents["FloBot"] = csp.agent_factory("flobot")
-    evaluations, choice_counts = {}, {}
-    for agent_name, (method, k, net) in agents.items():
-        evaluations[agent_name] = {}
-        for opponent_name, make_opponent in opponents.items():
-            players = []
-            make = (csp.agent_factory("net", net, cfg.device) if method == "Self-Play"
-                    else hasp_factory(net, players, cfg.seed + 7 * k + 1))
-            result = csp.play_games(make, make_opponent, cfg.eval_games, csp_cfg, seed=cfg.seed + 1,
-                                    desc=f"{agent_name} vs {opponent_name}")
-            result.pop("rewards"), result.pop("ticks")
-            evaluations[agent_name][opponent_name] = result
-            if method == "HASP":
-                counts = np.sum([p.choices for p in players], axis=0)
-                choice_counts.setdefault(opponent_name, []).append((counts / counts.sum()).tolist())
-            print(f"{agent_name:>18} vs {opponent_name:<12}: {csp.describe(result)}")
 
-    # Table 4: mean reward per method, its spread over seeds, and the min over opponents.
-    table4 = {}
-    for method in ("HASP", "Random-Ens", "Self-Play"):
-        runs = [evaluations[name] for name, (m, _, _) in agents.items() if m == method]
-        rows = {}
-        for opponent_name in opponents:
-            rewards = np.array([r[opponent_name]["mean_reward"] for r in runs])
-            wins = sum(r[opponent_name]["wins"] for r in runs)
-            games = sum(r[opponent_name]["games"] for r in runs)
-            rows[opponent_name] = dict(reward=float(rewards.mean()), reward_spread=float(rewards.std()),
-                                       win_rate=wins / games, win_ci=list(flobot.wilson(wins, games)), games=games)
-        per_run_min = [min(r[o]["mean_reward"] for o in opponents) for r in runs]
-        rows["min"] = dict(reward=float(np.mean(per_run_min)), reward_spread=float(np.std(per_run_min)))
-        table4[method] = rows
-    curve = flobot_budget_curve(run_dir, csp_cfg, cfg.curve_games, seed=cfg.seed + 2)
-    # HASP's budget: every sub-policy's PPO samples plus its own (mean over seeds)
-    hasp_samples = sum(ppo.load_checkpoint(p)[1]["samples"] for p in run_dir.glob("csp_*.pt"))
-    hasp_samples += np.mean([ppo.load_checkpoint(run_dir / f"hasp_{k}.pt")[1]["samples"] for k in metas])
-    results = dict(config=dataclasses.asdict(cfg), sub_policies=len(subs), evaluations=evaluations, table4=table4,
-                   table5={o: np.mean(c, axis=0).tolist() for o, c in choice_counts.items()},
-                   flobot_budget_curve=curve, hasp_total_samples=float(hasp_samples),
-                   selfplay_samples=ppo.load_checkpoint(run_dir / "selfplay_0.pt")[1]["samples"],
-                   seconds=time.perf_counter() - started)
-    path = run_dir / "results.json"
-    ppo.atomic_write(path, lambda f: f.write(json.dumps(results, indent=1).encode()))
-    for method, rows in table4.items():
+def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
+    """One seeded game of HASP (red) against FloBot (blue) as a captioned GIF."""
+    cfg = run.cfg
+
+    def build():
+        game = evaluate.match(str(run.path(hasp_file)), "flobot", 1, cfg.seed, min(cfg.max_ticks, cfg.gif_ticks),
+                              cfg.step_penalty, cfg.device, gif=run.path("hasp_vs_flobot.gif"))
+        return dict(files=["hasp_vs_flobot.gif"], outcome="won" if game["wins"] else "drew" if game["draws"] else "lost")
+    return run.stage("gif", dict(seed=cfg.seed, gif_ticks=cfg.gif_ticks, max_ticks=cfg.max_ticks), [hasp_file, *subs],
+                     build)
+
+
+def run_generals(run: Run) -> None:
+    subs = run.members("sub_policies", "python csp.py --game generals")
+    hasp = hasp_policies(run, subs)
+    results = evaluate_table4(run, hasp)
+    stages = run.manifest["stages"]
+    # HASP's budget: every sub-policy's PPO samples plus its own (mean over seeds), beside the baseline's
+    results["hasp_total_samples"] = (sum(stages[s.removesuffix(".pt")]["samples"] for s in subs)
+                                     + float(np.mean([stages[h.removesuffix(".pt")]["samples"] for h in hasp])))
+    results["selfplay_samples"] = stages["selfplay_0"]["samples"]
+    run.write_results("hasp", results)
+    gif = gif_game(run, hasp[0], subs)
+    flo = results["table4"]["HASP"]["FloBot"]
+    for method, rows in results["table4"].items():
         print(f"{method:>10}: " + "  ".join(f"{o}={r['reward']:+.3f}" for o, r in rows.items()))
-    print(f"HASP win rate against FloBot: {table4['HASP']['FloBot']['win_rate']:.1%} "
-          f"(95% CI {table4['HASP']['FloBot']['win_ci'][0]:.1%}-{table4['HASP']['FloBot']['win_ci'][1]:.1%}, "
-          f"{table4['HASP']['FloBot']['games']} games; paper: 77%)")
-    print(f"wrote {path}")
+    print(f"HASP win rate against FloBot: {flo['win_rate']:.1%} (95% CI {flo['win_ci'][0]:.1%}-{flo['win_ci'][1]:.1%}, "
+          f"{flo['games']} games; paper: 77%)")
+    print(f"GIF game (seed {run.cfg.seed}): HASP {gif['outcome']}; wrote {run.path('hasp_vs_flobot.gif')}, "
+          f"{run.path('results.json')}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    return ppo.run_games(argv, {"rps": run_rps, "generals": run_generals},
-                         "HASP high-level policy and evaluation against the test players.")
+    return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
+                               "HASP high-level policy and the evaluation against the test players.")
 
 
 if __name__ == "__main__":

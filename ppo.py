@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import hashlib
 import io
 import math
 import os
@@ -34,7 +35,7 @@ import time
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -137,6 +138,31 @@ class ConvPolicy(nn.Module):
         return torch.cat([move, pass_], dim=1), self.value_head(pooled).squeeze(-1)
 
 
+@register_network
+class MetaPolicy(nn.Module):
+    """HASP's high-level policy for generals: which sub-policy plays this tick.
+
+    A small conv net over the same observation planes, pooled globally, so it works on any
+    board size. forward(obs (B, C, H, W) int16) -> logits (B, n_options), value (B,).
+    """
+
+    def __init__(self, in_channels: int, n_options: int, channels: int = 16, n_layers: int = 2):
+        super().__init__()
+        self.kwargs = dict(in_channels=in_channels, n_options=n_options, channels=channels, n_layers=n_layers)
+        layers = []
+        for i in range(n_layers):
+            layers += [layer_init(nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1)), nn.ReLU()]
+        self.trunk = nn.Sequential(*layers)
+        self.policy = layer_init(nn.Linear(2 * channels, n_options), std=0.01)
+        self.value = nn.Sequential(layer_init(nn.Linear(2 * channels, channels)), nn.ReLU(),
+                                   layer_init(nn.Linear(channels, 1), std=1.0))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(torch.log1p(obs.float().clamp(min=0)))
+        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
+        return self.policy(pooled), self.value(pooled).squeeze(-1)
+
+
 # --------------------------------------------------------------------------- masked categorical
 
 # A large finite logit for illegal actions: exp() underflows to exactly 0 so they are never
@@ -160,44 +186,94 @@ def entropy(log_probs: torch.Tensor) -> torch.Tensor:
     return -(log_probs.exp() * log_probs).sum(dim=-1)
 
 
-# --------------------------------------------------------------------------- agents for the other seats
+# --------------------------------------------------------------------------- agents: the one API for every player
 
 
-class Agent(Protocol):
-    """Plays one seat for every env at once. Agents that need the game state (a scripted
-    bot such as FloBot) keep a reference to the env they were built with."""
+def seats_array(seats, n_envs: int) -> np.ndarray:
+    """Normalise ``seats`` (an int, a sequence of k ints, or an (n_envs, k) array) to (n_envs, k) int64."""
+    if isinstance(seats, (int, np.integer)) or (isinstance(seats, np.ndarray) and seats.ndim == 0):
+        return np.full((n_envs, 1), int(seats), dtype=np.int64)
+    arr = np.asarray(seats, dtype=np.int64)
+    if arr.ndim == 1:
+        arr = np.broadcast_to(arr[None, :], (n_envs, arr.shape[0]))
+    if arr.ndim != 2 or arr.shape[0] != n_envs or arr.shape[1] < 1:
+        raise ValueError(f"seats must be an int, a sequence of ints or an (n_envs, k) array; "
+                         f"got shape {arr.shape} for n_envs={n_envs}")
+    return np.ascontiguousarray(arr)
 
-    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        """obs (n_envs, *obs_shape), action_mask (n_envs, A) -> actions (n_envs,) long."""
 
-    def games_ended(self, ended: np.ndarray) -> None:
-        """Called after every step with the (n_envs,) bool mask of games that just ended."""
+class Agent:
+    """Plays some seats of every game of a batched env. Networks, pools, HASP, FloBot, the
+    random mover and the training opponents of ``train`` all speak this API.
 
+    ``Agent(n_envs, seats)``: ``seats`` is an int (that player in every game), a sequence of k
+    ints (those players in every game) or an (n_envs, k) array (per game, e.g. alternated).
+    ``act(env, obs, action_mask, active=None)`` -> (n_envs, k) int64 actions for the agent's
+    seats, where obs (n_envs, n_players, *obs_shape) and action_mask (n_envs, n_players, A)
+    are the env's latest; ``active`` (n_envs,) bool limits the work to those games, the others
+    get the last action index (generals' pass). Scripted agents read the game state from ``env``.
+    ``place(actions, full)`` writes them into an (n_envs, n_players) array.
+    ``games_ended(ended)`` is called after every step with the (n_envs,) games that just ended;
+    ``reset(env_indices)`` forgets per-game state.
+    """
 
-class PolicyAgent:
-    """A frozen network, sampling from its masked policy (argmax when ``greedy``)."""
+    def __init__(self, n_envs: int, seats):
+        self.n_envs = int(n_envs)
+        if self.n_envs <= 0:
+            raise ValueError("n_envs must be positive")
+        self.seat_array = seats_array(seats, self.n_envs)
+        self.seats = [tuple(int(p) for p in row) for row in self.seat_array]
+        self.k = self.seat_array.shape[1]
 
-    def __init__(self, net: nn.Module, device: str | torch.device = "cpu", greedy: bool = False):
-        self.net = net.to(device).eval().requires_grad_(False)
-        self.greedy = greedy
+    def act(self, env, obs, action_mask, active=None) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
 
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        log_probs = masked_log_probs(self.net(obs)[0], action_mask)
-        return log_probs.argmax(-1) if self.greedy else sample_actions(log_probs)
+    def place(self, actions: np.ndarray, full: np.ndarray) -> np.ndarray:
+        full[np.arange(self.n_envs)[:, None], self.seat_array] = actions
+        return full
 
     def games_ended(self, ended: np.ndarray) -> None:
         pass
 
+    def reset(self, env_indices=None) -> None:
+        pass
 
-class PoolAgent:
+    def _one_seat(self, obs, action_mask, active) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For one-seat agents: (games to act in, their obs, their masks, a pass-filled (n_envs, 1) output)."""
+        if self.k != 1:
+            raise ValueError(f"{type(self).__name__} plays one seat per game, got {self.k}")
+        games = np.arange(self.n_envs) if active is None else np.flatnonzero(active)
+        seat = self.seat_array[games, 0]
+        out = np.full((self.n_envs, 1), action_mask.shape[-1] - 1, dtype=np.int64)
+        return games, obs[games, seat], action_mask[games, seat], out
+
+
+class PolicyAgent(Agent):
+    """A network playing one seat per game, sampling from its masked policy (argmax when ``greedy``).
+    The network is used as it is, not copied: pass a copy if it will be trained on."""
+
+    def __init__(self, net: nn.Module, n_envs: int, seats, device: str | torch.device = "cpu",
+                 greedy: bool = False):
+        super().__init__(n_envs, seats)
+        self.net, self.device, self.greedy = net.to(device).eval(), device, greedy
+
+    @torch.no_grad()
+    def act(self, env, obs, action_mask, active=None) -> np.ndarray:
+        games, o, m, out = self._one_seat(obs, action_mask, active)
+        if len(games):
+            log_probs = masked_log_probs(self.net(torch.as_tensor(o, device=self.device))[0],
+                                         torch.as_tensor(m, device=self.device))
+            out[games, 0] = (log_probs.argmax(-1) if self.greedy else sample_actions(log_probs)).cpu().numpy()
+        return out
+
+
+class PoolAgent(Agent):
     """An opponent pool: each game is played by one member drawn with ``weights`` at its start.
+    Members are Agents on the same (n_envs, seats) and act only on the games assigned to them,
+    so each member costs one batched call per step however many envs there are."""
 
-    Members act only on the envs assigned to them, so each member costs one batched call
-    per step however many envs there are.
-    """
-
-    def __init__(self, members: Sequence[Agent], weights: Sequence[float], n_envs: int, seed: int = 0):
+    def __init__(self, members: Sequence[Agent], weights: Sequence[float], n_envs: int, seats, seed: int = 0):
+        super().__init__(n_envs, seats)
         w = np.asarray(weights, dtype=np.float64)
         if len(members) == 0 or w.shape != (len(members),) or (w < 0).any() or not np.isclose(w.sum(), 1.0):
             raise ValueError(f"PoolAgent needs one non-negative weight per member summing to 1, got {weights}")
@@ -205,18 +281,69 @@ class PoolAgent:
         self.rng = np.random.default_rng(seed)
         self.assignment = self.rng.choice(len(members), size=n_envs, p=w)  # (n_envs,) member per game
 
-    def act(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
-        actions = torch.zeros(obs.shape[0], dtype=torch.long, device=obs.device)
+    def act(self, env, obs, action_mask, active=None) -> np.ndarray:
+        out = np.full((self.n_envs, self.k), action_mask.shape[-1] - 1, dtype=np.int64)
         for j, member in enumerate(self.members):
-            idx = torch.as_tensor(np.flatnonzero(self.assignment == j), device=obs.device)
-            if len(idx):
-                actions[idx] = member.act(obs[idx], action_mask[idx])
-        return actions
+            mine = (self.assignment == j) & (True if active is None else np.asarray(active, dtype=bool))
+            if mine.any():
+                out[mine] = member.act(env, obs, action_mask, active=mine)[mine]
+        return out
 
     def games_ended(self, ended: np.ndarray) -> None:
         for member in self.members:
             member.games_ended(ended)
         self.assignment[ended] = self.rng.choice(len(self.members), size=int(ended.sum()), p=self.weights)
+
+
+class SubPolicyBank:
+    """HASP's frozen sub-policies. act() runs each sub-policy only on the samples that chose it,
+    so a HASP tick costs one sub-policy forward pass per sample, not one per sub-policy."""
+
+    def __init__(self, nets: Sequence[nn.Module], device: str | torch.device = "cpu"):
+        self.nets = [net.to(device).eval().requires_grad_(False) for net in nets]
+        self.device = device
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, action_mask: np.ndarray, choice: np.ndarray) -> np.ndarray:
+        """obs (B, *obs_shape), action_mask (B, A), choice (B,) sub-policy index -> actions (B,)."""
+        actions = np.empty(len(choice), dtype=np.int64)
+        for k, net in enumerate(self.nets):
+            rows = np.flatnonzero(choice == k)
+            if len(rows):
+                logits = net(torch.as_tensor(obs[rows], device=self.device))[0]
+                mask = torch.as_tensor(action_mask[rows], device=self.device)
+                actions[rows] = sample_actions(masked_log_probs(logits, mask)).cpu().numpy()
+        return actions
+
+
+class HASPAgent(Agent):
+    """HASP (paper section 3.3): every tick its high-level policy ``meta`` picks a sub-policy,
+    which plays that tick from the same observation. ``meta=None`` is the Random-Ens baseline
+    (a uniformly random sub-policy every tick, seeded by ``seed``). ``choices`` counts the
+    picks (Table 5); ``last_choice`` (n_envs,) is each game's latest pick (-1 before any)."""
+
+    def __init__(self, meta: nn.Module | None, bank: SubPolicyBank, n_envs: int, seats,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        super().__init__(n_envs, seats)
+        self.meta = None if meta is None else meta.to(device).eval()
+        self.bank, self.device = bank, device
+        self.rng = np.random.default_rng(seed)
+        self.choices = np.zeros(len(bank.nets), dtype=np.int64)
+        self.last_choice = np.full(self.n_envs, -1, dtype=np.int64)
+
+    @torch.no_grad()
+    def act(self, env, obs, action_mask, active=None) -> np.ndarray:
+        games, o, m, out = self._one_seat(obs, action_mask, active)
+        if len(games):
+            if self.meta is None:
+                choice = self.rng.integers(len(self.bank.nets), size=len(games))
+            else:
+                logits = self.meta(torch.as_tensor(o, device=self.device))[0]
+                choice = sample_actions(torch.log_softmax(logits, dim=-1)).cpu().numpy()
+            self.choices += np.bincount(choice, minlength=len(self.bank.nets))
+            self.last_choice[games] = choice
+            out[games, 0] = self.bank.act(o, m, choice)
+        return out
 
 
 # --------------------------------------------------------------------------- PPO
@@ -268,22 +395,24 @@ RewardFn = Callable[[object, np.ndarray, np.ndarray, np.ndarray, dict], np.ndarr
 
 
 def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0,),
-          opponents: dict[int, Agent] | None = None, reward_fn: RewardFn | None = None,
+          opponents: Sequence[Agent] = (), reward_fn: RewardFn | None = None,
           log_path: str | Path | None = None, desc: str = "ppo", progress: bool = True) -> list[dict]:
     """Train ``net`` in place with PPO and return one metrics dict per iteration.
 
     The learner plays ``learner_seats`` (both seats = self-play; every seat's trajectory is
-    training data, all in one forward pass); ``opponents`` maps each other seat to an Agent.
+    training data, all in one forward pass); ``opponents`` are Agents built for ``env.n_envs``
+    games that play the other seats.
     ``reward_fn(env, reward, terminated, truncated, info) -> reward`` reshapes the
     (n_envs, n_players) reward the learner trains on (achievement bonuses, per-tick
     penalty); win rates and returns in the metrics always use the env's own reward.
     ``log_path``: CSV of the metrics, rewritten atomically every iteration.
     """
-    opponents = dict(opponents or {})
-    seats = list(learner_seats)
-    if sorted(seats + list(opponents)) != list(range(env.n_players)):
-        raise ValueError(f"learner seats {seats} and opponent seats {sorted(opponents)} must cover "
-                         f"each of the {env.n_players} seats exactly once")
+    opponents, seats = list(opponents), list(learner_seats)
+    opponent_seats = sorted(int(s) for agent in opponents for s in agent.seat_array[0])
+    if (sorted(seats + opponent_seats) != list(range(env.n_players))
+            or any((agent.seat_array != agent.seat_array[0]).any() for agent in opponents)):
+        raise ValueError(f"learner seats {seats} and opponent seats {opponent_seats} must cover "
+                         f"each of the {env.n_players} seats exactly once, the same in every game")
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     net.to(device).train()
@@ -326,15 +455,15 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
 
             actions = np.zeros((n_envs, env.n_players), dtype=np.int64)
             actions[:, seats] = action.view(n_envs, k).cpu().numpy()
-            for seat, agent in opponents.items():
-                actions[:, seat] = agent.act(obs[:, seat], mask[:, seat]).cpu().numpy()
+            for agent in opponents:
+                agent.place(agent.act(env, obs_np, info["action_mask"]), actions)
 
             obs_np, reward, terminated, truncated, info = env.step(actions)
             ended = terminated | truncated
             train_reward = reward if reward_fn is None else reward_fn(env, reward, terminated, truncated, info)
             buf_rewards[t] = torch.as_tensor(np.asarray(train_reward)[:, seats].reshape(N), device=device)
             buf_ended[t] = torch.as_tensor(np.repeat(ended, k), device=device)
-            for agent in opponents.values():
+            for agent in opponents:
                 agent.games_ended(ended)
 
             game_return += reward[:, seats]
@@ -517,6 +646,27 @@ def save_checkpoint(path: str | Path, net: nn.Module, metadata: dict) -> None:
     atomic_write(path, lambda f: torch.save(checkpoint, f))
 
 
+def load_error_reason(error: Exception) -> str:
+    """What torch.load found, without its advice: for a file the safe unpickler refuses, torch
+    suggests retrying with weights_only=False, which would run the file's code."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    kept = [line for line in lines if "weights_only" not in line and "documentation" not in line]
+    return " ".join(kept or lines[:1] or [type(error).__name__]).replace("WeightsUnpickler error: ", "")
+
+
+def file_digest(path: str | Path) -> str:
+    """SHA-256 of a file's bytes (hex): names exactly which checkpoint a result was made from."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def remove_stale_temp_files(folder: str | Path) -> list[Path]:
+    """Delete the temp files that a killed atomic_write left in ``folder`` (and its subfolders)."""
+    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file()] if Path(folder).is_dir() else []
+    for p in stale:
+        p.unlink()
+    return stale
+
+
 def load_checkpoint(path: str | Path, expected_class: str | None = None,
                     device: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
     """Rebuild the network saved at ``path``; returns (net, metadata).
@@ -531,10 +681,7 @@ def load_checkpoint(path: str | Path, expected_class: str | None = None,
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # torch raises many types for truncated or foreign files
-        # torch's message for a file the safe unpickler refuses advises weights_only=False, which
-        # would run the file's code: keep only what it found
-        reason = str(e).split("WeightsUnpickler error:")[-1].strip().split("\n")[0]
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({reason})") from None
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({load_error_reason(e)})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format_version") != CHECKPOINT_FORMAT:
         found = checkpoint.get("format_version") if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise CheckpointError(f"checkpoint {path} has format version {found!r}, expected {CHECKPOINT_FORMAT}")
@@ -555,24 +702,31 @@ def load_checkpoint(path: str | Path, expected_class: str | None = None,
 # --------------------------------------------------------------------------- command line helpers
 
 
-def config_parser(config_cls, description: str) -> argparse.ArgumentParser:
+def config_parser(config_cls, description: str, parser: argparse.ArgumentParser | None = None,
+                  only_given: bool = False) -> argparse.ArgumentParser:
     """An argparse parser with one ``--flag-name`` per field of the dataclass ``config_cls``
-    (bools as --flag / --no-flag, Optional[x] as x), help from each field's metadata."""
-    parser = argparse.ArgumentParser(description=description,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    (bools as --flag / --no-flag, Optional[x] as x), help from each field's metadata, grouped
+    by its ``group`` metadata. ``only_given``: the parsed namespace holds only the flags given
+    (so a preset such as --quick can fill in the rest without overriding them)."""
+    parser = parser or argparse.ArgumentParser(description=description)
     hints = typing.get_type_hints(config_cls)
+    groups: dict[str, argparse._ArgumentGroup] = {}
     for f in dataclasses.fields(config_cls):
         kind = hints[f.name]
         args = typing.get_args(kind)
         if type(None) in args:  # Optional[x]
             kind = next(a for a in args if a is not type(None))
+        group_name = f.metadata.get("group")
+        target = parser if group_name is None else groups.setdefault(group_name, parser.add_argument_group(group_name))
         flag = "--" + f.name.replace("_", "-")
         extra = dict(choices=f.metadata["choices"]) if "choices" in f.metadata else {}
+        default = argparse.SUPPRESS if only_given else f.default
+        help_text = f"{f.metadata.get('help', '')} (default: {f.default})"
         if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                                help=f.metadata.get("help", ""))
+            target.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         else:
-            parser.add_argument(flag, type=kind, default=f.default, help=f.metadata.get("help", ""), **extra)
+            target.add_argument(flag, type=kind, default=default, help=help_text, metavar=None if extra else kind.__name__.upper(),
+                                **extra)
     return parser
 
 
@@ -581,30 +735,20 @@ def parse_config(config_cls, argv: Sequence[str] | None, description: str = ""):
     return config_cls(**vars(config_parser(config_cls, description).parse_args(argv)))
 
 
-def run_games(argv: Sequence[str] | None, games: dict[str, Callable[[list[str]], None]],
-              description: str) -> int:
-    """Shared entry point of csp.py, hasp.py and plots.py.
-
-    ``--game NAME`` runs one game's stage with the remaining flags; without it every game
-    runs in order with the remaining flags. User mistakes (missing or bad files, bad values)
-    print one line to stderr and return 1 instead of a traceback.
-    """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(description=description, add_help=False)
-    parser.add_argument("--game", choices=list(games))
-    known, rest = parser.parse_known_args(argv)
-    if known.game is None and any(a in ("-h", "--help") for a in rest):
-        print(f"{description}\nusage: --game {{{','.join(games)}}} [flags]; "
-              f"--game NAME --help lists a game's flags")
-        return 0
-    chosen = [known.game] if known.game else list(games)
+def check_device(device: str) -> torch.device:
+    """The torch device named by ``--device``, or a ValueError that says why it cannot be used."""
     try:
-        for name in chosen:
-            games[name](rest)
-    except (FileNotFoundError, CheckpointError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    return 0
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {device!r} is not a torch device; use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available "
+                         f"({'this torch build is CPU-only' if torch.version.cuda is None else 'no GPU found'})")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) found")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {device}: only cpu and cuda are supported")
+    return dev
 
 
 # --------------------------------------------------------------------------- benchmark

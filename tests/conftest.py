@@ -1,6 +1,10 @@
+import sys
+from pathlib import Path
+
 import pytest
 
-import csp
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import csp  # noqa: E402
 
 
 @pytest.fixture(scope="session")

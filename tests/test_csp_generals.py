@@ -7,10 +7,12 @@ import pytest
 import torch
 
 import csp
+import evaluate
 import flobot
 import generals_env as ge
 import ppo
-from generals_env import GENERAL, NEUTRAL, PLAIN
+from evaluate import GeneralsConfig
+from generals_env import GENERAL
 
 
 def two_player_board(owner_rows):
@@ -21,12 +23,12 @@ def two_player_board(owner_rows):
 
 
 def test_region_masks():
-    assert csp.region_mask("top", 4, 3).sum() == 6 and csp.region_mask("top", 4, 3)[:2].all()
-    assert csp.region_mask("left", 4, 4)[:, :2].all() and not csp.region_mask("left", 4, 4)[:, 2:].any()
-    assert csp.region_mask("right", 4, 5)[:, 3:].all() and csp.region_mask("right", 4, 5).sum() == 8
-    assert csp.region_mask("all", 3, 3).all()
+    assert evaluate.region_mask("top", 4, 3).sum() == 6 and evaluate.region_mask("top", 4, 3)[:2].all()
+    assert evaluate.region_mask("left", 4, 4)[:, :2].all() and not evaluate.region_mask("left", 4, 4)[:, 2:].any()
+    assert evaluate.region_mask("right", 4, 5)[:, 3:].all() and evaluate.region_mask("right", 4, 5).sum() == 8
+    assert evaluate.region_mask("all", 3, 3).all()
     with pytest.raises(ValueError, match="region"):
-        csp.region_mask("bottom", 4, 4)
+        evaluate.region_mask("bottom", 4, 4)
 
 
 def test_reward_is_the_papers_plus_the_achievement_change():
@@ -35,32 +37,35 @@ def test_reward_is_the_papers_plus_the_achievement_change():
     kind[0, 0], kind[3, 3] = GENERAL, GENERAL
     army[0, 0], army[3, 3] = 9, 1
     env.set_state(kind[None], owner[None], army[None], np.array([1]))
-    shaping = csp.GeneralsReward(0.005, region="top", coef=0.1)
+    shaping = evaluate.GeneralsReward(0.005, region="top", coef=0.1)
     no_end = np.zeros(1, bool)
     first = shaping(env, np.zeros((1, 2), np.float32), no_end, no_end, {})
     assert np.allclose(first, -0.005)                       # no previous count yet: penalty only
     env.step(np.array([[ge.encode_action(0, 0, ge.RIGHT, False, 4), env.pass_action]]))  # +1 top tile
     second = shaping(env, np.zeros((1, 2), np.float32), no_end, no_end, {})
     assert np.allclose(second, [[-0.005 + 0.1, -0.005]])
-    plain = csp.GeneralsReward(0.005)
+    plain = evaluate.GeneralsReward(0.005)
     ended = plain(env, np.array([[1.0, -1.0]], np.float32), np.ones(1, bool), no_end, {})
     assert ended.tolist() == [[1.0, -1.0]]                  # the game's end is not penalised
 
 
-def test_play_games_alternates_seats_and_counts_the_papers_reward():
-    cfg = csp.GeneralsConfig(max_ticks=60, progress=False)
-    result = csp.play_games(csp.agent_factory("idle"), csp.agent_factory("idle"), 6, cfg, seed=0)
+def test_match_alternates_seats_and_counts_the_papers_reward():
+    result = evaluate.match("idle", "idle", 6, seed=0, max_ticks=60)
     assert (result["wins"], result["draws"], result["losses"]) == (0, 6, 0)
     assert result["score"] == 0.5 and result["mean_ticks"] == 60
-    assert np.allclose(result["rewards"], -0.005 * 60)
-    cfg = csp.GeneralsConfig(max_ticks=400, progress=False)
-    strong = csp.play_games(csp.agent_factory("flobot"), csp.agent_factory("idle"), 4, cfg, seed=1)
-    assert strong["wins"] == 4 and strong["score"] == 1.0
-    # +1 on the winning tick, -0.005 on every tick before it
-    assert np.allclose(strong["rewards"], 1 - 0.005 * (np.array(strong["ticks"]) - 1))
-    weak = csp.play_games(csp.agent_factory("idle"), csp.agent_factory("flobot"), 4, cfg, seed=1)
-    assert weak["losses"] == 4
-    assert np.allclose(weak["rewards"], -1 - 0.005 * (np.array(weak["ticks"]) - 1))
+    assert result["mean_reward"] == pytest.approx(-0.005 * 60)
+    env = evaluate.maps(4, 1, 0, 400)
+    out = evaluate.play(env, [flobot.FloBotAgent(4, np.arange(4)[:, None] % 2),
+                              flobot.IdleAgent(4, 1 - np.arange(4)[:, None] % 2)])
+    seat = np.arange(4) % 2
+    assert (out["winner"] == seat).all() and out["terminated"].all()
+    # +1 on the winning tick, -0.005 on every tick before it; the loser -1 and the same penalties
+    assert np.allclose(out["reward"][np.arange(4), seat], 1 - 0.005 * (out["ticks"] - 1))
+    assert np.allclose(out["reward"][np.arange(4), 1 - seat], -1 - 0.005 * (out["ticks"] - 1))
+    strong = evaluate.match("flobot", "idle", 4, seed=1)
+    assert strong["wins"] == 4 and strong["win_rate"] == 1.0 and strong["win_ci"][0] > 0.39
+    weak = evaluate.match("idle", "flobot", 4, seed=1)
+    assert weak["losses"] == 4 and weak["mean_reward"] == pytest.approx(-1 - 0.005 * (weak["mean_ticks"] - 1))
 
 
 def test_discounted_returns_match_a_plain_sum():
@@ -71,7 +76,7 @@ def test_discounted_returns_match_a_plain_sum():
 
 
 def test_demonstration_value_targets_are_the_games_returns():
-    cfg = csp.GeneralsConfig(demo_games=1, demo_random_games=0, max_ticks=400, gamma=0.99, progress=False)
+    cfg = GeneralsConfig(demo_games=1, demo_random_games=0, max_ticks=400, gamma=0.99, progress=False)
     demos = csp.collect_demonstrations(cfg)
     returns = demos["returns"].numpy()
     assert (np.diff(demos["tick"].numpy()) == 1).all()          # one game, tick by tick
@@ -80,7 +85,7 @@ def test_demonstration_value_targets_are_the_games_returns():
 
 
 def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
-    cfg = csp.GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False)
+    cfg = GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False)
     demos = csp.collect_demonstrations(cfg)
     assert demos["expert"][:, 0].any() and demos["expert"][:, 1].any()
     assert (demos["expert"].sum(1) >= 1).all()
@@ -108,58 +113,73 @@ def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
         csp.load_demonstrations(path)
 
 
-def test_quick_pipeline_makes_every_artefact_and_skips_done_stages(quick_generals_run, capsys):
+NAMES = ["bc", "csp_0", "csp_1", "csp_2", "csp_3", "heldout_expand_left", "heldout_expand_right",
+         "heldout_expand_more", "selfplay_0", "vs_csp123"] + [f"selfplay_0_round{r}" for r in range(4)]
+
+
+def test_quick_pipeline_makes_every_artefact_and_records_it(quick_generals_run):
     run_dir = quick_generals_run
-    names = ["bc", "csp_0", "csp_1", "csp_2", "csp_3", "heldout_expand_left", "heldout_expand_right",
-             "heldout_expand_more", "selfplay_0", "vs_csp123"] + [f"selfplay_0_round{r}" for r in range(4)]
-    cfg = csp.GeneralsConfig(quick=True, progress=False).resolved()
-    mtimes = {}
-    for name in names:
-        path = run_dir / f"{name}.pt"
-        net, metadata = ppo.load_checkpoint(path, expected_class="ConvPolicy")
-        assert metadata["config"]["quick"] is True
-        result = csp.play_games(csp.agent_factory("net", net), csp.agent_factory("random", seed=0), 2, cfg, seed=5)
-        assert result["games"] == 2
-        mtimes[name] = os.stat(path).st_mtime_ns
-    results = json.loads((run_dir / "csp_results.json").read_text())
-    assert {"bc_vs_flobot", "bc_vs_random", "csp_1_vs_csp_0", "csp_3_vs_csp_2",
-            "bc_vs_csp_0", "bc_vs_csp_2"} <= set(results["evaluations"])
-    assert set(results["table3"]) == {"1", "2", "3"}
-    assert set(results["stage_seconds"]) == set(names) and all(t > 0 for t in results["stage_seconds"].values())
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["game"] == "generals" and manifest["config"]["iterations"] == 2
+    assert manifest["members"]["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
+    assert manifest["members"]["curve"] == ["bc.pt"] + [f"selfplay_0_round{r}.pt" for r in range(4)]
+    for name in NAMES:
+        net, metadata = ppo.load_checkpoint(run_dir / f"{name}.pt", expected_class="ConvPolicy")
+        record = manifest["stages"][name]
+        assert record["files"] == {f"{name}.pt": ppo.file_digest(run_dir / f"{name}.pt")}
+        assert metadata["config"]["iterations"] == 2 and record["seconds"] > 0
+    assert manifest["stages"]["csp_2"]["inputs"].keys() == {"bc.pt", "csp_1.pt"}
+    rounds = [manifest["stages"][f"selfplay_0_round{r}"]["samples"] for r in range(4)]
+    assert manifest["stages"]["selfplay_0"]["samples"] == sum(rounds) > 0
+    results = json.loads((run_dir / "results.json").read_text())["csp"]
+    assert [g["generation"] for g in results["chain"]] == [1, 2, 3] and set(results["table3"]) == {"1", "2", "3"}
+    assert results["bc"]["vs_flobot"]["games"] == 8
     for shares in results["heldout_land"].values():
         assert abs(shares["left"] + shares["right"] - 1) < 1e-9 and abs(shares["top"] + shares["bottom"] - 1) < 1e-9
+    evaluations = json.loads((run_dir / "evaluations.json").read_text())
+    assert evaluations["csp_3 vs csp_2"]["inputs"].keys() == {"csp_3.pt", "csp_2.pt"}
     assert (run_dir / "logs" / "csp_1.csv").exists()
-    # A rerun finds every stage done and retrains nothing.
-    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    points = np.load(run_dir / "tsne_inputs.npz")["points"]
+    assert points.shape[:2] == (4, 4)
+
+
+def test_quick_rerun_keeps_done_stages_and_retrains_only_what_changed(quick_generals_run, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    os.system(f"cp -r {quick_generals_run} {run_dir}")
+    quick = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]
+    mtimes = {n: os.stat(run_dir / f"{n}.pt").st_mtime_ns for n in NAMES}
+    evaluations = (run_dir / "evaluations.json").read_bytes()
+    assert csp.main(quick) == 0                      # everything is up to date: nothing retrains or replays
     assert all(os.stat(run_dir / f"{n}.pt").st_mtime_ns == t for n, t in mtimes.items())
-    # A self-play run killed in its last round retrains that round and nothing before it.
+    assert (run_dir / "evaluations.json").read_bytes() == evaluations
+    # A self-play run killed in its last round retrains that round and what follows it, nothing before.
     (run_dir / "selfplay_0.pt").unlink()
     (run_dir / "selfplay_0_round3.pt").unlink()
-    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    assert csp.main(quick) == 0
     assert all(os.stat(run_dir / f"selfplay_0_round{r}.pt").st_mtime_ns == mtimes[f"selfplay_0_round{r}"]
                for r in range(3))
-    rounds = [ppo.load_checkpoint(run_dir / f"selfplay_0_round{r}.pt")[1]["samples"] for r in range(4)]
-    assert ppo.load_checkpoint(run_dir / "selfplay_0.pt")[1]["samples"] == sum(rounds)
-    # --curve-rounds trains seed 0 on past the baseline's rounds and leaves the baseline as it was.
-    baseline_mtime = os.stat(run_dir / "selfplay_0.pt").st_mtime_ns
-    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir),
-                     "--curve-rounds", "1"]) == 0
-    extra, metadata = ppo.load_checkpoint(run_dir / "selfplay_0_round4.pt", expected_class="ConvPolicy")
-    assert metadata["samples"] == rounds[-1] and not (run_dir / "selfplay_1_round4.pt").exists()
-    assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline_mtime
-    # Retraining a round drops the extra rounds that continued the old one (and the session's
-    # shared run goes back to the default rounds).
-    (run_dir / "selfplay_0_round3.pt").unlink()
-    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
-    assert (run_dir / "selfplay_0_round3.pt").exists() and not (run_dir / "selfplay_0_round4.pt").exists()
-    assert not (run_dir / "logs" / "selfplay_0_round4.csv").exists()
-    assert csp.main(["--game", "generals", "--quick", "--run-dir", str(run_dir), "--curve-rounds", "-1"]) == 1
-    assert "--curve-rounds >= 0" in capsys.readouterr().err
+    assert os.stat(run_dir / "csp_3.pt").st_mtime_ns == mtimes["csp_3"]
+    # A flag that differs from the run's stops, naming it; --force accepts it and retrains only what it changes.
+    assert csp.main(quick + ["--curve-rounds", "1"]) == 1
+    assert "--curve-rounds 1 (the run has 0)" in capsys.readouterr().err
+    baseline = os.stat(run_dir / "selfplay_0.pt").st_mtime_ns
+    assert csp.main(quick + ["--curve-rounds", "1", "--force"]) == 0
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["members"]["curve"][-1] == "selfplay_0_round4.pt" and manifest["config"]["curve_rounds"] == 1
+    assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline and not (run_dir / "selfplay_1_round4.pt").exists()
+    # A retrained predecessor invalidates what was trained from it, whichever command retrained it.
+    ppo.save_checkpoint(run_dir / "csp_2.pt", ppo.load_checkpoint(run_dir / "csp_1.pt")[0], {"seconds": 1.0})
+    assert csp.main(quick + ["--curve-rounds", "1"]) == 0
+    assert os.stat(run_dir / "csp_2.pt").st_mtime_ns != mtimes["csp_2"]
+    assert os.stat(run_dir / "csp_3.pt").st_mtime_ns != mtimes["csp_3"]
+    assert os.stat(run_dir / "csp_1.pt").st_mtime_ns == mtimes["csp_1"]
+    assert csp.main(quick + ["--curve-rounds", "-1", "--force"]) == 1
+    assert "--curve-rounds must be >= 0, got -1" in capsys.readouterr().err
 
 
 def test_stage_keys_name_real_config_fields_and_nest():
-    names = {f.name for f in csp.dataclasses.fields(csp.GeneralsConfig)}
+    names = {f.name for f in csp.dataclasses.fields(GeneralsConfig)}
     chain = [csp.DEMO_FIELDS, csp.BC_FIELDS, csp.PPO_FIELDS, csp.SELFPLAY_FIELDS]
     assert all(set(fields) <= names for fields in chain)
     assert all(set(a) < set(b) for a, b in zip(chain, chain[1:]))   # a later stage depends on the earlier ones
-    assert "eval_games" not in csp.SELFPLAY_FIELDS and "device" not in csp.SELFPLAY_FIELDS
+    assert not set(evaluate.RUNTIME_FIELDS) & set(csp.SELFPLAY_FIELDS)

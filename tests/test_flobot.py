@@ -10,6 +10,7 @@ from collections import deque
 import numpy as np
 import pytest
 
+import evaluate
 import flobot
 from flobot import FloBot, FloBotAgent, IdleAgent, RandomAgent, BinaryHeap
 
@@ -662,37 +663,36 @@ def test_random_agent_reproducible():
 
 
 def test_strength_vs_random():
-    cfg = flobot.PlayConfig(games=60, opponent="random", seed=11, n_envs=60)
-    res = flobot.play_games(cfg)
-    lo, hi = flobot.wilson(res["win"], res["games"])
-    assert res["games"] == 60
-    assert res["win"] / 60 >= 0.95, (res["win"], lo, hi)
+    res = evaluate.match("flobot", "random", 60, seed=11)
+    assert res["games"] == 60 and res["win_rate"] >= 0.95, res
 
 
 def test_flobot_vs_flobot_games_end():
-    cfg = flobot.PlayConfig(games=30, opponent="flobot", seed=12, n_envs=30)
-    res = flobot.play_games(cfg)
-    assert res["games"] == 30 and res["captured"] >= 24
-    mean_len = sum(res["lengths"]) / 30
-    assert 50 < mean_len < 800
-    assert res["seat0_wins"] > 0 and res["seat1_wins"] > 0
+    out = evaluate.play(evaluate.maps(30, 12, 0, 400), [FloBotAgent(30, (0, 1))])
+    assert out["terminated"].sum() >= 24
+    assert 50 < out["ticks"].mean() < 800
+    assert (out["winner"] == 0).any() and (out["winner"] == 1).any()
 
 
-def test_cli_errors_and_output(capsys):
-    for bad in (["--games", "0"], ["--opponent", "nobody"], ["--games", "-3"]):
-        with pytest.raises(SystemExit) as ex:
-            flobot.main(bad)
-        assert ex.value.code == 2
-        assert "error" in capsys.readouterr().err
-    assert flobot.main(["--games", "4", "--opponent", "random", "--n-envs", "4"]) == 0
-    out = capsys.readouterr().out
-    assert "win" in out and "95% CI" in out and "mean game length" in out
+def test_flobot_on_the_1v1_preset_beats_the_random_mover():
+    res = evaluate.match("flobot", "random", 4, seed=2, max_ticks=1000, preset="1v1")
+    assert res["wins"] == 4
+
+
+def test_cli_runs_the_bench_and_points_to_evaluate(capsys):
+    assert flobot.main(["bench", "--seconds", "0.2"]) == 0
+    assert "FloBot updates/s" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as ex:
+        flobot.main(["bench", "--seconds", "0"])
+    assert ex.value.code == 2 and "--seconds must be positive" in capsys.readouterr().err
+    assert flobot.main(["--games", "4"]) == 2
+    assert "evaluate.py match flobot" in capsys.readouterr().out
 
 
 def test_wilson():
-    lo, hi = flobot.wilson(95, 100)
+    lo, hi = evaluate.wilson(95, 100)
     assert 0.88 < lo < 0.89 and 0.978 < hi < 0.979
-    assert flobot.wilson(0, 10)[0] == 0.0 and flobot.wilson(10, 10)[1] == pytest.approx(1.0)
+    assert evaluate.wilson(0, 10)[0] == 0.0 and evaluate.wilson(10, 10)[1] == pytest.approx(1.0)
 
 
 def test_agent_resets_bots_on_autoreset():
@@ -716,13 +716,3 @@ def test_agent_resets_bots_on_autoreset():
         assert all(o and o[-1] == (None, None) for o in openings[e])
         assert fb.bots[e][0] is not first_bots[e][0]
         assert fb.bots[e][0].own_general == int(env.generals[e, 0])
-
-
-def test_gif_of_a_game(tmp_path):
-    env = ge.GeneralsEnv(1, seed=0)
-    env.reset(seed=0)
-    boards = [dict(kind=env.kind[0].copy(), owner=env.owner[0].copy(),
-                   army=env.army[0].copy(), tick=int(env.tick[0]))] * 3
-    path = tmp_path / "game.gif"
-    flobot.save_game_gif(boards, str(path), every=1)
-    assert path.exists() and path.stat().st_size > 0

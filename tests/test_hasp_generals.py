@@ -1,11 +1,15 @@
-"""HASP for generals (hasp.py) and the generals figures (plots.py), on the --quick artefacts."""
+"""HASP for generals (hasp.py), evaluate.py's agents and CLI, and the generals figures (plots.py),
+on the --quick artefacts."""
 import json
+import re
+import shutil
 
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
 
+import evaluate
 import generals_env as ge
 import hasp
 import plots
@@ -28,7 +32,7 @@ class FixedLogits(nn.Module):
 
 def test_bank_runs_each_sub_policy_only_on_the_samples_that_chose_it():
     nets = [FixedLogits(True), FixedLogits(False)]
-    bank = hasp.SubPolicyBank(nets)
+    bank = ppo.SubPolicyBank(nets)
     env = ge.GeneralsEnv(16, seed=0)
     obs, info = env.reset()
     for _ in range(30):   # some armies to move
@@ -42,7 +46,7 @@ def test_bank_runs_each_sub_policy_only_on_the_samples_that_chose_it():
 
 
 def test_hasp_env_has_the_engine_interface_over_sub_policy_choices():
-    env = hasp.HASPEnv(ge.GeneralsEnv(4, seed=1), hasp.SubPolicyBank([FixedLogits(True), FixedLogits(False)]))
+    env = hasp.HASPEnv(ge.GeneralsEnv(4, seed=1), ppo.SubPolicyBank([FixedLogits(True), FixedLogits(False)]))
     obs, info = env.reset(seed=1)
     assert obs.shape == (4, 2, ge.N_CHANNELS, 12, 12) and info["action_mask"].shape == (4, 2, 2)
     for _ in range(3):
@@ -55,53 +59,78 @@ def test_hasp_env_has_the_engine_interface_over_sub_policy_choices():
 
 @pytest.mark.parametrize("side", [6, 12])
 def test_meta_policy_shapes(side):
-    meta = hasp.MetaPolicy(ge.N_CHANNELS, 5, channels=8)
+    meta = ppo.MetaPolicy(ge.N_CHANNELS, 5, channels=8)
     logits, value = meta(torch.zeros(3, ge.N_CHANNELS, side, side, dtype=torch.int16))
     assert logits.shape == (3, 5) and value.shape == (3,)
 
 
 def test_random_ensemble_picks_uniformly():
-    bank = hasp.SubPolicyBank([FixedLogits(True), FixedLogits(False), FixedLogits(True)])
+    bank = ppo.SubPolicyBank([FixedLogits(True), FixedLogits(False), FixedLogits(True)])
     env = ge.GeneralsEnv(64, seed=2)
     obs, info = env.reset()
-    player = hasp.HASPPlayer(None, bank, 64, 0, seed=0)
+    player = ppo.HASPAgent(None, bank, 64, 0, seed=0)
     for _ in range(50):
         player.act(env, obs, info["action_mask"])
     share = player.choices / player.choices.sum()
     assert np.abs(share - 1 / 3).max() < 0.03
 
 
-def test_hasp_and_plots_on_quick_artefacts(quick_generals_run):
-    run_dir = quick_generals_run
-    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(quick_generals_run, run_dir)
+    quick = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]
+    assert hasp.main(quick) == 0
     meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
     assert meta.kwargs["n_options"] == 4 and metadata["iterations"] == 2
-    results = json.loads((run_dir / "results.json").read_text())
+    assert metadata["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
+    results = json.loads((run_dir / "results.json").read_text())["hasp"]
     assert set(results["table4"]) == {"HASP", "Random-Ens", "Self-Play"}
     for method, rows in results["table4"].items():
         assert set(rows) == {"expand_left", "expand_right", "expand_more", "FloBot", "min"}
-        assert 0 <= rows["FloBot"]["win_rate"] <= 1 and rows["FloBot"]["games"] == 8 * (method != "Random-Ens" or 1)
+        assert 0 <= rows["FloBot"]["win_rate"] <= 1 and rows["FloBot"]["games"] == 8
     assert len(results["table5"]["expand_left"]) == 4 and abs(sum(results["table5"]["expand_left"]) - 1) < 1e-9
-    curve = results["flobot_budget_curve"]
+    assert (run_dir / "hasp_vs_flobot.gif").stat().st_size > 1000
+    # --eval-only reuses the checkpoints and the stored evaluations: the same tables.
+    before = (run_dir / "hasp_0.pt").stat().st_mtime_ns
+    assert hasp.main(quick + ["--eval-only"]) == 0
+    assert (run_dir / "hasp_0.pt").stat().st_mtime_ns == before
+    assert json.loads((run_dir / "results.json").read_text())["hasp"]["table4"] == results["table4"]
+    # A smaller evaluation never replaces a larger one; a larger one does.
+    assert hasp.main(quick + ["--eval-only", "--hasp-eval-games", "2"]) == 0
+    assert json.loads((run_dir / "evaluations.json").read_text())["HASP seed 0 vs FloBot"]["games"] == 8
+    assert hasp.main(quick + ["--eval-only", "--hasp-eval-games", "10"]) == 0
+    assert json.loads((run_dir / "evaluations.json").read_text())["HASP seed 0 vs FloBot"]["games"] == 10
+    # the budget curve, then the figures
+    assert evaluate.main(["curve", "--run-dir", str(run_dir), "--games", "4", "--json"]) == 0
+    curve = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [p["policy"] for p in curve] == ["bc"] + [f"selfplay_0_round{r}" for r in range(4)]
     assert curve[0]["samples"] == 0 and all(b["samples"] > a["samples"] for a, b in zip(curve, curve[1:]))
-    assert all(p["games"] == 4 for p in curve)
-    assert results["selfplay_samples"] == curve[-1]["samples"]  # the quick run has only the baseline's rounds
-    # --eval-only reuses the checkpoint and gives the same evaluation (same seeds, same maps).
-    before = (run_dir / "hasp_0.pt").stat().st_mtime_ns
-    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--eval-only", "--run-dir", str(run_dir)]) == 0
-    assert (run_dir / "hasp_0.pt").stat().st_mtime_ns == before
-    assert json.loads((run_dir / "results.json").read_text())["table4"] == results["table4"]
-    assert plots.main(["--game", "generals", "--run-dir", str(run_dir), "--probe-states", "16",
-                       "--tsne-points", "4", "--gif-ticks", "40"]) == 0
+    assert plots.main(["--game", "generals", "--run-dir", str(run_dir)]) == 0
     tables = (run_dir / "tables.md").read_text()
     assert "Table 3" in tables and "Table 4" in tables and "Table 5" in tables and "paper: 77%" in tables
     assert "| csp_1 | csp_2 | csp_3 |" in tables and "| its start (BC) vs the same opponent |" in tables
     assert "| expand_left |" in tables and "| selfplay_0_round3 |" in tables
-    for name in ("tsne.png", "learning_curves.png", "flobot_budget.png", "hasp_vs_flobot.gif"):
+    assert not re.search(r"-0\.0+( |$)", tables)  # no negative zero in any cell
+    for name in ("tsne.png", "learning_curves.png", "flobot_budget.png"):
         assert (run_dir / name).stat().st_size > 1000
+
+
+def test_hasp_uses_exactly_the_manifests_sub_policies(quick_generals_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(quick_generals_run, run_dir)
+    for stale in ("csp_4.pt", "csp_5.pt", "selfplay_1.pt"):  # files of another run, left in the folder
+        shutil.copy(run_dir / "csp_3.pt", run_dir / stale)
+    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
+    _, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt")
+    assert metadata["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
+    evaluations = json.loads((run_dir / "evaluations.json").read_text())
+    assert not any("seed 1" in name for name in evaluations)
+    # a HASP checkpoint refuses to play over a sub-policy that changed after it was trained
+    shutil.copy(run_dir / "csp_0.pt", run_dir / "csp_1.pt")
+    with pytest.raises(ppo.CheckpointError, match="csp_1.pt changed after HASP was trained"):
+        evaluate.agent_factory(str(run_dir / "hasp_0.pt"))
 
 
 def test_missing_artefacts_give_a_clear_error(tmp_path, capsys):
     assert hasp.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 1
-    assert "csp.py --game generals" in capsys.readouterr().err
+    assert "run python csp.py --game generals first" in capsys.readouterr().err

@@ -1,6 +1,7 @@
 """The shared PPO core: GAE, masking, learning, networks, cloning, checkpoints, CLI helpers."""
 import dataclasses
 import fractions
+import os
 import sys
 from pathlib import Path
 
@@ -74,9 +75,9 @@ def test_sampling_follows_the_distribution():
 def test_ppo_learns_to_beat_rock_only():
     torch.manual_seed(0)
     net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
-    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")))
+    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")), 128, 1)
     cfg = ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3)
-    history = ppo.train(rps_env.RPSEnv(128), net, cfg, opponents={1: rock}, progress=False)
+    history = ppo.train(rps_env.RPSEnv(128), net, cfg, opponents=[rock], progress=False)
     assert rps_env.win_rate(rps_env.network_table(net), rps_env.scripted_table("rock_only")) > 0.95
     assert history[-1]["win_rate"] > 0.95 and history[0]["win_rate"] < 0.8
     assert [r["iteration"] for r in history] == list(range(1, 31))
@@ -99,6 +100,9 @@ def test_train_rejects_seats_that_do_not_cover_the_game():
     net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
     with pytest.raises(ValueError, match="seat"):
         ppo.train(rps_env.RPSEnv(4), net, ppo.PPOConfig(iterations=1), learner_seats=(0,), progress=False)
+    both = ppo.PolicyAgent(net, 4, np.array([[0], [1], [0], [1]]))  # seats alternate: not a fixed opponent seat
+    with pytest.raises(ValueError, match="seat"):
+        ppo.train(rps_env.RPSEnv(4), net, ppo.PPOConfig(iterations=1), opponents=[both], progress=False)
 
 
 class RecordingEnv(rps_env.RPSEnv):
@@ -111,38 +115,57 @@ def test_reward_fn_changes_what_is_learned():
     """A shaping hook paying 2 per scissors move must beat the true reward's pull to paper."""
     torch.manual_seed(0)
     net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
-    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")))
+    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")), 128, 1)
     history = ppo.train(RecordingEnv(128), net, ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3),
-                        opponents={1: rock}, reward_fn=lambda env, reward, *_: reward + 2.0 * (env.last_actions == 2),
+                        opponents=[rock], reward_fn=lambda env, reward, *_: reward + 2.0 * (env.last_actions == 2),
                         progress=False)
     assert rps_env.network_table(net).turn1[2] > 0.9
     assert history[-1]["mean_return"] < 0.5  # metrics keep the true reward: scissors draws or loses to rock
 
 
+class Constant(ppo.Agent):
+    """Always the same move; counts the games it was asked to act in."""
+
+    def __init__(self, move, n_envs, seats):
+        super().__init__(n_envs, seats)
+        self.move, self.asked = move, 0
+
+    def act(self, env, obs, action_mask, active=None):
+        self.asked += self.n_envs if active is None else int(np.sum(active))
+        return np.full((self.n_envs, self.k), self.move)
+
+
 def test_pool_agent_keeps_one_member_per_game():
-    class Constant:
-        def __init__(self, move):
-            self.move = move
-
-        def act(self, obs, mask):
-            return torch.full((obs.shape[0],), self.move, dtype=torch.long)
-
-        def games_ended(self, ended):
-            pass
-
-    pool = ppo.PoolAgent([Constant(0), Constant(1), Constant(2)], [0.2, 0.5, 0.3], n_envs=3000, seed=0)
-    obs, mask = torch.zeros(3000, 8), torch.ones(3000, 3, dtype=torch.bool)
-    first = pool.act(obs, mask)
-    assert torch.equal(first, pool.act(obs, mask))  # same member while the game runs
-    freq = torch.bincount(first, minlength=3).float() / 3000
-    assert torch.allclose(freq, torch.tensor([0.2, 0.5, 0.3]), atol=0.04)
+    members = [Constant(m, 3000, 1) for m in range(3)]
+    pool = ppo.PoolAgent(members, [0.2, 0.5, 0.3], 3000, 1, seed=0)
+    obs, mask = np.zeros((3000, 2, 8)), np.ones((3000, 2, 3), dtype=bool)
+    first = pool.act(None, obs, mask)[:, 0]
+    assert (first == pool.act(None, obs, mask)[:, 0]).all()  # same member while the game runs
+    assert sum(m.asked for m in members) == 2 * 3000          # each member acts only in its own games
+    assert np.abs(np.bincount(first, minlength=3) / 3000 - [0.2, 0.5, 0.3]).max() < 0.04
     ended = np.zeros(3000, dtype=bool)
     ended[:1500] = True
     pool.games_ended(ended)
-    second = pool.act(obs, mask)
-    assert torch.equal(second[1500:], first[1500:]) and not torch.equal(second[:1500], first[:1500])
+    second = pool.act(None, obs, mask)[:, 0]
+    assert (second[1500:] == first[1500:]).all() and not (second[:1500] == first[:1500]).all()
+    full = pool.place(pool.act(None, obs, mask), np.full((3000, 2), -1))
+    assert (full[:, 1] == second).all() and (full[:, 0] == -1).all()
     with pytest.raises(ValueError, match="weight"):
-        ppo.PoolAgent([Constant(0)], [0.5], n_envs=2)
+        ppo.PoolAgent([Constant(0, 2, 1)], [0.5], 2, 1)
+
+
+def test_policy_agent_acts_only_in_active_games_and_its_own_seat():
+    net = rps_env.TablePolicy.of(rps_env.scripted_table("paper_only"))
+    agent = ppo.PolicyAgent(net, 4, np.array([[0], [1], [1], [0]]))
+    env = rps_env.RPSEnv(4)
+    obs, info = env.reset()
+    active = np.array([True, True, False, True])
+    actions = agent.act(env, obs, info["action_mask"], active)
+    assert actions[:, 0].tolist() == [1, 1, 2, 1]  # paper where active, the last index elsewhere
+    full = agent.place(actions, np.full((4, 2), -1))
+    assert full.tolist() == [[1, -1], [-1, 1], [-1, 2], [1, -1]]
+    with pytest.raises(ValueError, match="one seat"):
+        ppo.PolicyAgent(net, 4, (0, 1)).act(env, obs, info["action_mask"])
 
 
 @pytest.mark.parametrize("height,width", [(12, 12), (7, 9)])
@@ -167,10 +190,10 @@ def test_imitate_clones_counter():
     env = rps_env.RPSEnv(2000)
     obs, _ = env.reset()
     obs, *_ = env.step(np.random.default_rng(0).integers(0, 3, (2000, 2)))  # every turn-2 history
-    expert = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("counter_1")))
+    expert = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("counter_1")), 2000, 0)
     seat_obs = torch.as_tensor(obs[:, 0])
     mask = torch.ones(2000, 3, dtype=torch.bool)
-    actions = expert.act(seat_obs, mask)
+    actions = torch.as_tensor(expert.act(None, obs, np.ones((2000, 2, 3), dtype=bool))[:, 0])
     net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, hidden=32)
     metrics = ppo.imitate(net, seat_obs, mask, actions, epochs=15, batch_size=128, lr=3e-3, progress=False)
     assert metrics["val_accuracy"] > 0.99 and metrics["train_loss"] < 0.1
@@ -249,6 +272,16 @@ def test_checkpoint_errors_name_file_and_problem(tmp_path):
     with pytest.raises(ppo.CheckpointError, match="foreign.pt is corrupt or not a checkpoint") as refused:
         ppo.load_checkpoint(foreign)
     assert "weights_only" not in str(refused.value)
+    # torch's current message form for a pickle that calls os.system: its reason is kept, its advice dropped
+    class RunsCode:
+        def __reduce__(self):
+            return (os.system, ("true",))
+    evil = tmp_path / "evil.pt"
+    torch.save({"format_version": ppo.CHECKPOINT_FORMAT, "payload": RunsCode()}, evil)
+    with pytest.raises(ppo.CheckpointError, match="evil.pt is corrupt or not a checkpoint") as refused:
+        ppo.load_checkpoint(evil)
+    assert "GLOBAL posix.system" in str(refused.value) or "GLOBAL nt.system" in str(refused.value)
+    assert "weights_only" not in str(refused.value) and "arbitrary code" not in str(refused.value)
     with pytest.raises(ppo.CheckpointError, match="good.pt holds a MLPPolicy, expected a ConvPolicy"):
         ppo.load_checkpoint(good, expected_class="ConvPolicy")
 
@@ -283,13 +316,26 @@ def test_config_flags_from_dataclass(capsys):
         assert "error:" in capsys.readouterr().err
 
 
-def test_run_games_reports_user_errors_cleanly(capsys):
-    def broken(argv):
-        raise FileNotFoundError("checkpoint runs/x.pt does not exist")
-    ran = []
-    assert ppo.run_games(["--game", "a"], {"a": broken, "b": ran.append}, "d") == 1
-    assert "error: checkpoint runs/x.pt does not exist" in capsys.readouterr().err and ran == []
-    assert ppo.run_games(["--x", "1"], {"b": ran.append, "a": broken}, "d") == 1  # every game, in order
-    assert ran == [["--x", "1"]]
-    assert ppo.run_games(["--game", "b", "--x", "2"], {"a": broken, "b": ran.append}, "d") == 0
-    assert ran == [["--x", "1"], ["--x", "2"]]
+def test_config_parser_only_given_keeps_just_the_flags_on_the_command_line(capsys):
+    parser = ppo.config_parser(_Flags, "d", only_given=True)
+    assert vars(parser.parse_args(["--no-anneal"])) == {"anneal": False}
+    parser.print_help()
+    assert "rate (default: 0.1)" in capsys.readouterr().out
+
+
+def test_check_device_names_the_problem():
+    assert ppo.check_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="--device 'foo' is not a torch device"):
+        ppo.check_device("foo")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="--device cuda: CUDA is not available"):
+            ppo.check_device("cuda")
+
+
+def test_stale_temp_files_are_removed(tmp_path):
+    (tmp_path / "logs").mkdir()
+    for stale in (tmp_path / ".csp_1.pt.abc.tmp", tmp_path / "logs" / ".csp_1.csv.x.tmp"):
+        stale.write_bytes(b"half")
+    (tmp_path / "csp_1.pt").write_bytes(b"whole")
+    assert len(ppo.remove_stale_temp_files(tmp_path)) == 2
+    assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == ["csp_1.pt"]

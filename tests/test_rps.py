@@ -75,12 +75,14 @@ def test_table_players_act_by_their_table_in_the_env():
     torch.manual_seed(0)
     env = R.RPSEnv(3000)
     obs, info = env.reset()
-    players = [ppo.PolicyAgent(R.TablePolicy.of(R.scripted_table(n))) for n in ("counter_2", "repeat")]
-    mask = torch.as_tensor(info["action_mask"])
+    players = [ppo.PolicyAgent(R.TablePolicy.of(R.scripted_table(n)), 3000, s)
+               for s, n in enumerate(("counter_2", "repeat"))]
 
     def act(obs):
-        obs = torch.as_tensor(obs)
-        return np.stack([p.act(obs[:, s], mask[:, s]).numpy() for s, p in enumerate(players)], 1)
+        full = np.zeros((3000, 2), dtype=np.int64)
+        for p in players:
+            p.place(p.act(env, obs, info["action_mask"]), full)
+        return full
     first = act(obs)
     obs, *_ = env.step(first)
     second = act(obs)
@@ -97,11 +99,9 @@ def test_exact_evaluation_agrees_with_sampling():
         a, b = random_table(rng), random_table(rng)
         env = R.RPSEnv(n)
         obs, info = env.reset()
-        players = [ppo.PolicyAgent(R.TablePolicy.of(t)) for t in (a, b)]
-        mask = torch.as_tensor(info["action_mask"])
+        players = [ppo.PolicyAgent(R.TablePolicy.of(t), n, s) for s, t in enumerate((a, b))]
         for _turn in range(2):
-            o = torch.as_tensor(obs)
-            actions = np.stack([p.act(o[:, s], mask[:, s]).numpy() for s, p in enumerate(players)], 1)
+            actions = np.concatenate([p.act(env, obs, info["action_mask"]) for p in players], axis=1)
             obs, reward, terminated, *_ = env.step(actions)
         assert terminated.all()
         sampled, exact = reward[:, 0].mean(), R.expected_reward(a, b)
@@ -120,7 +120,7 @@ def test_network_table_reads_a_network_that_plays_the_same_in_the_env():
     obs, _ = env.reset()
     obs, *_ = env.step(np.random.default_rng(1).integers(0, 3, (20000, 2)))
     o = torch.as_tensor(obs[:, 0])
-    actions = ppo.PolicyAgent(net).act(o, torch.ones(20000, 3, dtype=torch.bool)).numpy()
+    actions = ppo.PolicyAgent(net, 20000, 0).act(env, obs, np.ones((20000, 2, 3), dtype=bool))[:, 0]
     x, y = o[:, 2:5].argmax(1).numpy(), o[:, 5:8].argmax(1).numpy()
     for hx, hy in itertools.product(range(3), repeat=2):
         sel = (x == hx) & (y == hy)

@@ -1,0 +1,830 @@
+"""The paper's evaluation protocol, the run directory every stage shares, and the evaluation CLI.
+
+    python evaluate.py match A B --games N --seed S [--max-ticks T] [--gif PATH] [--json]
+    python evaluate.py imitation CKPT --games N --seed S [--json]
+    python evaluate.py curve [--run-dir runs/generals] [--games 200] [--json]
+
+An agent spec is ``flobot``, ``random``, ``idle``, the path of any trained generals checkpoint
+(a ConvPolicy such as ``runs/generals/csp_3.pt``, or a HASP high-level policy such as
+``runs/generals/hasp_0.pt``, which brings the sub-policies it was trained over), or
+``random-ens:RUN_DIR`` (a uniformly random sub-policy of that run every tick).
+
+``match`` plays N games of A against B on maps seeded by S, A in seat 0 in even-numbered
+games, and prints A's side: wins, draws, losses, score = (wins + draws/2) / games, win rate and
+mean reward in the paper's reward (+1 win, -1 loss, -0.005 every other tick; a game still
+running at the tick cap is a draw). ``imitation`` plays N FloBot-vs-FloBot games and reports
+how often the checkpoint's most likely action is the one FloBot executed, over both seats.
+``curve`` measures the FloBot budget curve of a run (the BC warm start, then self-play seed 0
+after each round) and writes it to the run's ``results.json``.
+
+The rest of this file is what the stages share: one config per game (every flag of every
+stage, recorded once in the run directory's ``manifest.json``), the ``Run`` that keeps stages
+and evaluations up to date and never mixes two runs, the one game loop, and the evaluations
+behind Tables 2-5.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import flobot
+import generals_env
+import ppo
+import rps_env
+
+
+def option(default, help: str, group: str | None = None, **extra):
+    """A config field: its default, its --help text and the --help group it is listed in."""
+    return field(default=default, metadata={"help": help, "group": group, **extra})
+
+
+# =========================================================================== configs
+
+
+@dataclass
+class StageFlags:
+    """The flags of every stage that say how a command runs, not what the run is."""
+    quick: bool = option(False, "tiny budgets, in runs/quick/<game> unless --run-dir is given (a smoke test)", "run")
+    force: bool = option(False, "accept flags that differ from the run's manifest and retrain what they change", "run")
+    device: str = option("cpu", "cpu or cuda", "run")
+    progress: bool = option(True, "show progress bars", "run")
+
+
+@dataclass
+class RPSConfig(StageFlags):
+    """Every flag of the iterated-RPS stages (csp.py, hasp.py, plots.py --game rps)."""
+    run_dir: str = option("runs/rps", "run directory: checkpoints, logs, manifest, results", "run")
+    threads: int = option(1, "torch CPU threads (1 is fastest for these tiny nets)", "run")
+    seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training")
+    n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training")
+    selfplay_seeds: int = option(3, "self-play baseline runs", "training")
+    iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training")
+    n_envs: int = option(128, "games per rollout step", "training")
+    n_steps: int = option(2, "rollout steps per env (one game = 2 steps)", "training")
+    lr: float = option(5e-3, "Adam learning rate, annealed linearly", "training")
+    ent_coef: float = option(0.01, "entropy bonus", "training")
+    network: str = option("symmetric", "symmetric: rps_env.SymmetricPolicy; mlp: plain ppo.MLPPolicy", "training",
+                          choices=["symmetric", "mlp"])
+    hidden: int = option(64, "hidden width of the policy MLP", "training")
+    tsne_points: int = option(12, "t-SNE points per sub-policy", "figures")
+    tsne_games: int = option(30, "sampled moves per observation behind each t-SNE point", "figures")
+
+    QUICK = dict(n_subpolicies=3, selfplay_seeds=1, iterations=3, n_envs=16)
+    RULES = [("n_subpolicies", lambda v: v >= 2, ">= 2"), ("selfplay_seeds", lambda v: v >= 0, ">= 0"),
+             ("iterations", lambda v: v >= 1, ">= 1"), ("n_envs", lambda v: v >= 1, ">= 1"),
+             ("n_steps", lambda v: v >= 1, ">= 1"), ("lr", lambda v: v > 0, "> 0"),
+             ("hidden", lambda v: v >= 1, ">= 1"), ("threads", lambda v: v >= 1, ">= 1"),
+             ("tsne_points", lambda v: v >= 1, ">= 1"), ("tsne_games", lambda v: v >= 1, ">= 1")]
+
+
+@dataclass
+class GeneralsConfig(StageFlags):
+    """Every flag of the generals stages (csp.py, hasp.py, plots.py --game generals)."""
+    run_dir: str = option("runs/generals", "run directory: checkpoints, logs, manifest, results", "run")
+    threads: int = option(2, "torch CPU threads", "run")
+    seed: int = option(0, "seeds maps, demonstrations, networks and evaluation", "game")
+    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game")
+    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
+    gamma: float = option(0.995, "discount (PPO, and the value targets of the BC warm start)", "game")
+    scale: float = option(1.0, "multiplies the sub-policies' training budgets (iterations, demonstration games)",
+                          "training")
+    channels: int = option(32, "ConvPolicy width", "training")
+    n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training")
+    n_head: int = option(2, "conv layers of each head", "training")
+    demo_games: int = option(300, "FloBot vs FloBot demonstration games (both seats recorded)", "training")
+    demo_random_games: int = option(100, "FloBot vs random-mover demonstration games (FloBot's seat recorded)",
+                                    "training")
+    bc_epochs: int = option(4, "behavioural cloning epochs", "training")
+    bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training")
+    bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC (0: policy only)",
+                                  "training")
+    n_envs: int = option(32, "games per PPO rollout step", "training")
+    n_steps: int = option(64, "PPO rollout steps per game", "training")
+    iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training")
+    update_epochs: int = option(2, "PPO passes over each rollout (on a CPU, 2 run at 1.7x the samples/s of 4)",
+                                "training")
+    lr: float = option(3e-4, "PPO Adam learning rate, annealed linearly", "training")
+    ent_coef: float = option(0.003, "PPO entropy bonus", "training")
+    n_subpolicies: int = option(6, "CSP generations after the seed sub-policy (the paper: 6)", "training")
+    achievement_coef: float = option(0.1, "achievement bonus per tile gained in the rewarded area", "training")
+    selfplay_seeds: int = option(3, "self-play baseline runs", "training")
+    selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training")
+    curve_rounds: int = option(0, "extra self-play rounds for seed 0 that only extend the FloBot budget curve "
+                                  "(evaluate.py curve); the baseline keeps its budget", "training")
+    hasp_seeds: int = option(3, "HASP training runs", "hasp")
+    hasp_iterations: int = option(30, "PPO iterations per HASP run", "hasp")
+    hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp")
+    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp")
+    meta_channels: int = option(16, "width of the high-level network", "hasp")
+    eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp")
+    eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation")
+    hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation")
+    probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures")
+    tsne_points: int = option(8, "t-SNE points per sub-policy (probe states split into groups)", "figures")
+    gif_ticks: int = option(300, "longest game of the HASP-vs-FloBot GIF, in ticks", "figures")
+
+    QUICK = dict(max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2, bc_epochs=1, n_envs=8,
+                 n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
+                 hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
+    RULES = [("max_ticks", lambda v: v >= 1, ">= 1"), ("gamma", lambda v: 0 < v <= 1, "in (0, 1]"),
+             ("scale", lambda v: v > 0, "> 0"), ("channels", lambda v: v >= 1, ">= 1"),
+             ("n_shared", lambda v: v >= 1, ">= 1"), ("n_head", lambda v: v >= 0, ">= 0"),
+             ("demo_games", lambda v: v >= 1, ">= 1"), ("demo_random_games", lambda v: v >= 0, ">= 0"),
+             ("bc_epochs", lambda v: v >= 1, ">= 1"), ("bc_lr", lambda v: v > 0, "> 0"),
+             ("n_envs", lambda v: v >= 1, ">= 1"), ("n_steps", lambda v: v >= 1, ">= 1"),
+             ("iterations", lambda v: v >= 1, ">= 1"), ("update_epochs", lambda v: v >= 1, ">= 1"),
+             ("lr", lambda v: v > 0, "> 0"), ("n_subpolicies", lambda v: v >= 3, ">= 3 (Table 3 uses sub-policies 1-3)"),
+             ("selfplay_seeds", lambda v: v >= 1, ">= 1 (Table 4 compares against it)"),
+             ("selfplay_bc_weight", lambda v: 0 <= v <= 1, "in [0, 1]"), ("curve_rounds", lambda v: v >= 0, ">= 0"),
+             ("hasp_seeds", lambda v: v >= 1, ">= 1"), ("hasp_iterations", lambda v: v >= 1, ">= 1"),
+             ("hasp_update_epochs", lambda v: v >= 1, ">= 1"), ("meta_channels", lambda v: v >= 1, ">= 1"),
+             ("eval_games", lambda v: v >= 2, ">= 2"), ("hasp_eval_games", lambda v: v >= 2, ">= 2"),
+             ("threads", lambda v: v >= 1, ">= 1"), ("tsne_points", lambda v: v >= 2, ">= 2"),
+             ("probe_states", lambda v: v >= 2, ">= 2"), ("gif_ticks", lambda v: v >= 1, ">= 1")]
+
+    def budget(self, name: str) -> int:
+        """A training budget after --scale: iterations, demo_games or demo_random_games."""
+        value = getattr(self, name)
+        return max(1 if name != "demo_random_games" else 0, round(value * self.scale))
+
+
+CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
+# Flags that say how and where a command runs, or how many games an evaluation plays (a smaller
+# evaluation never replaces a larger one), not what the run is: never compared with the manifest.
+RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "eval_only", "eval_games",
+                  "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def validate(cfg) -> None:
+    """Raise ValueError naming the first flag whose value is out of range."""
+    for name, ok, expected in type(cfg).RULES:
+        if not ok(getattr(cfg, name)):
+            raise ValueError(f"{flag(name)} must be {expected}, got {getattr(cfg, name)}")
+    if isinstance(cfg, GeneralsConfig) and cfg.probe_states < cfg.tsne_points:
+        raise ValueError(f"--probe-states ({cfg.probe_states}) must be at least --tsne-points ({cfg.tsne_points})")
+    ppo.check_device(cfg.device)
+
+
+# =========================================================================== the run directory
+
+
+def read_json(path: Path, what: str) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); it is not a {what}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a {what}")
+    return data
+
+
+def write_json(path: Path, data: dict) -> None:
+    ppo.atomic_write(path, lambda f: f.write((json.dumps(data, indent=1) + "\n").encode()))
+
+
+class Run:
+    """A run directory and its ``manifest.json``: the run's config (every non-runtime flag), each
+    stage's record (the config fields it depends on, the SHA-256 of the files it read and wrote,
+    its training time and samples) and the files that make up the run (``members``: sub-policies,
+    self-play seeds, ...), which later stages use instead of looking for files.
+
+    A stage is up to date when its record's key equals the current one and every file it read
+    or wrote still has the recorded digest: a retrained predecessor invalidates everything after
+    it, whichever command retrained it. Evaluations live in ``evaluations.json`` with the
+    digests of the agents, the seed and the game settings; a stored evaluation with at least as
+    many games is reused, and a smaller one never replaces it.
+    """
+
+    def __init__(self, cfg, game: str):
+        self.dir, self.game, self.cfg = Path(cfg.run_dir), game, cfg
+        self.manifest_path, self.evaluations_path = self.dir / "manifest.json", self.dir / "evaluations.json"
+        if ppo.remove_stale_temp_files(self.dir):
+            print(f"{self.dir}: removed the temp files of an interrupted write")
+        self.manifest = {"game": game, "config": {}, "stages": {}, "members": {}}
+        if self.manifest_path.exists():
+            self.manifest = read_json(self.manifest_path, "run manifest")
+            if self.manifest.get("game") != game:
+                raise ValueError(f"{self.dir} holds a {self.manifest.get('game')!r} run, not {game!r}; "
+                                 f"choose another --run-dir")
+        self.manifest["config"] = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
+        self.evaluations = (read_json(self.evaluations_path, "evaluations file")
+                            if self.evaluations_path.exists() else {})
+
+    @classmethod
+    def open(cls, config_cls, game: str, given: dict) -> "Run":
+        """The run for the flags ``given`` on the command line: flags not given come from the run's
+        manifest (then --quick, then the defaults); a given flag that differs from the manifest
+        stops here, naming it, unless --force."""
+        preset = dict(config_cls.QUICK) if given.get("quick") else {}
+        if given.get("quick") and "run_dir" not in given:
+            preset["run_dir"] = f"runs/quick/{game}"
+        asked = {**preset, **given}  # --quick's budgets count as asked for
+        run_dir = Path(asked.get("run_dir", config_cls.run_dir))
+        recorded = {}
+        if (run_dir / "manifest.json").exists():
+            recorded = read_json(run_dir / "manifest.json", "run manifest").get("config", {})
+        differing = [k for k, v in asked.items() if k in recorded and recorded[k] != v]
+        if differing and not given.get("force"):
+            changes = ", ".join(f"{flag(k)} {asked[k]} (the run has {recorded[k]})" for k in differing)
+            raise ValueError(f"{run_dir} was made with other flags: {changes}. Use a new --run-dir for a new run, "
+                             f"or --force to retrain the stages these flags change")
+        names = {f.name for f in dataclasses.fields(config_cls)}
+        values = {k: v for k, v in recorded.items() if k in names and k not in RUNTIME_FIELDS}
+        values.update(asked)
+        cfg = config_cls(**values)
+        validate(cfg)
+        torch.set_num_threads(cfg.threads)
+        return cls(cfg, game)
+
+    # ---- stages
+
+    def path(self, name: str) -> Path:
+        return self.dir / name
+
+    def digests(self, names: Sequence[str]) -> dict | None:
+        """{name: SHA-256} of files in the run directory; None if one is missing."""
+        if not all(self.path(n).is_file() for n in names):
+            return None
+        return {n: ppo.file_digest(self.path(n)) for n in names}
+
+    def stage(self, name: str, key: dict, inputs: Sequence[str], build: Callable[[], dict]) -> dict:
+        """Run ``build`` unless stage ``name`` is up to date; return its record.
+
+        build() writes the stage's files and returns dict(files=[names], **facts) (seconds,
+        samples, metrics: plain data kept in the record)."""
+        record = self.manifest["stages"].get(name)
+        if record is not None and record["key"] == key and self.digests(list(record["inputs"])) == record["inputs"] \
+                and self.digests(list(record["files"])) == record["files"] and set(record["inputs"]) == set(inputs):
+            return record
+        missing = [n for n in inputs if not self.path(n).is_file()]
+        if missing:
+            raise FileNotFoundError(f"stage {name} needs {', '.join(missing)} in {self.dir}, which it does not hold")
+        facts = build()
+        files = facts.pop("files")
+        record = dict(key=key, inputs=self.digests(sorted(set(inputs))), files=self.digests(files), **facts)
+        self.manifest["stages"][name] = record
+        self.save()
+        return record
+
+    def set_members(self, **members) -> None:
+        self.manifest["members"].update(members)
+        self.save()
+
+    def members(self, name: str, made_by: str):
+        if name not in self.manifest["members"]:
+            raise FileNotFoundError(f"{self.dir} has no {name.replace('_', ' ')} in its manifest; run {made_by} first")
+        return self.manifest["members"][name]
+
+    def save(self) -> None:
+        write_json(self.manifest_path, self.manifest)
+
+    # ---- results and evaluations
+
+    def results(self) -> dict:
+        path = self.path("results.json")
+        return read_json(path, "results file") if path.exists() else {}
+
+    def write_results(self, section: str, data) -> None:
+        results = self.results()
+        results[section] = data
+        write_json(self.path("results.json"), results)
+
+    def evaluate(self, name: str, a: str, b: str, games: int, seed: int, desc: str | None = None) -> dict:
+        """match(a, b) with checkpoint specs relative to the run directory (``random-ens``: over the run's
+        sub-policies), reused from evaluations.json when the same agents (by digest), seed and game
+        settings were played at least as often."""
+        resolved = [str(self.path(s)) if s.endswith(".pt") else f"random-ens:{self.dir}" if s == "random-ens" else s
+                    for s in (a, b)]
+        inputs = {}
+        for spec in resolved:
+            inputs.update({str(p.relative_to(self.dir) if p.is_relative_to(self.dir) else p): ppo.file_digest(p)
+                           for p in spec_files(spec)})
+        settings = dict(a=a, b=b, inputs=inputs, seed=seed, max_ticks=self.cfg.max_ticks,
+                        step_penalty=self.cfg.step_penalty)
+        stored = self.evaluations.get(name)
+        if stored is not None and {k: stored.get(k) for k in settings} == settings and stored["games"] >= games:
+            return stored
+        result = match(*resolved, games=games, seed=seed, max_ticks=self.cfg.max_ticks,
+                       step_penalty=self.cfg.step_penalty, device=self.cfg.device,
+                       progress=self.cfg.progress, desc=desc or name)
+        self.evaluations[name] = {**settings, **result}
+        write_json(self.evaluations_path, self.evaluations)
+        print(f"  {name}: {describe(result)}")
+        return self.evaluations[name]
+
+
+def describe(result: dict) -> str:
+    return (f"score {result['score']:.1%} +- {result['score_ci']:.1%} "
+            f"(W/D/L {result['wins']}/{result['draws']}/{result['losses']}), "
+            f"reward {result['mean_reward']:+.3f} +- {result['reward_ci']:.3f}, {result['mean_ticks']:.0f} ticks")
+
+
+# =========================================================================== the stage command line
+
+
+def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], None]], description: str) -> int:
+    """Entry point of csp.py, hasp.py and plots.py.
+
+    ``--game NAME`` runs that game's stage; without it every game runs in order (rps, then
+    generals), each with the flags it knows (a flag that no game knows is an error). User
+    mistakes print one line and return 1; Ctrl-C prints one line and returns 130 (every file
+    is written atomically, so what was saved is whole and a rerun resumes from it).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = argparse.ArgumentParser(add_help=False)
+    top.add_argument("--game", choices=list(stages))
+    known, rest = top.parse_known_args(argv)
+    games = [known.game] if known.game else list(stages)
+    parsers = {g: ppo.config_parser(CONFIGS[g], f"{description} ({g})", only_given=True) for g in games}
+    for g, parser in parsers.items():
+        parser.prog = f"{Path(sys.argv[0]).name} --game {g}"
+    if any(a in ("-h", "--help") for a in rest):
+        print(f"{description}\nWithout --game, every game runs in turn ({', '.join(stages)}).\n")
+        for parser in parsers.values():
+            parser.print_help()
+            print()
+        return 0
+    parsed = {g: parsers[g].parse_known_args(rest) for g in games}
+    unknown = set.intersection(*(set(a for a in extra if a.startswith("-")) for _, extra in parsed.values()))
+    stray = [a for a in rest if not a.startswith("-") and all(a in extra for _, extra in parsed.values())]
+    if unknown or stray or (known.game and parsed[known.game][1]):
+        bad = sorted(unknown) or stray or parsed[known.game][1]
+        parsers[games[0]].error(f"unrecognized arguments: {' '.join(bad)}")
+    try:
+        for g in games:
+            stages[g](Run.open(CONFIGS[g], g, vars(parsed[g][0])))
+    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: every file saved so far is complete; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
+# =========================================================================== agents from a spec
+
+SCRIPTED = ("flobot", "random", "idle")
+AgentFactory = Callable[[int, np.ndarray], ppo.Agent]  # (n_envs, seats) -> Agent
+
+
+def random_ensemble_files(spec: str) -> list[Path]:
+    run_dir = Path(spec.split(":", 1)[1])
+    manifest = run_dir / "manifest.json"
+    if not manifest.is_file():
+        raise FileNotFoundError(f"agent {spec!r}: {manifest} does not exist")
+    subs = read_json(manifest, "run manifest").get("members", {}).get("sub_policies")
+    if not subs:
+        raise FileNotFoundError(f"agent {spec!r}: {manifest} lists no sub-policies; run csp.py first")
+    return [run_dir / name for name in subs]
+
+
+def hasp_sub_policy_files(path: Path, metadata: dict) -> list[Path]:
+    """The sub-policies of a HASP checkpoint (named relative to its folder), checked by digest."""
+    files = [path.parent / name for name in metadata.get("sub_policies", [])]
+    if not files:
+        raise ppo.CheckpointError(f"checkpoint {path} is a MetaPolicy without its list of sub-policies")
+    for f, digest in zip(files, metadata["sub_policy_sha256"]):
+        if not f.is_file():
+            raise FileNotFoundError(f"HASP checkpoint {path} needs its sub-policy {f}, which does not exist")
+        if ppo.file_digest(f) != digest:
+            raise ppo.CheckpointError(f"HASP checkpoint {path}: its sub-policy {f} changed after HASP was trained")
+    return files
+
+
+def spec_files(spec: str) -> list[Path]:
+    """The checkpoint files an agent spec plays with (for the digests of an evaluation)."""
+    if spec in SCRIPTED:
+        return []
+    if spec.startswith("random-ens:"):
+        return random_ensemble_files(spec)
+    net, metadata = ppo.load_checkpoint(check_spec(spec))
+    return [Path(spec)] + (hasp_sub_policy_files(Path(spec), metadata) if type(net).__name__ == "MetaPolicy" else [])
+
+
+def check_spec(spec: str) -> Path:
+    path = Path(spec)
+    if path.suffix != ".pt":
+        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(SCRIPTED)}, random-ens:RUN_DIR "
+                         f"or a checkpoint path (.pt)")
+    return path
+
+
+def agent_factory(spec: str, device: str = "cpu", seed: int = 0) -> AgentFactory:
+    """(n_envs, seats) -> Agent for an agent spec (see the module docstring); ``seed`` seeds the
+    random mover and Random-Ens. Checkpoints are loaded once, here."""
+    if spec == "flobot":
+        return flobot.FloBotAgent
+    if spec == "idle":
+        return flobot.IdleAgent
+    if spec == "random":
+        return lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)
+    if spec.startswith("random-ens:"):
+        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)], device)
+        return lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed)
+    path = check_spec(spec)
+    net, metadata = ppo.load_checkpoint(path, device=device)
+    if type(net).__name__ == "MetaPolicy":
+        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in hasp_sub_policy_files(path, metadata)],
+                                 device)
+        return lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)
+    if type(net).__name__ != "ConvPolicy":
+        raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
+    return lambda n, seats: ppo.PolicyAgent(net, n, seats, device)
+
+
+# =========================================================================== the paper's reward
+
+REGIONS = ("top", "left", "right", "all")
+
+
+def region_mask(region: str, height: int, width: int) -> np.ndarray:
+    """(H, W) bool: the tiles an achievement reward counts."""
+    rows, cols = np.indices((height, width))
+    masks = {"top": rows < height // 2, "left": cols < width // 2, "right": cols >= width - width // 2,
+             "all": np.ones((height, width), dtype=bool)}
+    if region not in masks:
+        raise ValueError(f"unknown achievement region {region!r}; choose from {', '.join(REGIONS)}")
+    return masks[region]
+
+
+class GeneralsReward:
+    """The paper's reward (+1 win, -1 loss, -step_penalty on every tick that ends no game),
+    plus, with ``region``, an achievement bonus of ``coef`` per own tile gained in that region
+    (and -coef per tile lost there): shaping on the land held there, paid as it changes.
+
+    Called by ppo.train as reward_fn(env, reward, terminated, truncated, info) -> (n_envs, n_players).
+    """
+
+    def __init__(self, step_penalty: float, region: str | None = None, coef: float = 0.0):
+        self.step_penalty, self.region, self.coef = step_penalty, region, coef
+        self.previous = None  # (n_envs, n_players) land in the region after the last step
+
+    def land_in_region(self, env) -> np.ndarray:
+        area = region_mask(self.region, env.height, env.width)
+        return np.stack([((env.owner == p) & area).sum(axis=(1, 2)) for p in range(env.n_players)], axis=1)
+
+    def __call__(self, env, reward, terminated, truncated, info) -> np.ndarray:
+        shaped = np.where(terminated[:, None], reward, reward - self.step_penalty).astype(np.float32)
+        if self.region is None:
+            return shaped
+        land = self.land_in_region(env)
+        if self.previous is not None:
+            ended = terminated | truncated  # those slots already hold a new game: no bonus across games
+            shaped += np.where(ended[:, None], 0.0, self.coef * (land - self.previous)).astype(np.float32)
+        self.previous = land
+        return shaped
+
+
+# =========================================================================== the game loop
+
+StepHook = Callable[[generals_env.GeneralsEnv, np.ndarray, dict, np.ndarray, np.ndarray], None]
+
+
+def play(env: generals_env.GeneralsEnv, agents: Sequence[ppo.Agent], step_penalty: float = 0.005,
+         on_step: StepHook | None = None) -> dict:
+    """Play every game of ``env`` (built with autoreset=False) to its end: the one game loop of
+    every evaluation, demonstration and figure.
+
+    ``agents`` together cover every seat. ``on_step(env, obs, info, actions, active)`` sees each
+    tick before its actions (n_envs, n_players) are executed. Returns per game: winner (n,)
+    (-1: a draw at the tick cap), ticks (n,), terminated (n,) bool (ended by a capture) and
+    reward (n, n_players), the paper's reward summed over the game.
+    """
+    n = env.n_envs
+    reward_sum = np.zeros((n, env.n_players))
+    winner, ticks, terminated_at = np.full(n, -1), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool)
+    obs, info = env.reset()
+    while info["active"].any():
+        active = info["active"]
+        actions = np.full((n, env.n_players), env.pass_action, dtype=np.int64)
+        for agent in agents:
+            agent.place(agent.act(env, obs, info["action_mask"], active), actions)
+        if on_step is not None:
+            on_step(env, obs, info, actions, active)
+        obs, reward, terminated, truncated, info = env.step(actions)
+        reward_sum += np.where(active[:, None], np.where(terminated[:, None], reward, -step_penalty), 0.0)
+        ended = (terminated | truncated) & active
+        winner[ended], ticks[ended], terminated_at[ended] = info["winner"][ended], info["episode_ticks"][ended], \
+            terminated[ended]
+        for agent in agents:
+            agent.games_ended(ended)
+    return dict(winner=winner, ticks=ticks, terminated=terminated_at, reward=reward_sum)
+
+
+def maps(n: int, seed: int, first: int, max_ticks: int, preset: str | None = None) -> generals_env.GeneralsEnv:
+    """Games first..first+n-1 of the evaluation maps of ``seed`` (12x12 as in the paper, or a
+    ``generals_env`` preset such as ``1v1``): every pair evaluated with the same seed meets the
+    same maps."""
+    extra = {} if preset is None else dict(preset=preset)
+    return generals_env.GeneralsEnv(n, max_ticks=max_ticks, seed=seed * 100003 + first, autoreset=False, **extra)
+
+
+def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95% Wilson score interval for k successes out of n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    den = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / den
+    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, float(c - h)), min(1.0, float(c + h)))
+
+
+def half_width(x: np.ndarray) -> float:
+    """95% normal half-width of the mean of x."""
+    return float(1.96 * x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_penalty: float = 0.005,
+          device: str = "cpu", batch: int = 500, progress: bool = False, desc: str | None = None,
+          gif: str | Path | None = None, preset: str | None = None) -> dict:
+    """The paper's evaluation: ``games`` games of agent spec A against B on the maps of ``seed``,
+    A in seat 0 in even-numbered games (``preset``: real map sizes, e.g. ``1v1``). Returns A's side: games, wins, draws, losses, score =
+    (wins + draws/2)/games with a 95% half-width, win rate with its 95% Wilson interval, mean
+    reward (the paper's) with a 95% half-width, mean game length, and for a HASP A the share of
+    ticks on which it picked each sub-policy. ``gif``: game 0 as an animated GIF, captioned."""
+    if games < 1:
+        raise ValueError(f"--games must be at least 1, got {games}")
+    make_a, make_b = agent_factory(a, device, seed), agent_factory(b, device, seed)
+    torch.manual_seed(seed)
+    rewards, scores, lengths, choices = np.zeros(games), np.zeros(games), np.zeros(games, dtype=np.int64), None
+    bar = tqdm(total=games, desc=desc, disable=not progress, leave=False)
+    for first in range(0, games, batch):
+        n = min(batch, games - first)
+        env = maps(n, seed, first, max_ticks, preset)
+        seat_a = (first + np.arange(n)) % 2
+        agent_a, agent_b = make_a(n, seat_a[:, None]), make_b(n, (1 - seat_a)[:, None])
+        frames = GifRecorder(env, a, b, agent_a) if gif is not None and first == 0 else None
+        out = play(env, [agent_a, agent_b], step_penalty, on_step=frames)
+        rows = slice(first, first + n)
+        rewards[rows], lengths[rows] = out["reward"][np.arange(n), seat_a], out["ticks"]
+        scores[rows] = np.where(out["winner"] == seat_a, 1.0, np.where(out["winner"] < 0, 0.5, 0.0))
+        if isinstance(agent_a, ppo.HASPAgent):
+            choices = agent_a.choices if choices is None else choices + agent_a.choices
+        if frames is not None:
+            frames.save(gif, out)
+        bar.update(n)
+    bar.close()
+    wins, draws = int((scores == 1).sum()), int((scores == 0.5).sum())
+    result = dict(games=games, wins=wins, draws=draws, losses=games - wins - draws, score=float(scores.mean()),
+                  score_ci=half_width(scores), win_rate=wins / games, win_ci=list(wilson(wins, games)),
+                  mean_reward=float(rewards.mean()), reward_ci=half_width(rewards), mean_ticks=float(lengths.mean()))
+    if choices is not None:
+        result["choices"] = (choices / choices.sum()).tolist()
+    return result
+
+
+COLOUR_NAMES = ("red", "blue")  # generals_env.render_rgb's colours of seats 0 and 1
+
+
+class GifRecorder:
+    """Frames of game 0 for match --gif (A plays seat 0 there): the board every ``every`` ticks,
+    captioned with which colour is which agent and, for HASP, the sub-policy acting; the last
+    frame, held for a second, says who won."""
+
+    def __init__(self, env, a: str, b: str, agent_a: ppo.Agent, every: int = 2):
+        self.env, self.agent_a, self.every, self.frames = env, agent_a, every, []
+        self.names = [Path(s).stem if s.endswith(".pt") else s for s in (a, b)]
+
+    def caption(self) -> str:
+        acting = ""
+        if isinstance(self.agent_a, ppo.HASPAgent) and self.agent_a.last_choice[0] >= 0:
+            acting = f" playing csp_{self.agent_a.last_choice[0]}"
+        return f"{COLOUR_NAMES[0]}: {self.names[0]}{acting}\n{COLOUR_NAMES[1]}: {self.names[1]}"
+
+    def frame(self, note: str = "playing") -> np.ndarray:
+        env = self.env  # without autoreset an ended game keeps its last board
+        board = dict(kind=env.kind[0], owner=env.owner[0], army=env.army[0], tick=int(env.tick[0]))
+        return generals_env.render_rgb(board, caption=f"{self.caption()}\n{note}")  # same height every frame
+
+    def __call__(self, env, obs, info, actions, active) -> None:
+        if active[0] and env.tick[0] % self.every == 0:
+            self.frames.append(self.frame())
+
+    def save(self, path, out: dict) -> None:
+        winner = int(out["winner"][0])
+        note = "a draw at the tick cap" if winner < 0 else f"{self.names[winner]} ({COLOUR_NAMES[winner]}) won"
+        generals_env.save_gif(self.frames + [self.frame(note)] * 12, str(path), fps=12)
+
+
+def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
+              batch: int = 100, progress: bool = False) -> dict:
+    """How well a checkpoint imitates FloBot: ``games`` FloBot-vs-FloBot games on the maps of
+    ``seed``; on every tick of every running game, for both seats, whether the checkpoint's most
+    likely legal action equals the action FloBot executed (a pass included). Returns accuracy,
+    samples, and the accuracy on the ticks where FloBot moved (``move_accuracy``, ``moves``)."""
+    if games < 1:
+        raise ValueError(f"--games must be at least 1, got {games}")
+    net, _ = ppo.load_checkpoint(check_spec(checkpoint), expected_class="ConvPolicy", device=device)
+    net.eval()
+    counts = dict(samples=0, correct=0, moves=0, correct_moves=0)
+
+    @torch.no_grad()
+    def score(env, obs, info, actions, active):
+        games_now = np.flatnonzero(active)
+        o = torch.as_tensor(obs[games_now].reshape(-1, *obs.shape[2:]), device=device)
+        m = torch.as_tensor(info["action_mask"][games_now].reshape(len(o), -1), device=device)
+        predicted = ppo.masked_log_probs(net(o)[0], m).argmax(-1).cpu().numpy()
+        executed = actions[games_now].reshape(-1)
+        moved = executed != env.pass_action
+        counts["samples"] += len(executed)
+        counts["correct"] += int((predicted == executed).sum())
+        counts["moves"] += int(moved.sum())
+        counts["correct_moves"] += int((predicted == executed)[moved].sum())
+
+    for first in tqdm(range(0, games, batch), desc="imitation", disable=not progress, leave=False):
+        n = min(batch, games - first)
+        play(maps(n, seed, first, max_ticks), [flobot.FloBotAgent(n, (0, 1))], on_step=score)
+    return dict(accuracy=counts["correct"] / counts["samples"], samples=counts["samples"],
+                move_accuracy=counts["correct_moves"] / max(counts["moves"], 1), moves=counts["moves"])
+
+
+def land_shares(spec: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
+                batch: int = 500) -> dict:
+    """Where an agent expands: the share of its land in each half of the board (left, right, top,
+    bottom) over every tick of games it plays against itself (both seats)."""
+    make = agent_factory(spec, device, seed)
+    totals, land_ticks = dict.fromkeys(("left", "right", "top", "bottom"), 0.0), [0]
+    torch.manual_seed(seed)
+
+    def count(env, obs, info, actions, active):
+        top = region_mask("top", env.height, env.width)
+        halves = dict(left=region_mask("left", env.height, env.width), right=region_mask("right", env.height, env.width),
+                      top=top, bottom=~top)
+        owned = env.owner[active] >= 0  # both seats are the agent: all owned land is its land
+        land_ticks[0] += owned.sum()
+        for name, mask in halves.items():
+            totals[name] += (owned & mask).sum()
+
+    for first in range(0, games, batch):
+        n = min(batch, games - first)
+        play(maps(n, seed, first, max_ticks), [make(n, 0), make(n, 1)], on_step=count)
+    return {name: float(total / land_ticks[0]) for name, total in totals.items()}
+
+
+def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_ticks: int = 400) -> np.ndarray:
+    """A fixed, seeded set of game states for the t-SNE: games between uniformly random
+    sub-policies (Random-Ens in both seats), seat 0's observation at a random tick in 20-149 (or
+    the game's last, if it ended before). Returns (n_states, C, H, W) int16."""
+    rng = np.random.default_rng(seed)
+    take_at = rng.integers(20, 150, size=n_states)
+    bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in sub_policies])
+    env = generals_env.GeneralsEnv(n_states, max_ticks=min(max_ticks, int(take_at.max()) + 1), seed=seed,
+                                   autoreset=False)
+    probes = np.zeros((n_states, generals_env.N_CHANNELS, env.height, env.width), dtype=generals_env.OBS_DTYPE)
+
+    def keep(env, obs, info, actions, active):
+        now = active & (env.tick <= take_at)
+        probes[now] = obs[now, 0]
+
+    torch.manual_seed(seed)
+    play(env, [ppo.HASPAgent(None, bank, n_states, seat, seed=seed + seat) for seat in (0, 1)], on_step=keep)
+    return probes
+
+
+@torch.no_grad()
+def tsne_inputs(sub_policies: Sequence[str], probes: np.ndarray, n_points: int) -> np.ndarray:
+    """(n_sub_policies, n_points, D) float32: each sub-policy's action distributions on each of
+    ``n_points`` groups of probe states, flattened (the points of the t-SNE figure)."""
+    groups = np.array_split(np.arange(len(probes)), n_points)
+    size = min(len(g) for g in groups)  # equal lengths: t-SNE needs one dimension for all points
+    points = []
+    for f in sub_policies:
+        net = ppo.load_checkpoint(f, "ConvPolicy")[0].eval()
+        probs = torch.softmax(net(torch.as_tensor(probes))[0], dim=-1).numpy()
+        points.append([probs[g[:size]].reshape(-1) for g in groups])
+    return np.asarray(points, dtype=np.float32)
+
+
+# =========================================================================== the protocol's tables
+
+
+def rps_scores(table: rps_env.PolicyTable) -> dict:
+    """Table 2's data for one RPS agent: exact win rate against each scripted test player, exact
+    exploitability, and the agent's behaviour table."""
+    return {"policy_table": table.to_json(),
+            "winrate": {name: rps_env.win_rate(table, rps_env.scripted_table(player))
+                        for name, player in rps_env.TEST_OPPONENTS.items()},
+            "exploitability": rps_env.exploitability(table)}
+
+
+def nearest_scripted(table: rps_env.PolicyTable) -> tuple[str, float]:
+    """The scripted RPS player whose table is closest (mean total-variation distance over the 10
+    observations)."""
+    def rows(t):
+        return np.vstack([t.turn1, t.turn2.reshape(9, 3)])
+    distances = {name: 0.5 * np.abs(rows(table) - rows(rps_env.scripted_table(name))).sum(1).mean()
+                 for name in rps_env.SCRIPTED_NAMES if name != "counter"}
+    best = min(distances, key=distances.get)
+    return best, float(distances[best])
+
+
+def table4(evaluations: dict[str, dict[str, dict]], methods: dict[str, list[str]]) -> dict:
+    """Table 4's data: per method, for each opponent the mean reward over its seeds and their
+    standard deviation, the win rate pooled over seeds with its Wilson interval, and the min
+    over opponents (mean and spread over seeds of each seed's worst reward).
+
+    evaluations: {agent: {opponent: match result}}; methods: {method: [its agents (seeds)]}."""
+    out = {}
+    for method, agents in methods.items():
+        runs = [evaluations[a] for a in agents]
+        opponents = list(runs[0])
+        rows = {}
+        for o in opponents:
+            rewards = np.array([r[o]["mean_reward"] for r in runs])
+            wins, games = sum(r[o]["wins"] for r in runs), sum(r[o]["games"] for r in runs)
+            rows[o] = dict(reward=float(rewards.mean()), reward_spread=float(rewards.std()), win_rate=wins / games,
+                           win_ci=list(wilson(wins, games)), games=games, games_per_agent=runs[0][o]["games"])
+        worst = [min(r[o]["mean_reward"] for o in opponents) for r in runs]
+        rows["min"] = dict(reward=float(np.mean(worst)), reward_spread=float(np.std(worst)))
+        out[method] = rows
+    return out
+
+
+def budget_curve(run: Run, games: int) -> list[dict]:
+    """Strength against FloBot as a function of PPO samples: the BC warm start (0 samples), then
+    self-play seed 0 after each of its rounds (the run's ``curve`` members), ``games`` games each
+    on the maps of seed + 2. Returns one dict per point: policy, samples (cumulative), result."""
+    points, samples = [], 0
+    for name in run.members("curve", "python csp.py --game generals"):
+        samples += run.manifest["stages"][Path(name).stem].get("samples", 0) if name != "bc.pt" else 0
+        result = run.evaluate(f"curve {Path(name).stem} vs FloBot", name, "flobot", games, run.cfg.seed + 2)
+        points.append(dict(policy=Path(name).stem, samples=samples, **result))
+    return points
+
+
+# =========================================================================== command line
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="The paper's evaluation protocol on generals.io.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    m = commands.add_parser("match", help="A against B, seats alternated, on seeded maps")
+    m.add_argument("a", help="agent spec: flobot, random, idle, random-ens:RUN_DIR or a checkpoint path")
+    m.add_argument("b", help="agent spec, as for A")
+    m.add_argument("--gif", help="save game 0 as an animated GIF here")
+    m.add_argument("--preset", help="map preset: 1v1 draws real 1v1 sizes and terrain (default: the paper's 12x12)")
+    i = commands.add_parser("imitation", help="how often a checkpoint picks FloBot's action in FloBot's games")
+    i.add_argument("checkpoint", help="a ConvPolicy checkpoint (.pt)")
+    c = commands.add_parser("curve", help="the FloBot budget curve of a run, into its results.json")
+    c.add_argument("--run-dir", default="runs/generals", help="a generals run directory (default: runs/generals)")
+    for sub, games in ((m, 200), (i, 100), (c, 200)):
+        sub.add_argument("--games", type=int, default=games, help=f"games (default: {games})")
+        sub.add_argument("--json", action="store_true", help="print one JSON object")
+        sub.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
+    for sub in (m, i):
+        sub.add_argument("--seed", type=int, default=0, help="seeds the maps and the agents (default: 0)")
+        sub.add_argument("--max-ticks", type=int, default=400, help="tick cap; a game still running is a draw "
+                                                                    "(default: 400)")
+    args = parser.parse_args(argv)
+    try:
+        ppo.check_device(args.device)
+        if args.command != "curve" and args.max_ticks < 1:
+            raise ValueError(f"--max-ticks must be at least 1, got {args.max_ticks}")
+        if args.command == "match":
+            result = match(args.a, args.b, args.games, args.seed, args.max_ticks, device=args.device,
+                           progress=not args.json, gif=args.gif, preset=args.preset)
+            out = dict(a=args.a, b=args.b, **{k: result[k] for k in ("games", "wins", "draws", "losses", "score",
+                                                                     "win_rate", "mean_reward")})
+            text = f"{args.a} vs {args.b}: {describe(result)}"
+        elif args.command == "imitation":
+            result = imitation(args.checkpoint, args.games, args.seed, args.max_ticks, args.device,
+                               progress=not args.json)
+            out = {k: result[k] for k in ("accuracy", "samples")}
+            text = (f"{args.checkpoint}: FloBot's action {result['accuracy']:.1%} of {result['samples']} states, "
+                    f"its moves {result['move_accuracy']:.1%} of {result['moves']}")
+        else:
+            given = {"run_dir": args.run_dir, "device": args.device}
+            run = Run.open(GeneralsConfig, "generals", given)
+            points = budget_curve(run, args.games)
+            run.write_results("budget_curve", points)
+            out = [{k: p[k] for k in ("policy", "samples", "games", "wins", "draws", "losses", "score")} for p in points]
+            text = "\n".join(f"{p['policy']:>20} ({p['samples']:>9,} samples): {describe(p)}" for p in points)
+    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    print(json.dumps(out) if args.json else text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

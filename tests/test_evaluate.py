@@ -1,0 +1,64 @@
+"""evaluate.py's command line on the committed default generals run, as outside checks use it."""
+import json
+
+import pytest
+
+import evaluate
+
+RUN = "runs/generals"
+
+
+def test_match_prints_a_side_as_json(capsys):
+    assert evaluate.main(["match", f"{RUN}/hasp_0.pt", "flobot", "--games", "2", "--seed", "3",
+                          "--max-ticks", "60", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert list(result) == ["a", "b", "games", "wins", "draws", "losses", "score", "win_rate", "mean_reward"]
+    assert result["a"] == f"{RUN}/hasp_0.pt" and result["games"] == 2
+    assert result["wins"] + result["draws"] + result["losses"] == 2
+    assert result["score"] == (result["wins"] + result["draws"] / 2) / 2 and result["win_rate"] == result["wins"] / 2
+    assert result["mean_reward"] >= -1 - 0.005 * 60
+
+
+def test_match_is_reproducible_and_seats_alternate():
+    a = evaluate.match(f"{RUN}/csp_1.pt", "random-ens:" + RUN, 2, seed=5, max_ticks=80)
+    assert a == evaluate.match(f"{RUN}/csp_1.pt", "random-ens:" + RUN, 2, seed=5, max_ticks=80)
+
+
+def test_imitation_scores_the_clone_on_flobots_states(capsys):
+    assert evaluate.main(["imitation", f"{RUN}/bc.pt", "--games", "2", "--seed", "0", "--max-ticks", "120",
+                          "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert list(result) == ["accuracy", "samples"] and 0.3 < result["accuracy"] <= 1.0
+    assert result["samples"] > 2 * 100  # both seats of every tick of two games
+
+
+def test_bad_specs_and_flags_are_one_line_errors(capsys, tmp_path):
+    assert evaluate.main(["match", "flobot", "nobody", "--games", "2"]) == 1
+    assert "unknown agent 'nobody'" in capsys.readouterr().err
+    assert evaluate.main(["match", "flobot", str(tmp_path / "missing.pt")]) == 1
+    assert "missing.pt does not exist" in capsys.readouterr().err
+    assert evaluate.main(["match", "flobot", "idle", "--games", "0"]) == 1
+    assert "--games must be at least 1" in capsys.readouterr().err
+    assert evaluate.main(["imitation", f"{RUN}/hasp_0.pt", "--games", "1"]) == 1
+    assert "holds a MetaPolicy, expected a ConvPolicy" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["match", "flobot"])
+
+
+def test_gif_says_who_is_who_and_who_won(tmp_path, capsys):
+    path = tmp_path / "game.gif"
+    assert evaluate.main(["match", "flobot", "idle", "--games", "1", "--max-ticks", "30", "--gif", str(path)]) == 0
+    from PIL import Image
+    with Image.open(path) as gif:
+        assert gif.n_frames == 15 + 1  # every second tick, then the last board
+        gif.seek(gif.n_frames - 1)
+        assert gif.info["duration"] >= 900  # held for about a second
+    frames = []
+
+    class Capture(evaluate.GifRecorder):
+        def frame(self, note="playing"):
+            frames.append(f"{self.caption()}\n{note}")
+            return super().frame(note)
+    recorder = Capture(evaluate.maps(1, 0, 0, 30), "flobot", "idle", None)
+    recorder.save(tmp_path / "x.gif", {"winner": evaluate.np.array([-1])})
+    assert frames == ["red: flobot\nblue: idle\na draw at the tick cap"]
