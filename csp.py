@@ -55,7 +55,8 @@ def train_rps_policy(cfg: RPSConfig, seed: int, opponent: nn.Module | None, log_
            else ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, cfg.hidden))
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.iterations, n_steps=cfg.n_steps,
                             lr=cfg.lr, ent_coef=cfg.ent_coef)
-    seats, opponents = ((0, 1), []) if opponent is None else ((0,), [ppo.PolicyAgent(opponent, cfg.n_envs, 1, cfg.device)])
+    seats, opponents = ((0, 1), []) if opponent is None else (
+        (0,), [ppo.PolicyAgent(opponent, cfg.n_envs, 1, cfg.device)])
     started = time.perf_counter()
     history = ppo.train(rps_env.RPSEnv(cfg.n_envs), net, ppo_cfg, learner_seats=seats, opponents=opponents,
                         log_path=log_path, desc=desc, progress=cfg.progress)

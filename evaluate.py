@@ -64,93 +64,76 @@ class StageFlags:
 class RPSConfig(StageFlags):
     """Every flag of the iterated-RPS stages (csp.py, hasp.py, plots.py --game rps)."""
     run_dir: str = option("runs/rps", "run directory: checkpoints, logs, manifest, results", "run")
-    threads: int = option(1, "torch CPU threads (1 is fastest for these tiny nets)", "run")
+    threads: int = option(1, "torch CPU threads (1 is fastest for these tiny nets)", "run", minimum=1)
     seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training")
-    n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training")
-    selfplay_seeds: int = option(3, "self-play baseline runs", "training")
-    iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training")
-    n_envs: int = option(128, "games per rollout step", "training")
-    n_steps: int = option(2, "rollout steps per env (one game = 2 steps)", "training")
-    lr: float = option(5e-3, "Adam learning rate, annealed linearly", "training")
+    n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
+    selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
+    iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training", minimum=1)
+    n_envs: int = option(128, "games per rollout step", "training", minimum=1)
+    n_steps: int = option(2, "rollout steps per env (one game = 2 steps)", "training", minimum=1)
+    lr: float = option(5e-3, "Adam learning rate, annealed linearly", "training", above=0)
     ent_coef: float = option(0.01, "entropy bonus", "training")
     network: str = option("symmetric", "symmetric: rps_env.SymmetricPolicy; mlp: plain ppo.MLPPolicy", "training",
                           choices=["symmetric", "mlp"])
-    hidden: int = option(64, "hidden width of the policy MLP", "training")
-    tsne_points: int = option(12, "t-SNE points per sub-policy", "figures")
-    tsne_games: int = option(30, "sampled moves per observation behind each t-SNE point", "figures")
+    hidden: int = option(64, "hidden width of the policy MLP", "training", minimum=1)
+    tsne_points: int = option(12, "t-SNE points per sub-policy", "figures", minimum=1)
+    tsne_games: int = option(30, "sampled moves per observation behind each t-SNE point", "figures", minimum=1)
 
     QUICK = dict(n_subpolicies=3, selfplay_seeds=1, iterations=3, n_envs=16)
-    RULES = [("n_subpolicies", lambda v: v >= 2, ">= 2"), ("selfplay_seeds", lambda v: v >= 0, ">= 0"),
-             ("iterations", lambda v: v >= 1, ">= 1"), ("n_envs", lambda v: v >= 1, ">= 1"),
-             ("n_steps", lambda v: v >= 1, ">= 1"), ("lr", lambda v: v > 0, "> 0"),
-             ("hidden", lambda v: v >= 1, ">= 1"), ("threads", lambda v: v >= 1, ">= 1"),
-             ("tsne_points", lambda v: v >= 1, ">= 1"), ("tsne_games", lambda v: v >= 1, ">= 1")]
 
 
 @dataclass
 class GeneralsConfig(StageFlags):
     """Every flag of the generals stages (csp.py, hasp.py, plots.py --game generals)."""
     run_dir: str = option("runs/generals", "run directory: checkpoints, logs, manifest, results", "run")
-    threads: int = option(2, "torch CPU threads", "run")
+    threads: int = option(2, "torch CPU threads", "run", minimum=1)
     seed: int = option(0, "seeds maps, demonstrations, networks and evaluation", "game")
-    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game")
+    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
     step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
-    gamma: float = option(0.995, "discount (PPO, and the value targets of the BC warm start)", "game")
+    gamma: float = option(0.995, "discount (PPO, and the value targets of the BC warm start)", "game",
+                          above=0, maximum=1)
     scale: float = option(1.0, "multiplies the sub-policies' training budgets (iterations, demonstration games)",
-                          "training")
-    channels: int = option(32, "ConvPolicy width", "training")
-    n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training")
-    n_head: int = option(2, "conv layers of each head", "training")
-    demo_games: int = option(300, "FloBot vs FloBot demonstration games (both seats recorded)", "training")
+                          "training", above=0)
+    channels: int = option(32, "ConvPolicy width", "training", minimum=1)
+    n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training", minimum=1)
+    n_head: int = option(2, "conv layers of each head", "training", minimum=0)
+    demo_games: int = option(300, "FloBot vs FloBot demonstration games (both seats recorded)", "training", minimum=1)
     demo_random_games: int = option(100, "FloBot vs random-mover demonstration games (FloBot's seat recorded)",
-                                    "training")
-    bc_epochs: int = option(4, "behavioural cloning epochs", "training")
-    bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training")
+                                    "training", minimum=0)
+    bc_epochs: int = option(4, "behavioural cloning epochs", "training", minimum=1)
+    bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0)
     bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC (0: policy only)",
                                   "training")
-    n_envs: int = option(32, "games per PPO rollout step", "training")
-    n_steps: int = option(64, "PPO rollout steps per game", "training")
-    iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training")
+    n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
+    n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
+    iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
     update_epochs: int = option(2, "PPO passes over each rollout (on a CPU, 2 run at 1.7x the samples/s of 4)",
-                                "training")
-    lr: float = option(3e-4, "PPO Adam learning rate, annealed linearly", "training")
+                                "training", minimum=1)
+    lr: float = option(3e-4, "PPO Adam learning rate, annealed linearly", "training", above=0)
     ent_coef: float = option(0.003, "PPO entropy bonus", "training")
-    n_subpolicies: int = option(6, "CSP generations after the seed sub-policy (the paper: 6)", "training")
+    n_subpolicies: int = option(6, "CSP generations after the seed sub-policy (the paper: 6)", "training",
+                                minimum=3, why="Table 3 uses sub-policies 1-3")
     achievement_coef: float = option(0.1, "achievement bonus per tile gained in the rewarded area", "training")
-    selfplay_seeds: int = option(3, "self-play baseline runs", "training")
-    selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training")
+    selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
+    selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training",
+                                       minimum=0, maximum=1)
     curve_rounds: int = option(0, "extra self-play rounds for seed 0 that only extend the FloBot budget curve "
-                                  "(evaluate.py curve); the baseline keeps its budget", "training")
-    hasp_seeds: int = option(3, "HASP training runs", "hasp")
-    hasp_iterations: int = option(30, "PPO iterations per HASP run", "hasp")
-    hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp")
+                                  "(evaluate.py curve); the baseline keeps its budget", "training", minimum=0)
+    hasp_seeds: int = option(3, "HASP training runs", "hasp", minimum=1)
+    hasp_iterations: int = option(30, "PPO iterations per HASP run", "hasp", minimum=1)
+    hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1)
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp")
-    meta_channels: int = option(16, "width of the high-level network", "hasp")
+    meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
     eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp")
-    eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation")
-    hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation")
-    probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures")
-    tsne_points: int = option(8, "t-SNE points per sub-policy (probe states split into groups)", "figures")
-    gif_ticks: int = option(300, "longest game of the HASP-vs-FloBot GIF, in ticks", "figures")
+    eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation", minimum=2)
+    hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation", minimum=2)
+    probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures", minimum=2)
+    tsne_points: int = option(8, "t-SNE points per sub-policy (probe states split into groups)", "figures", minimum=2)
+    gif_ticks: int = option(300, "longest game of the HASP-vs-FloBot GIF, in ticks", "figures", minimum=1)
 
     QUICK = dict(max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2, bc_epochs=1, n_envs=8,
                  n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
                  hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
-    RULES = [("max_ticks", lambda v: v >= 1, ">= 1"), ("gamma", lambda v: 0 < v <= 1, "in (0, 1]"),
-             ("scale", lambda v: v > 0, "> 0"), ("channels", lambda v: v >= 1, ">= 1"),
-             ("n_shared", lambda v: v >= 1, ">= 1"), ("n_head", lambda v: v >= 0, ">= 0"),
-             ("demo_games", lambda v: v >= 1, ">= 1"), ("demo_random_games", lambda v: v >= 0, ">= 0"),
-             ("bc_epochs", lambda v: v >= 1, ">= 1"), ("bc_lr", lambda v: v > 0, "> 0"),
-             ("n_envs", lambda v: v >= 1, ">= 1"), ("n_steps", lambda v: v >= 1, ">= 1"),
-             ("iterations", lambda v: v >= 1, ">= 1"), ("update_epochs", lambda v: v >= 1, ">= 1"),
-             ("lr", lambda v: v > 0, "> 0"), ("n_subpolicies", lambda v: v >= 3, ">= 3 (Table 3 uses sub-policies 1-3)"),
-             ("selfplay_seeds", lambda v: v >= 1, ">= 1 (Table 4 compares against it)"),
-             ("selfplay_bc_weight", lambda v: 0 <= v <= 1, "in [0, 1]"), ("curve_rounds", lambda v: v >= 0, ">= 0"),
-             ("hasp_seeds", lambda v: v >= 1, ">= 1"), ("hasp_iterations", lambda v: v >= 1, ">= 1"),
-             ("hasp_update_epochs", lambda v: v >= 1, ">= 1"), ("meta_channels", lambda v: v >= 1, ">= 1"),
-             ("eval_games", lambda v: v >= 2, ">= 2"), ("hasp_eval_games", lambda v: v >= 2, ">= 2"),
-             ("threads", lambda v: v >= 1, ">= 1"), ("tsne_points", lambda v: v >= 2, ">= 2"),
-             ("probe_states", lambda v: v >= 2, ">= 2"), ("gif_ticks", lambda v: v >= 1, ">= 1")]
 
     def budget(self, name: str) -> int:
         """A training budget after --scale: iterations, demo_games or demo_random_games."""
@@ -170,10 +153,15 @@ def flag(name: str) -> str:
 
 
 def validate(cfg) -> None:
-    """Raise ValueError naming the first flag whose value is out of range."""
-    for name, ok, expected in type(cfg).RULES:
-        if not ok(getattr(cfg, name)):
-            raise ValueError(f"{flag(name)} must be {expected}, got {getattr(cfg, name)}")
+    """Raise ValueError naming the first flag whose value is out of the range its field declares
+    (``minimum``, ``above``, ``maximum`` in the field's metadata)."""
+    for f in dataclasses.fields(cfg):
+        value, limits = getattr(cfg, f.name), f.metadata
+        for bound, fails, text in (("minimum", lambda v, b: v < b, ">="), ("above", lambda v, b: v <= b, ">"),
+                                   ("maximum", lambda v, b: v > b, "<=")):
+            if bound in limits and fails(value, limits[bound]):
+                why = f" ({limits['why']})" if "why" in limits else ""
+                raise ValueError(f"{flag(f.name)} must be {text} {limits[bound]}{why}, got {value}")
     if isinstance(cfg, GeneralsConfig) and cfg.probe_states < cfg.tsne_points:
         raise ValueError(f"--probe-states ({cfg.probe_states}) must be at least --tsne-points ({cfg.tsne_points})")
     ppo.check_device(cfg.device)
@@ -440,8 +428,8 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0) -> AgentFactory
     path = check_spec(spec)
     net, metadata = ppo.load_checkpoint(path, device=device)
     if type(net).__name__ == "MetaPolicy":
-        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in hasp_sub_policy_files(path, metadata)],
-                                 device)
+        subs = hasp_sub_policy_files(path, metadata)
+        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device)
         return lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)
     if type(net).__name__ != "ConvPolicy":
         raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
@@ -555,10 +543,11 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
           device: str = "cpu", batch: int = 500, progress: bool = False, desc: str | None = None,
           gif: str | Path | None = None, preset: str | None = None) -> dict:
     """The paper's evaluation: ``games`` games of agent spec A against B on the maps of ``seed``,
-    A in seat 0 in even-numbered games (``preset``: real map sizes, e.g. ``1v1``). Returns A's side: games, wins, draws, losses, score =
-    (wins + draws/2)/games with a 95% half-width, win rate with its 95% Wilson interval, mean
-    reward (the paper's) with a 95% half-width, mean game length, and for a HASP A the share of
-    ticks on which it picked each sub-policy. ``gif``: game 0 as an animated GIF, captioned."""
+    A in seat 0 in even-numbered games (``preset``: real map sizes, e.g. ``1v1``). Returns A's
+    side: games, wins, draws, losses, score = (wins + draws/2)/games with a 95% half-width, win
+    rate with its 95% Wilson interval, mean reward (the paper's) with a 95% half-width, mean game
+    length, and for a HASP A the share of ticks on which it picked each sub-policy. ``gif``: game
+    0 as an animated GIF, captioned."""
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
     make_a, make_b = agent_factory(a, device, seed), agent_factory(b, device, seed)
@@ -665,8 +654,8 @@ def land_shares(spec: str, games: int, seed: int, max_ticks: int = 400, device: 
 
     def count(env, obs, info, actions, active):
         top = region_mask("top", env.height, env.width)
-        halves = dict(left=region_mask("left", env.height, env.width), right=region_mask("right", env.height, env.width),
-                      top=top, bottom=~top)
+        halves = dict(left=region_mask("left", env.height, env.width),
+                      right=region_mask("right", env.height, env.width), top=top, bottom=~top)
         owned = env.owner[active] >= 0  # both seats are the agent: all owned land is its land
         land_ticks[0] += owned.sum()
         for name, mask in halves.items():
@@ -814,7 +803,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             run = Run.open(GeneralsConfig, "generals", given)
             points = budget_curve(run, args.games)
             run.write_results("budget_curve", points)
-            out = [{k: p[k] for k in ("policy", "samples", "games", "wins", "draws", "losses", "score")} for p in points]
+            keys = ("policy", "samples", "games", "wins", "draws", "losses", "score")
+            out = [{k: p[k] for k in keys} for p in points]
             text = "\n".join(f"{p['policy']:>20} ({p['samples']:>9,} samples): {describe(p)}" for p in points)
     except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

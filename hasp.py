@@ -145,7 +145,8 @@ def hasp_policies(run: Run, subs: list[str]) -> list[str]:
     for k, name in enumerate(names):
         if cfg.eval_only:
             if f"hasp_{k}" not in run.manifest["stages"] or not run.path(name).is_file():
-                raise FileNotFoundError(f"--eval-only: {run.path(name)} is not in the run; train it without --eval-only")
+                raise FileNotFoundError(f"--eval-only: {run.path(name)} is not in the run; "
+                                        f"train it without --eval-only")
             continue
         key = {f: getattr(cfg, f) for f in HASP_FIELDS}
         run.stage(f"hasp_{k}", key, subs, lambda: train_hasp(run, k, subs))
@@ -175,7 +176,8 @@ def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
     def build():
         game = evaluate.match(str(run.path(hasp_file)), "flobot", 1, cfg.seed, min(cfg.max_ticks, cfg.gif_ticks),
                               cfg.step_penalty, cfg.device, gif=run.path("hasp_vs_flobot.gif"))
-        return dict(files=["hasp_vs_flobot.gif"], outcome="won" if game["wins"] else "drew" if game["draws"] else "lost")
+        outcome = "won" if game["wins"] else "drew" if game["draws"] else "lost"
+        return dict(files=["hasp_vs_flobot.gif"], outcome=outcome)
     return run.stage("gif", dict(seed=cfg.seed, gif_ticks=cfg.gif_ticks, max_ticks=cfg.max_ticks), [hasp_file, *subs],
                      build)
 

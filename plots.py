@@ -159,7 +159,8 @@ def plot_payoff(path: Path, payoff: np.ndarray) -> None:
 def run_rps(run: Run) -> None:
     cfg, results = run.cfg, run.results()
     if "sub_policies" not in results:
-        raise FileNotFoundError(f"{run.path('results.json')} holds no HASP results; run python hasp.py --game rps first")
+        raise FileNotFoundError(f"{run.path('results.json')} holds no HASP results; "
+                                f"run python hasp.py --game rps first")
     text = rps_tables(results)
     ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
     rng = np.random.default_rng(cfg.seed)
@@ -223,16 +224,17 @@ def phase2_tables(csp: dict, hasp: dict) -> list[str]:
                                       for j in "123"]])
     table4 = hasp["table4"]
     opponents = [o for o in table4["HASP"] if o != "min"]
+    methods = ("HASP", "Random-Ens", "Self-Play")
     rows = []
-    for method in ("HASP", "Random-Ens", "Self-Play"):
-        rows += [[f"{method} (paper)"] + PAPER_TABLE4[method],
-                 [f"{method} (ours)"] + [f"{signed(table4[method][o]['reward'])} [{table4[method][o]['reward_spread']:.2f}]"
-                                         for o in opponents + ["min"]]]
+    for m in methods:
+        cells = [f"{signed(table4[m][o]['reward'])} [{table4[m][o]['reward_spread']:.2f}]" for o in opponents + ["min"]]
+        rows += [[f"{m} (paper)"] + PAPER_TABLE4[m], [f"{m} (ours)"] + cells]
     t4 = markdown_table(["reward achieved"] + opponents + ["min"], rows)
     wins = markdown_table(["win rate % (95% CI)"] + opponents,
-                          [[m] + [win_rate(table4[m][o]) for o in opponents] for m in ("HASP", "Random-Ens", "Self-Play")])
+                          [[m] + [win_rate(table4[m][o]) for o in opponents] for m in methods])
     freq = hasp["table5"]["expand_left"]
-    t5 = markdown_table(["sub-policy"] + [f"csp_{i}" for i in range(len(freq))], [["ours"] + [f"{p:.2f}" for p in freq]])
+    t5 = markdown_table(["sub-policy"] + [f"csp_{i}" for i in range(len(freq))],
+                        [["ours"] + [f"{p:.2f}" for p in freq]])
     flo = table4["HASP"]["FloBot"]
     return ["### Table 3: reward of an agent trained against csp_1-3 together, and of the best sub-policy",
             "Reward = the paper's (+1 win, -1 loss, -0.005 per other tick), mean over games; the paper's columns "
@@ -256,12 +258,14 @@ def curve_and_times(results: dict, manifest: dict) -> list[str]:
                 f"rounds past the baseline's {results['hasp']['selfplay_samples']:,} samples come from "
                 "`csp.py --curve-rounds`.",
                 markdown_table(["policy", "PPO samples", "W / D / L", "score % (95% CI)", "win rate % (95% CI)"], [
-                    [p["policy"], f"{p['samples']:,}", wdl(p), score(p), win_rate(p)] for p in results["budget_curve"]])]
+                    [p["policy"], f"{p['samples']:,}", wdl(p), score(p), win_rate(p)]
+                    for p in results["budget_curve"]])]
     stages = {name: r for name, r in manifest["stages"].items() if r.get("seconds")}
     out += ["### Training time of each stage",
             "As each stage's checkpoint recorded it, on the machine that trained it.",
             markdown_table(["stage", "minutes", "PPO samples"],
-                           [[name, f"{r['seconds'] / 60:.1f}", f"{r.get('samples', 0):,}"] for name, r in stages.items()])]
+                           [[name, f"{r['seconds'] / 60:.1f}", f"{r.get('samples', 0):,}"]
+                            for name, r in stages.items()])]
     return out
 
 
@@ -342,7 +346,8 @@ def run_generals(run: Run) -> None:
     data = np.load(run.path("tsne_inputs.npz"))
     points, names = data["points"].astype(np.float32), [str(n) for n in data["labels"]]
     n_subs, n_points = points.shape[:2]
-    scatter_tsne(run.path("tsne.png"), points.reshape(n_subs * n_points, -1), [n for n in names for _ in range(n_points)],
+    labels = [n for n in names for _ in range(n_points)]
+    scatter_tsne(run.path("tsne.png"), points.reshape(n_subs * n_points, -1), labels,
                  f"t-SNE of the generals sub-policies ({n_points} points each: action distributions on a group of "
                  f"probe states)", min(10.0, (n_subs * n_points - 1) / 3), run.cfg.seed)
     plot_learning_curves(run.path("learning_curves.png"), run, run.members("sub_policies", "csp.py"))

@@ -725,8 +725,8 @@ def config_parser(config_cls, description: str, parser: argparse.ArgumentParser 
         if kind is bool:
             target.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         else:
-            target.add_argument(flag, type=kind, default=default, help=help_text, metavar=None if extra else kind.__name__.upper(),
-                                **extra)
+            metavar = None if extra else kind.__name__.upper()
+            target.add_argument(flag, type=kind, default=default, help=help_text, metavar=metavar, **extra)
     return parser
 
 

@@ -166,7 +166,8 @@ def test_quick_rerun_keeps_done_stages_and_retrains_only_what_changed(quick_gene
     assert csp.main(quick + ["--curve-rounds", "1", "--force"]) == 0
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["members"]["curve"][-1] == "selfplay_0_round4.pt" and manifest["config"]["curve_rounds"] == 1
-    assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline and not (run_dir / "selfplay_1_round4.pt").exists()
+    assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline
+    assert not (run_dir / "selfplay_1_round4.pt").exists()
     # A retrained predecessor invalidates what was trained from it, whichever command retrained it.
     ppo.save_checkpoint(run_dir / "csp_2.pt", ppo.load_checkpoint(run_dir / "csp_1.pt")[0], {"seconds": 1.0})
     assert csp.main(quick + ["--curve-rounds", "1"]) == 0

@@ -111,7 +111,7 @@ def test_flags_presets_and_validation_name_the_flag(tmp_path, capsys):
 
 def test_flags_work_with_or_without_game_and_help_lists_them(capsys):
     seen = {}
-    stages = {"rps": lambda run: seen.setdefault("rps", run.cfg), "generals": lambda run: seen.setdefault("generals", run.cfg)}
+    stages = {game: (lambda run, game=game: seen.setdefault(game, run.cfg)) for game in ("rps", "generals")}
     assert evaluate.stage_main(["--eval-only", "--hasp-seeds", "2", "--run-dir", "/nonexistent/x"], stages, "d") == 0
     assert seen["generals"].eval_only and seen["generals"].hasp_seeds == 2 and seen["rps"].run_dir == "/nonexistent/x"
     assert evaluate.stage_main(["--help"], stages, "d") == 0
