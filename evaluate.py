@@ -739,9 +739,10 @@ def table4(evaluations: dict[str, dict[str, dict]], methods: dict[str, list[str]
             rewards = np.array([r[o]["mean_reward"] for r in runs])
             wins, games = sum(r[o]["wins"] for r in runs), sum(r[o]["games"] for r in runs)
             rows[o] = dict(reward=float(rewards.mean()), reward_spread=float(rewards.std()), win_rate=wins / games,
-                           win_ci=list(wilson(wins, games)), games=games, games_per_agent=runs[0][o]["games"])
+                           win_ci=list(wilson(wins, games)), games=games, games_per_agent=runs[0][o]["games"],
+                           seeds=len(runs))
         worst = [min(r[o]["mean_reward"] for o in opponents) for r in runs]
-        rows["min"] = dict(reward=float(np.mean(worst)), reward_spread=float(np.std(worst)))
+        rows["min"] = dict(reward=float(np.mean(worst)), reward_spread=float(np.std(worst)), seeds=len(runs))
         out[method] = rows
     return out
 

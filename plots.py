@@ -227,7 +227,8 @@ def phase2_tables(csp: dict, hasp: dict) -> list[str]:
     methods = ("HASP", "Random-Ens", "Self-Play")
     rows = []
     for m in methods:
-        cells = [f"{signed(table4[m][o]['reward'])} [{table4[m][o]['reward_spread']:.2f}]" for o in opponents + ["min"]]
+        cells = [signed(table4[m][o]["reward"]) + (f" [{table4[m][o]['reward_spread']:.2f}]" if table4[m][o]["seeds"] > 1
+                                                   else "") for o in opponents + ["min"]]
         rows += [[f"{m} (paper)"] + PAPER_TABLE4[m], [f"{m} (ours)"] + cells]
     t4 = markdown_table(["reward achieved"] + opponents + ["min"], rows)
     wins = markdown_table(["win rate % (95% CI)"] + opponents,
@@ -240,7 +241,8 @@ def phase2_tables(csp: dict, hasp: dict) -> list[str]:
             "Reward = the paper's (+1 win, -1 loss, -0.005 per other tick), mean over games; the paper's columns "
             "are its sub-policies 1-3.", t3,
             "### Table 4: reward against the held-out agents and FloBot",
-            f"Mean reward per game, [spread] = standard deviation over training seeds; {flo['games_per_agent']} games "
+            f"Mean reward per game, [spread] = standard deviation over training seeds (Random-Ens has none); "
+            f"{flo['games_per_agent']} games "
             "per agent and opponent, seats alternated, the same seeded maps for every agent.", t4,
             "Win rates, pooled over seeds, with 95% Wilson intervals:", wins,
             f"**HASP against FloBot: {100 * flo['win_rate']:.1f}% wins (95% CI {100 * flo['win_ci'][0]:.1f}-"
