@@ -194,7 +194,7 @@ def expert_samples(demos: dict, chunk: int = 512) -> tuple[torch.Tensor, ...]:
 
 # What each stage's result depends on (beyond the files it reads, which the manifest checks by digest).
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale")
-BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "bc_epochs", "bc_lr", "bc_value_coef")
+BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "bc_epochs", "bc_lr", "bc_value_coef", "precision")
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
@@ -226,7 +226,7 @@ def build_bc(run: Run) -> dict:
     started = time.perf_counter()
     metrics = ppo.imitate(net, obs, mask, actions, value_targets=returns if cfg.bc_value_coef else None,
                           vf_coef=cfg.bc_value_coef, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
-                          device=cfg.device, desc="behavioural cloning", progress=cfg.progress)
+                          device=cfg.device, precision=cfg.precision, desc="behavioural cloning", progress=cfg.progress)
     pass_share = float((actions == generals_env.pass_action(*obs.shape[2:])).float().mean())
     facts = save_stage(run, "bc.pt", net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed,
                                                     samples=len(actions), pass_share=pass_share,
@@ -236,15 +236,15 @@ def build_bc(run: Run) -> dict:
 
 # =========================================================================== generals.io: PPO stages
 
-def frozen(net: nn.Module, device: str):
+def frozen(net: nn.Module, cfg: GeneralsConfig):
     """(n_envs, seats) -> a PolicyAgent on a frozen copy of ``net``."""
     copied = copy.deepcopy(net)
-    return lambda n, seats: ppo.PolicyAgent(copied, n, seats, device)
+    return lambda n, seats: ppo.PolicyAgent(copied, n, seats, cfg.device, precision=cfg.precision)
 
 
-def pool(members: list[nn.Module], weights: list[float], device: str, seed: int):
+def pool(members: list[nn.Module], weights: list[float], cfg: GeneralsConfig, seed: int):
     """(n_envs, seats) -> a PoolAgent of frozen copies: one member per game, drawn with ``weights``."""
-    makers = [frozen(m, device) for m in members]
+    makers = [frozen(m, cfg) for m in members]
     return lambda n, seats: ppo.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
 
 
@@ -257,7 +257,8 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     net = ppo.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
     iterations = cfg.budget("iterations")
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.update_epochs, lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
+                            update_epochs=cfg.update_epochs, lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma,
+                            precision=cfg.precision)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed)
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0)
@@ -299,7 +300,7 @@ def counter_self_play(run: Run) -> list[dict]:
         previous = f"csp_{i - 1}.pt"
         run.stage(f"csp_{i}", key, ["bc.pt", previous], lambda: train_generals_policy(
             run, f"csp_{i}.pt", "bc.pt", cfg.seed + i, f"csp_{i} vs csp_{i - 1}",
-            opponent=frozen(load(run, previous), cfg.device)))
+            opponent=frozen(load(run, previous), cfg)))
         # where the generation started (the BC weights) against the same opponent on the same maps,
         # so the chain table shows what training gained beside what the restart gave away
         chain.append(dict(
@@ -325,9 +326,11 @@ def held_out_agents(run: Run) -> dict:
     land = {}
     for name in [*HELD_OUT, "bc"]:
         file = "bc.pt" if name == "bc" else f"heldout_{name}.pt"
-        record = run.stage(f"land {name}", dict(games=cfg.eval_games, max_ticks=cfg.max_ticks), [file],
+        record = run.stage(f"land {name}", dict(games=cfg.eval_games, max_ticks=cfg.max_ticks,
+                                                precision=cfg.precision), [file],
                            lambda: dict(files=[], shares=evaluate.land_shares(
-                               str(run.path(file)), cfg.eval_games, cfg.seed + 1, cfg.max_ticks, cfg.device)))
+                               str(run.path(file)), cfg.eval_games, cfg.seed + 1, cfg.max_ticks, cfg.device,
+                               precision=cfg.precision)))
         land[name] = record["shares"]
         print(f"  {name}: land " + ", ".join(f"{half} {share:.0%}" for half, share in land[name].items()))
     return land
@@ -339,7 +342,7 @@ def table3(run: Run) -> dict:
     cfg, against = run.cfg, ["csp_1.pt", "csp_2.pt", "csp_3.pt"]
     run.stage("vs_csp123", stage_key(cfg, PPO_FIELDS), ["bc.pt", *against], lambda: train_generals_policy(
         run, "vs_csp123.pt", "bc.pt", cfg.seed + 300, "trained vs sub-policies 1-3",
-        opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg.device, cfg.seed + 300)))
+        opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + 300)))
     table = {}
     for j in (1, 2, 3):
         trained = run.evaluate(f"vs_csp123 vs csp_{j}", "vs_csp123.pt", f"csp_{j}.pt", cfg.eval_games, cfg.seed + 1)
@@ -361,7 +364,7 @@ def self_play_round(run: Run, k: int, r: int, rounds: int) -> None:
               lambda: train_generals_policy(
                   run, f"selfplay_{k}_round{r}.pt", latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
                   opponent=pool([load(run, latest), load(run, "bc.pt")],
-                                [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg.device, seed + r)))
+                                [1 - cfg.selfplay_bc_weight, cfg.selfplay_bc_weight], cfg, seed + r)))
 
 
 def self_play_baseline(run: Run) -> None:

@@ -104,6 +104,9 @@ class GeneralsConfig(StageFlags):
     bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0)
     bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC (0: policy only)",
                                   "training")
+    precision: str = option("fp32", "fp32, or bf16 autocast for every network pass (about 2x faster on CPUs with "
+                                    "AMX / AVX-512 bf16; falls back to fp32 elsewhere)", "training",
+                            choices=list(ppo.PRECISIONS))
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
     iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
@@ -235,6 +238,8 @@ class Run:
         values.update(asked)
         cfg = config_cls(**values)
         validate(cfg)
+        if hasattr(cfg, "precision"):
+            cfg = dataclasses.replace(cfg, precision=ppo.resolve_precision(cfg.precision, cfg.device))
         torch.set_num_threads(cfg.threads)
         return cls(cfg, game)
 
@@ -302,13 +307,13 @@ class Run:
             inputs.update({str(p.relative_to(self.dir) if p.is_relative_to(self.dir) else p): ppo.file_digest(p)
                            for p in spec_files(spec)})
         settings = dict(a=a, b=b, inputs=inputs, seed=seed, max_ticks=self.cfg.max_ticks,
-                        step_penalty=self.cfg.step_penalty)
+                        step_penalty=self.cfg.step_penalty, precision=self.cfg.precision)
         stored = self.evaluations.get(name)
         if stored is not None and {k: stored.get(k) for k in settings} == settings and stored["games"] >= games:
             return stored
         result = match(*resolved, games=games, seed=seed, max_ticks=self.cfg.max_ticks,
                        step_penalty=self.cfg.step_penalty, device=self.cfg.device,
-                       progress=self.cfg.progress, desc=desc or name)
+                       progress=self.cfg.progress, desc=desc or name, precision=self.cfg.precision)
         self.evaluations[name] = {**settings, **result}
         write_json(self.evaluations_path, self.evaluations)
         print(f"  {name}: {describe(result)}")
@@ -413,9 +418,9 @@ def check_spec(spec: str) -> Path:
     return path
 
 
-def agent_factory(spec: str, device: str = "cpu", seed: int = 0) -> AgentFactory:
+def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str = "fp32") -> AgentFactory:
     """(n_envs, seats) -> Agent for an agent spec (see the module docstring); ``seed`` seeds the
-    random mover and Random-Ens. Checkpoints are loaded once, here."""
+    random mover and Random-Ens, ``precision`` the networks' passes. Checkpoints are loaded once, here."""
     if spec == "flobot":
         return flobot.FloBotAgent
     if spec == "idle":
@@ -423,17 +428,18 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0) -> AgentFactory
     if spec == "random":
         return lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)
     if spec.startswith("random-ens:"):
-        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)], device)
+        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
+                                 device, precision)
         return lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed)
     path = check_spec(spec)
     net, metadata = ppo.load_checkpoint(path, device=device)
     if type(net).__name__ == "MetaPolicy":
         subs = hasp_sub_policy_files(path, metadata)
-        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device)
+        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
         return lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)
     if type(net).__name__ != "ConvPolicy":
         raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
-    return lambda n, seats: ppo.PolicyAgent(net, n, seats, device)
+    return lambda n, seats: ppo.PolicyAgent(net, n, seats, device, precision=precision)
 
 
 # =========================================================================== the paper's reward
@@ -541,7 +547,7 @@ def half_width(x: np.ndarray) -> float:
 
 def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_penalty: float = 0.005,
           device: str = "cpu", batch: int = 500, progress: bool = False, desc: str | None = None,
-          gif: str | Path | None = None, preset: str | None = None) -> dict:
+          gif: str | Path | None = None, preset: str | None = None, precision: str = "fp32") -> dict:
     """The paper's evaluation: ``games`` games of agent spec A against B on the maps of ``seed``,
     A in seat 0 in even-numbered games (``preset``: real map sizes, e.g. ``1v1``). Returns A's
     side: games, wins, draws, losses, score = (wins + draws/2)/games with a 95% half-width, win
@@ -550,7 +556,7 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     0 as an animated GIF, captioned."""
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
-    make_a, make_b = agent_factory(a, device, seed), agent_factory(b, device, seed)
+    make_a, make_b = agent_factory(a, device, seed, precision), agent_factory(b, device, seed, precision)
     torch.manual_seed(seed)
     rewards, scores, lengths, choices = np.zeros(games), np.zeros(games), np.zeros(games, dtype=np.int64), None
     bar = tqdm(total=games, desc=desc, disable=not progress, leave=False)
@@ -613,7 +619,7 @@ class GifRecorder:
 
 
 def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
-              batch: int = 100, progress: bool = False) -> dict:
+              batch: int = 100, progress: bool = False, precision: str = "fp32") -> dict:
     """How well a checkpoint imitates FloBot: ``games`` FloBot-vs-FloBot games on the maps of
     ``seed``; on every tick of every running game, for both seats, whether the checkpoint's most
     likely legal action equals the action FloBot executed (a pass included). Returns accuracy,
@@ -629,7 +635,9 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         games_now = np.flatnonzero(active)
         o = torch.as_tensor(obs[games_now].reshape(-1, *obs.shape[2:]), device=device)
         m = torch.as_tensor(info["action_mask"][games_now].reshape(len(o), -1), device=device)
-        predicted = ppo.masked_log_probs(net(o)[0], m).argmax(-1).cpu().numpy()
+        with ppo.autocast(precision, device):
+            logits = net(o)[0]
+        predicted = ppo.masked_log_probs(logits, m).argmax(-1).cpu().numpy()
         executed = actions[games_now].reshape(-1)
         moved = executed != env.pass_action
         counts["samples"] += len(executed)
@@ -645,10 +653,10 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
 
 
 def land_shares(spec: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
-                batch: int = 500) -> dict:
+                batch: int = 500, precision: str = "fp32") -> dict:
     """Where an agent expands: the share of its land in each half of the board (left, right, top,
     bottom) over every tick of games it plays against itself (both seats)."""
-    make = agent_factory(spec, device, seed)
+    make = agent_factory(spec, device, seed, precision)
     totals, land_ticks = dict.fromkeys(("left", "right", "top", "bottom"), 0.0), [0]
     torch.manual_seed(seed)
 
@@ -779,6 +787,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub.add_argument("--json", action="store_true", help="print one JSON object")
         sub.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     for sub in (m, i):
+        sub.add_argument("--precision", default="fp32", choices=ppo.PRECISIONS,
+                         help="the networks' passes: fp32, or bf16 autocast (default: fp32)")
         sub.add_argument("--seed", type=int, default=0, help="seeds the maps and the agents (default: 0)")
         sub.add_argument("--max-ticks", type=int, default=400, help="tick cap; a game still running is a draw "
                                                                     "(default: 400)")
@@ -787,15 +797,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         ppo.check_device(args.device)
         if args.command != "curve" and args.max_ticks < 1:
             raise ValueError(f"--max-ticks must be at least 1, got {args.max_ticks}")
+        precision = ppo.resolve_precision(getattr(args, "precision", "fp32"), args.device)
         if args.command == "match":
             result = match(args.a, args.b, args.games, args.seed, args.max_ticks, device=args.device,
-                           progress=not args.json, gif=args.gif, preset=args.preset)
+                           progress=not args.json, gif=args.gif, preset=args.preset, precision=precision)
             out = dict(a=args.a, b=args.b, **{k: result[k] for k in ("games", "wins", "draws", "losses", "score",
                                                                      "win_rate", "mean_reward")})
             text = f"{args.a} vs {args.b}: {describe(result)}"
         elif args.command == "imitation":
             result = imitation(args.checkpoint, args.games, args.seed, args.max_ticks, args.device,
-                               progress=not args.json)
+                               progress=not args.json, precision=precision)
             out = {k: result[k] for k in ("accuracy", "samples")}
             text = (f"{args.checkpoint}: FloBot's action {result['accuracy']:.1%} of {result['samples']} states, "
                     f"its moves {result['move_accuracy']:.1%} of {result['moves']}")

@@ -116,19 +116,20 @@ class HASPEnv:
 
 
 HASP_FIELDS = ("seed", "max_ticks", "step_penalty", "gamma", "n_envs", "n_steps", "lr", "hasp_iterations",
-               "hasp_update_epochs", "hasp_ent_coef", "meta_channels")
+               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "precision")
 
 
 def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
     """Algorithm 1, lines 11-14: a fresh high-level policy trained by self-play over the frozen sub-policies."""
     cfg, seed, name = run.cfg, run.cfg.seed + k, f"hasp_{k}.pt"
-    bank = ppo.SubPolicyBank([ppo.load_checkpoint(run.path(f), "ConvPolicy")[0] for f in subs], cfg.device)
+    bank = ppo.SubPolicyBank([ppo.load_checkpoint(run.path(f), "ConvPolicy")[0] for f in subs], cfg.device,
+                             cfg.precision)
     torch.manual_seed(seed)
     meta = ppo.MetaPolicy(generals_env.N_CHANNELS, len(subs), channels=cfg.meta_channels)
     env = HASPEnv(generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed), bank)
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.hasp_iterations, n_steps=cfg.n_steps,
                             update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
-                            gamma=cfg.gamma)
+                            gamma=cfg.gamma, precision=cfg.precision)
     started = time.perf_counter()
     history = ppo.train(env, meta, ppo_cfg, learner_seats=(0, 1), reward_fn=evaluate.GeneralsReward(cfg.step_penalty),
                         log_path=run.path(f"logs/hasp_{k}.csv"), desc=f"hasp_{k}", progress=cfg.progress)
@@ -175,11 +176,11 @@ def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
 
     def build():
         game = evaluate.match(str(run.path(hasp_file)), "flobot", 1, cfg.seed, min(cfg.max_ticks, cfg.gif_ticks),
-                              cfg.step_penalty, cfg.device, gif=run.path("hasp_vs_flobot.gif"))
+                              cfg.step_penalty, cfg.device, gif=run.path("hasp_vs_flobot.gif"), precision=cfg.precision)
         outcome = "won" if game["wins"] else "drew" if game["draws"] else "lost"
         return dict(files=["hasp_vs_flobot.gif"], outcome=outcome)
-    return run.stage("gif", dict(seed=cfg.seed, gif_ticks=cfg.gif_ticks, max_ticks=cfg.max_ticks), [hasp_file, *subs],
-                     build)
+    key = dict(seed=cfg.seed, gif_ticks=cfg.gif_ticks, max_ticks=cfg.max_ticks, precision=cfg.precision)
+    return run.stage("gif", key, [hasp_file, *subs], build)
 
 
 def run_generals(run: Run) -> None:

@@ -135,7 +135,8 @@ class ConvPolicy(nn.Module):
         pass_ = self.pass_logit(p.mean(dim=(2, 3)))
         v = self.value_trunk(h)
         pooled = torch.cat([v.mean(dim=(2, 3)), v.amax(dim=(2, 3))], dim=1)
-        return torch.cat([move, pass_], dim=1), self.value_head(pooled).squeeze(-1)
+        # float32 out whatever the autocast precision inside: the masked softmax and losses need it
+        return torch.cat([move, pass_], dim=1).float(), self.value_head(pooled).squeeze(-1).float()
 
 
 @register_network
@@ -160,7 +161,7 @@ class MetaPolicy(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(torch.log1p(obs.float().clamp(min=0)))
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
-        return self.policy(pooled), self.value(pooled).squeeze(-1)
+        return self.policy(pooled).float(), self.value(pooled).squeeze(-1).float()
 
 
 # --------------------------------------------------------------------------- masked categorical
@@ -184,6 +185,38 @@ def sample_actions(log_probs: torch.Tensor) -> torch.Tensor:
 def entropy(log_probs: torch.Tensor) -> torch.Tensor:
     """(B, A) log-probabilities -> (B,) entropy in nats."""
     return -(log_probs.exp() * log_probs).sum(dim=-1)
+
+
+# --------------------------------------------------------------------------- precision
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def bf16_is_native(device: str | torch.device) -> bool:
+    """Whether the device computes bf16 matrix products in hardware (CPU: AVX-512 bf16 or AMX)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+
+
+def resolve_precision(precision: str, device: str | torch.device) -> str:
+    """``precision`` if the device runs it natively; bf16 without native support falls back to fp32
+    with a one-line notice (emulated bf16 is slower than fp32)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "bf16" and not bf16_is_native(device):
+        print(f"note: {device} has no native bf16 units; using fp32", file=sys.stderr)
+        return "fp32"
+    return precision
+
+
+def autocast(precision: str, device: str | torch.device):
+    """The forward passes' context: bf16 autocast (convolutions and matrix products in bf16, the
+    networks' outputs in fp32) or plain fp32."""
+    dev = torch.device(device)
+    return torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 # --------------------------------------------------------------------------- agents: the one API for every player
@@ -253,16 +286,17 @@ class PolicyAgent(Agent):
     The network is used as it is, not copied: pass a copy if it will be trained on."""
 
     def __init__(self, net: nn.Module, n_envs: int, seats, device: str | torch.device = "cpu",
-                 greedy: bool = False):
+                 greedy: bool = False, precision: str = "fp32"):
         super().__init__(n_envs, seats)
-        self.net, self.device, self.greedy = net.to(device).eval(), device, greedy
+        self.net, self.device, self.greedy, self.precision = net.to(device).eval(), device, greedy, precision
 
     @torch.no_grad()
     def act(self, env, obs, action_mask, active=None) -> np.ndarray:
         games, o, m, out = self._one_seat(obs, action_mask, active)
         if len(games):
-            log_probs = masked_log_probs(self.net(torch.as_tensor(o, device=self.device))[0],
-                                         torch.as_tensor(m, device=self.device))
+            with autocast(self.precision, self.device):
+                logits = self.net(torch.as_tensor(o, device=self.device))[0]
+            log_probs = masked_log_probs(logits, torch.as_tensor(m, device=self.device))
             out[games, 0] = (log_probs.argmax(-1) if self.greedy else sample_actions(log_probs)).cpu().numpy()
         return out
 
@@ -299,9 +333,9 @@ class SubPolicyBank:
     """HASP's frozen sub-policies. act() runs each sub-policy only on the samples that chose it,
     so a HASP tick costs one sub-policy forward pass per sample, not one per sub-policy."""
 
-    def __init__(self, nets: Sequence[nn.Module], device: str | torch.device = "cpu"):
+    def __init__(self, nets: Sequence[nn.Module], device: str | torch.device = "cpu", precision: str = "fp32"):
         self.nets = [net.to(device).eval().requires_grad_(False) for net in nets]
-        self.device = device
+        self.device, self.precision = device, precision
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, action_mask: np.ndarray, choice: np.ndarray) -> np.ndarray:
@@ -310,7 +344,8 @@ class SubPolicyBank:
         for k, net in enumerate(self.nets):
             rows = np.flatnonzero(choice == k)
             if len(rows):
-                logits = net(torch.as_tensor(obs[rows], device=self.device))[0]
+                with autocast(self.precision, self.device):
+                    logits = net(torch.as_tensor(obs[rows], device=self.device))[0]
                 mask = torch.as_tensor(action_mask[rows], device=self.device)
                 actions[rows] = sample_actions(masked_log_probs(logits, mask)).cpu().numpy()
         return actions
@@ -338,7 +373,8 @@ class HASPAgent(Agent):
             if self.meta is None:
                 choice = self.rng.integers(len(self.bank.nets), size=len(games))
             else:
-                logits = self.meta(torch.as_tensor(o, device=self.device))[0]
+                with autocast(self.bank.precision, self.device):
+                    logits = self.meta(torch.as_tensor(o, device=self.device))[0]
                 choice = sample_actions(torch.log_softmax(logits, dim=-1)).cpu().numpy()
             self.choices += np.bincount(choice, minlength=len(self.bank.nets))
             self.last_choice[games] = choice
@@ -368,6 +404,8 @@ class PPOConfig:
     vf_coef: float = field(default=0.5, metadata={"help": "value loss weight"})
     max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
     target_kl: typing.Optional[float] = field(default=None, metadata={"help": "stop an update early above this KL"})
+    precision: str = field(default="fp32", metadata={"help": "fp32, or bf16 autocast for the network passes",
+                                                      "choices": list(PRECISIONS)})
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, ended: torch.Tensor, next_value: torch.Tensor,
@@ -446,7 +484,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
             mask = torch.as_tensor(info["action_mask"], device=device)
             buf_obs[t] = obs[:, seats].reshape(N, *obs_shape)
             buf_mask[t] = mask[:, seats].reshape(N, n_actions)
-            with torch.no_grad():
+            with torch.no_grad(), autocast(cfg.precision, device):
                 logits, value = net(buf_obs[t])
                 log_probs = masked_log_probs(logits, buf_mask[t])
                 action = sample_actions(log_probs)
@@ -474,7 +512,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                 game_return[ended] = 0.0
 
         # ---- advantages
-        with torch.no_grad():
+        with torch.no_grad(), autocast(cfg.precision, device):
             next_obs = torch.as_tensor(obs_np, device=device)[:, seats].reshape(N, *obs_shape)
             next_value = net(next_obs)[1]
         advantages, returns = gae(buf_rewards, buf_values, buf_ended, next_value, cfg.gamma, cfg.gae_lambda)
@@ -488,7 +526,8 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
             order = torch.randperm(batch_size, device=device)
             for start_i in range(0, minibatch_size * cfg.n_minibatches, minibatch_size):
                 mb = order[start_i:start_i + minibatch_size]
-                logits, new_value = net(b_obs[mb])
+                with autocast(cfg.precision, device):
+                    logits, new_value = net(b_obs[mb])
                 log_probs = masked_log_probs(logits, b_mask[mb])
                 new_logp = log_probs.gather(1, b_actions[mb, None]).squeeze(1)
                 log_ratio = new_logp - b_logp[mb]
@@ -543,7 +582,8 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
 def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, actions: torch.Tensor, *,
             value_targets: torch.Tensor | None = None, vf_coef: float = 0.5,
             epochs: int = 10, batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.1,
-            seed: int = 0, device: str = "cpu", desc: str = "imitate", progress: bool = True) -> dict:
+            seed: int = 0, device: str = "cpu", precision: str = "fp32", desc: str = "imitate",
+            progress: bool = True) -> dict:
     """Behavioural cloning: minimise cross-entropy of the masked policy on expert actions.
 
     obs (M, *obs_shape), action_mask (M, A) bool, actions (M,) long (each legal under its mask).
@@ -572,7 +612,8 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     def losses(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Summed cross-entropy, correct predictions and summed squared value error over idx."""
         o, m, a = obs[idx].to(device), action_mask[idx].to(device), actions[idx].to(device).long()
-        logits, value = net(o)
+        with autocast(precision, device):
+            logits, value = net(o)
         log_probs = masked_log_probs(logits, m)
         value_se = (torch.zeros((), device=device) if value_targets is None
                     else ((value - value_targets[idx].to(device)) ** 2).sum())
@@ -762,9 +803,11 @@ class BenchConfig:
     channels: int = field(default=32, metadata={"help": "ConvPolicy width"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
     seed: int = field(default=1, metadata={"help": "seed"})
+    precision: str = field(default="both", metadata={"help": "fp32, bf16, or both in turn",
+                                                      "choices": [*PRECISIONS, "both"]})
 
 
-def bench(cfg: BenchConfig) -> dict:
+def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     """End-to-end PPO self-play samples/s on 12x12 generals beside the network-only bound:
     the same network's rollout forward passes and update forward+backward passes on the
     same batch sizes and real observations. The two are timed alternately, one PPO
@@ -785,7 +828,7 @@ def bench(cfg: BenchConfig) -> dict:
     env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed)
     torch.manual_seed(cfg.seed)
     net = ConvPolicy(generals_env.N_CHANNELS, channels=cfg.channels).to(device)
-    ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps)
+    ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
     samples = cfg.n_steps * cfg.n_envs * 2
     minibatch = samples // ppo_cfg.n_minibatches
 
@@ -801,23 +844,27 @@ def bench(cfg: BenchConfig) -> dict:
     def network_only():
         with torch.no_grad():
             for _ in range(cfg.n_steps):
-                sample_actions(masked_log_probs(net(step_obs)[0], step_mask))
+                with autocast(precision, device):
+                    logits = net(step_obs)[0]
+                sample_actions(masked_log_probs(logits, step_mask))
         for _ in range(ppo_cfg.update_epochs * ppo_cfg.n_minibatches):
-            logits, value = net(mb_obs)
+            with autocast(precision, device):
+                logits, value = net(mb_obs)
             loss = masked_log_probs(logits, mb_mask).mean() + value.mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
 
     ppo_times, bound_times = [], []
-    for _ in tqdm(range(cfg.iterations + 1), desc="bench: PPO iteration, then the bound"):
+    for _ in tqdm(range(cfg.iterations + 1), desc=f"bench {precision}: PPO iteration, then the bound"):
         ppo_times.append(timed(lambda: train(env, net, ppo_cfg, learner_seats=(0, 1), progress=False)))
         bound_times.append(timed(network_only))
     end_to_end = samples / float(np.median(ppo_times[1:]))
     bound = samples / float(np.median(bound_times[1:]))
     return dict(end_to_end_samples_per_s=end_to_end, network_bound_samples_per_s=bound,
                 fraction_of_bound=end_to_end / bound, n_envs=cfg.n_envs, n_steps=cfg.n_steps,
-                batch=samples, minibatch=minibatch, device=cfg.device, threads=torch.get_num_threads())
+                batch=samples, minibatch=minibatch, device=cfg.device, threads=torch.get_num_threads(),
+                precision=precision)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -826,11 +873,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("usage: python ppo.py bench [flags]   (ppo.py is a library; csp.py and hasp.py train)")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     cfg = parse_config(BenchConfig, argv[1:], "Time PPO self-play on 12x12 generals against the network-only bound.")
-    result = bench(cfg)
-    print(f"end to end: {result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound: "
-          f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
-          f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "
-          f"{result['threads']} threads)")
+    try:
+        check_device(cfg.device)
+        precisions = PRECISIONS if cfg.precision == "both" else (cfg.precision,)
+        chosen = [resolve_precision(p, cfg.device) for p in precisions]
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    for precision in dict.fromkeys(chosen):
+        result = bench(cfg, precision)
+        print(f"{precision}: end to end {result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound "
+              f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
+              f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "
+              f"{result['threads']} threads)")
     return 0
 
 

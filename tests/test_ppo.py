@@ -339,3 +339,33 @@ def test_stale_temp_files_are_removed(tmp_path):
     (tmp_path / "csp_1.pt").write_bytes(b"whole")
     assert len(ppo.remove_stale_temp_files(tmp_path)) == 2
     assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == ["csp_1.pt"]
+
+
+def test_bf16_autocast_keeps_the_networks_outputs_close_and_float32():
+    torch.manual_seed(0)
+    net = ppo.ConvPolicy(5, channels=16, n_head=1)
+    obs = torch.randint(0, 60, (32, 5, 8, 8), dtype=torch.int16)
+    with torch.no_grad():
+        exact = net(obs)
+        with ppo.autocast("bf16", "cpu"):
+            fast = net(obs)
+    for a, b in zip(exact, fast):
+        assert b.dtype == torch.float32 and torch.allclose(a, b, atol=0.05)
+
+
+def test_bf16_falls_back_to_fp32_with_a_notice_without_native_units(monkeypatch, capsys):
+    monkeypatch.setattr(ppo, "bf16_is_native", lambda device: False)
+    assert ppo.resolve_precision("bf16", "cpu") == "fp32"
+    assert capsys.readouterr().err.count("\n") == 1
+    assert ppo.resolve_precision("fp32", "cpu") == "fp32"
+    with pytest.raises(ValueError, match="--precision must be one of fp32, bf16"):
+        ppo.resolve_precision("fp16", "cpu")
+
+
+def test_ppo_trains_under_bf16():
+    torch.manual_seed(0)
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+    rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")), 128, 1, precision="bf16")
+    cfg = ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3, precision="bf16")
+    history = ppo.train(rps_env.RPSEnv(128), net, cfg, opponents=[rock], progress=False)
+    assert history[-1]["win_rate"] > 0.9
