@@ -67,6 +67,25 @@ OBS_PLANES = (
     "moves_first",       # 1 when this player's move is resolved first in the coming tick
 )
 N_CHANNELS = len(OBS_PLANES)
+# With GeneralsEnv(memory=True) these planes follow OBS_PLANES: what the player has seen and done,
+# kept by the env from the player's own views (fog-safe), cleared at every new game and set_state.
+MEMORY_PLANES = (
+    "tick",                 # the absolute tick, broadcast (FloBot's timing reads it)
+    "move_src_trail",       # own last TRAIL_MOVES executed moves' sources: TRAIL_MOVES for the latest, 1 the oldest
+    "move_dst_trail",       # the same for their destinations
+    "move_half_trail",      # the same at the sources of half moves
+    "ever_seen",            # 1 on tiles seen at any tick of this game, now included
+    "fog_age",              # ticks since a fogged tile was last seen (0: visible or never seen)
+    "remembered_enemy",     # fogged tiles an enemy owned when last seen
+    "remembered_army",      # fogged tiles: their army when last seen
+    "known_mountain",       # fogged tiles once seen as mountains
+    "known_city",           # fogged tiles once seen as cities
+    "known_enemy_general",  # the tile an enemy general was last seen on, until seen without it
+    "army_gain",            # visible tiles: army gained since the last tick (where it was visible then)
+    "army_loss",            # visible tiles: army lost since the last tick
+)
+N_MEMORY_CHANNELS = N_CHANNELS + len(MEMORY_PLANES)
+TRAIL_MOVES = 8
 OBS_DTYPE = np.int16
 _INT16_MAX = 32767
 
@@ -454,6 +473,79 @@ def _observe_kernel_serial(kind, owner, army, tick, general, H, W, obs, mask):
 
 
 @numba.njit(cache=True)
+def _memory_game(e, kind, owner, army, tick, H, W, seen_tick, last_owner, last_army, known_kind, prev_army,
+                 trail, obs):
+    """Memory planes of game e for every player (planes N_CHANNELS.. of obs), from what each player
+    sees now and its memory, which is then brought up to date (see _memory_kernel)."""
+    P = seen_tick.shape[1]
+    N = H * W
+    own, row_visible, visible = np.empty((3, N), dtype=np.int16)
+    t = tick[e]
+    c0 = N_CHANNELS
+    for p in range(P):
+        _mark_visible(owner[e], p, H, W, own, row_visible, visible)
+        x = obs[e, p]
+        x[c0, :] = min(t, _INT16_MAX)
+        for j in range(1, 4):
+            x[c0 + j, :] = 0
+        for m in range(TRAIL_MOVES):   # trail[e, p, m] = (source, destination, half), m = 0 the latest
+            src = trail[e, p, m, 0]
+            if src < 0:
+                continue
+            rank = TRAIL_MOVES - m
+            x[c0 + 1, src] = max(x[c0 + 1, src], rank)
+            x[c0 + 2, trail[e, p, m, 1]] = max(x[c0 + 2, trail[e, p, m, 1]], rank)
+            if trail[e, p, m, 2] == 1:
+                x[c0 + 3, src] = max(x[c0 + 3, src], rank)
+        for i in range(N):
+            v = visible[i] == 1
+            if v:
+                a_now = army[e, i]
+                before = prev_army[e, p, i]
+                x[c0 + 11, i] = min(max(a_now - before, 0), _INT16_MAX) if before >= 0 else 0
+                x[c0 + 12, i] = min(max(before - a_now, 0), _INT16_MAX) if before >= 0 else 0
+                prev_army[e, p, i] = a_now
+                seen_tick[e, p, i] = t
+                last_owner[e, p, i] = owner[e, i]
+                last_army[e, p, i] = a_now
+                known_kind[e, p, i] = kind[e, i]
+            else:
+                x[c0 + 11, i] = 0
+                x[c0 + 12, i] = 0
+                prev_army[e, p, i] = -1
+            seen = seen_tick[e, p, i] >= 0
+            fogged = seen and not v
+            k = known_kind[e, p, i]
+            x[c0 + 4, i] = seen
+            x[c0 + 5, i] = min(t - seen_tick[e, p, i], _INT16_MAX) if fogged else 0
+            x[c0 + 6, i] = fogged and last_owner[e, p, i] >= 0 and last_owner[e, p, i] != p
+            x[c0 + 7, i] = min(last_army[e, p, i], _INT16_MAX) if fogged else 0
+            x[c0 + 8, i] = fogged and k == MOUNTAIN
+            x[c0 + 9, i] = fogged and k == CITY
+            x[c0 + 10, i] = seen and k == GENERAL and last_owner[e, p, i] != p
+
+
+@numba.njit(cache=True, parallel=True)
+def _memory_kernel_parallel(kind, owner, army, tick, H, W, seen_tick, last_owner, last_army, known_kind,
+                            prev_army, trail, obs):
+    """Write the memory planes of every game and player into obs (n, P, C, N) and update the memory:
+    seen_tick, last_owner, last_army, known_kind, prev_army (n, P, N) (-1: never seen / not visible
+    last tick) and the move trail (n, P, TRAIL_MOVES, 3)."""
+    for e in numba.prange(tick.shape[0]):
+        _memory_game(e, kind, owner, army, tick, H, W, seen_tick, last_owner, last_army, known_kind, prev_army,
+                     trail, obs)
+
+
+@numba.njit(cache=True)
+def _memory_kernel_serial(kind, owner, army, tick, H, W, seen_tick, last_owner, last_army, known_kind,
+                          prev_army, trail, obs):
+    """_memory_kernel_parallel on one thread, for small batches."""
+    for e in range(tick.shape[0]):
+        _memory_game(e, kind, owner, army, tick, H, W, seen_tick, last_owner, last_army, known_kind, prev_army,
+                     trail, obs)
+
+
+@numba.njit(cache=True)
 def _seed_numba(seed):
     np.random.seed(seed)
 
@@ -521,7 +613,8 @@ class GeneralsEnv:
 
     def __init__(self, n_envs: int = 1, height: int | None = None, width: int | None = None,
                  n_players: int = 2, max_ticks: int = 1000, preset: str | None = None,
-                 seed: int | None = None, autoreset: bool = True, city_regen: bool = False):
+                 seed: int | None = None, autoreset: bool = True, city_regen: bool = False,
+                 memory: bool = False):
         if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         if not 2 <= n_players <= MAX_PLAYERS:
@@ -548,6 +641,15 @@ class GeneralsEnv:
         self._active = np.ones(n, dtype=np.bool_)   # False: ended, waiting for reset (no autoreset)
         self._map_pool = None
         self._needs_reset = True
+        self.memory = bool(memory)
+        self.n_channels = N_MEMORY_CHANNELS if self.memory else N_CHANNELS
+        if self.memory:  # see MEMORY_PLANES and _memory_kernel_parallel
+            self._seen_tick = np.full((n, n_players, N), -1, dtype=np.int32)
+            self._last_owner = np.full((n, n_players, N), NEUTRAL, dtype=np.int8)
+            self._last_army = np.zeros((n, n_players, N), dtype=np.int32)
+            self._known_kind = np.full((n, n_players, N), -1, dtype=np.int8)
+            self._prev_army = np.full((n, n_players, N), -1, dtype=np.int32)
+            self._trail = np.full((n, n_players, TRAIL_MOVES, 3), -1, dtype=np.int64)
 
     # -- read-only board views (n_envs, H, W) ----------------------------------------------------
     @property
@@ -594,6 +696,14 @@ class GeneralsEnv:
         self.tick[env_indices] = 0
         self._general[env_indices] = self._find_generals(kind, owner)
         self._active[env_indices] = True
+        self._forget(env_indices)
+
+    def _forget(self, env_indices):
+        """Clear the memory of these games (a new game starts with nothing seen or done)."""
+        if self.memory:
+            for array, empty in ((self._seen_tick, -1), (self._last_owner, NEUTRAL), (self._last_army, 0),
+                                 (self._known_kind, -1), (self._prev_army, -1), (self._trail, -1)):
+                array[env_indices] = empty
 
     def _find_generals(self, kind, owner):
         general = np.full((len(kind), self.n_players), -1, dtype=np.int64)
@@ -640,6 +750,7 @@ class GeneralsEnv:
         self._general[:] = self._find_generals(k, o)
         self._active[:] = True
         self._needs_reset = False
+        self._forget(np.arange(self.n_envs))  # the history that led here is unknown
         return self._observe(empty_info=True)
 
     def get_state(self) -> dict:
@@ -675,6 +786,8 @@ class GeneralsEnv:
         step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
                     self._active, self.height, self.width, self.max_ticks, self.city_regen,
                      reward, terminated, truncated, winner, illegal)
+        if self.memory:
+            self._remember_moves(actions, illegal)
         done = terminated | truncated
         episode_ticks = np.where(done, self.tick, 0)
         if done.any():
@@ -688,19 +801,36 @@ class GeneralsEnv:
                     active=self._active.copy())
         return obs, reward, terminated, truncated, info
 
+    def _remember_moves(self, actions, illegal):
+        """Push every executed move (not a pass, not refused) onto its player's trail."""
+        moved = (actions != self.pass_action) & (illegal == 0) & self._active[:, None]
+        if not moved.any():
+            return
+        games, players = np.nonzero(moved)
+        a = actions[games, players]
+        source, direction = a // 8, (a // 2) % 4
+        destination = ((source // self.width + DIRECTION_ROW[direction]) * self.width
+                       + source % self.width + DIRECTION_COL[direction])
+        self._trail[games, players, 1:] = self._trail[games, players, :-1]
+        self._trail[games, players, 0] = np.stack([source, destination, a % 2], axis=1)
+
     def _observe(self, empty_info=False):
         n, P, N = self.n_envs, self.n_players, self.n_tiles
-        obs = np.empty((n, P, N_CHANNELS, N), dtype=OBS_DTYPE)
+        obs = np.empty((n, P, self.n_channels, N), dtype=OBS_DTYPE)
         mask = np.empty((n, P, self.n_actions), dtype=np.bool_)
         observe_kernel = (_observe_kernel_parallel if self.n_envs >= PARALLEL_MIN_ENVS
                           else _observe_kernel_serial)
         observe_kernel(self._kind, self._owner, self._army, self.tick, self._general,
                        self.height, self.width, obs, mask)
+        if self.memory:
+            memory_kernel = _memory_kernel_parallel if n >= PARALLEL_MIN_ENVS else _memory_kernel_serial
+            memory_kernel(self._kind, self._owner, self._army, self.tick, self.height, self.width, self._seen_tick,
+                          self._last_owner, self._last_army, self._known_kind, self._prev_army, self._trail, obs)
         info = {"action_mask": mask}
         if empty_info:
             info.update(winner=np.full(n, -1), illegal=np.zeros((n, P), dtype=np.int32),
                         episode_ticks=np.zeros(n, dtype=np.int32), active=self._active.copy())
-        return obs.reshape(n, P, N_CHANNELS, self.height, self.width), info
+        return obs.reshape(n, P, self.n_channels, self.height, self.width), info
 
     # -- views -----------------------------------------------------------------------------------
     def visible(self, env_index: int, player: int) -> np.ndarray:
@@ -1036,12 +1166,13 @@ def __getattr__(name):
 # CLI: benchmark and demo
 # ----------------------------------------------------------------------------------------------
 
-def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0):
+def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0, memories=(False, True)):
     """Ticks per second of GeneralsEnv on 12x12 (one tick = both players act, obs and masks of
-    both produced); the cost of picking random legal moves is timed separately."""
+    both produced), with the classic planes and with the memory planes; the cost of picking
+    random legal moves is timed separately."""
     results = {}
-    for n_envs in n_envs_list:
-        env = GeneralsEnv(n_envs, seed=seed)
+    for n_envs, memory in ((n, m) for m in memories for n in n_envs_list):
+        env = GeneralsEnv(n_envs, seed=seed, memory=memory)
         mover = RandomLegalMover(seed)
         obs, info = env.reset()
         for _ in range(5):  # warm-up (compilation)
@@ -1056,11 +1187,11 @@ def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0):
             pick_time += t1 - t0
             env_time += t2 - t1
             steps += 1
-        results[n_envs] = dict(ticks_per_s=steps * n_envs / env_time,
-                               pick_ticks_per_s=steps * n_envs / pick_time)
-        print(f"n_envs={n_envs:5d}: {results[n_envs]['ticks_per_s']:12,.0f} ticks/s "
-              f"(engine: step + obs + masks, both players); random-legal picking alone "
-              f"{results[n_envs]['pick_ticks_per_s']:12,.0f} ticks/s")
+        result = results[n_envs, memory] = dict(ticks_per_s=steps * n_envs / env_time,
+                                                pick_ticks_per_s=steps * n_envs / pick_time)
+        print(f"n_envs={n_envs:5d}, {'memory' if memory else 'classic'} planes: {result['ticks_per_s']:12,.0f} "
+              f"ticks/s (engine: step + obs + masks, both players); random-legal picking alone "
+              f"{result['pick_ticks_per_s']:12,.0f} ticks/s")
     print(f"numba threads: {numba.get_num_threads()}")
     return results
 

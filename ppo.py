@@ -96,7 +96,7 @@ class ConvPolicy(nn.Module):
     logit read from globally pooled features; the value head pools globally. Padding
     keeps the board size, so one network plays any height x width.
 
-    forward(obs (B, in_channels, H, W), int16 planes) ->
+    forward(obs (B, C >= in_channels, H, W), int16 planes; the first in_channels are read) ->
         logits (B, H*W*8 + 1) with index ((row*W + col)*4 + direction)*2 + half and the
         last index = pass; value (B,).
     """
@@ -127,7 +127,9 @@ class ConvPolicy(nn.Module):
                                         layer_init(nn.Linear(channels, 1), std=0.0))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = obs.float()
+        # planes past in_channels are ignored: a network trained on the classic planes plays in an
+        # env that also produces the memory planes (generals_env.MEMORY_PLANES come after them)
+        x = obs[:, :self.kwargs["in_channels"]].float()
         x = torch.log1p(x.clamp(min=0))  # army counts reach thousands, flags are 0/1
         h = self.shared(x)
         p = self.policy_trunk(h)
@@ -159,7 +161,7 @@ class MetaPolicy(nn.Module):
                                    layer_init(nn.Linear(channels, 1), std=1.0))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.trunk(torch.log1p(obs.float().clamp(min=0)))
+        h = self.trunk(torch.log1p(obs[:, :self.kwargs["in_channels"]].float().clamp(min=0)))
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
         return self.policy(pooled).float(), self.value(pooled).squeeze(-1).float()
 
