@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -98,9 +97,6 @@ def run_rps(run: Run) -> None:
 
 # =========================================================================== demonstrations and BC
 
-DEMO_KEYS = ("kind", "owner", "army", "tick", "actions", "expert", "returns")
-
-
 def discounted_returns(ticks_left: np.ndarray, last_reward: np.ndarray, step_penalty: float,
                        gamma: float) -> np.ndarray:
     """The paper's discounted return from a tick with ``ticks_left`` rewards still to come:
@@ -110,20 +106,21 @@ def discounted_returns(ticks_left: np.ndarray, last_reward: np.ndarray, step_pen
     return -step_penalty * (1 - gamma ** (n - 1)) / (1 - gamma) + gamma ** (n - 1) * last_reward
 
 
-def collect_demonstrations(cfg: GeneralsConfig) -> dict:
-    """FloBot's games, one record per tick of every running game: the state before the tick
-    (kind, owner, army (M, H, W), tick (M,)), both seats' executed actions (M, 2) (pass included),
-    which seats FloBot played (M, 2) bool, and each seat's discounted return from that tick on
-    (M, 2) float32 (the paper's reward, ``cfg.gamma``), the value targets of the warm start.
-    FloBot vs FloBot records both seats; FloBot vs the random mover records FloBot's seat, which
+def collect_demonstrations(cfg: GeneralsConfig) -> dict[str, torch.Tensor]:
+    """FloBot's games as training samples, one per tick and FloBot seat of every running game: the
+    observation FloBot's seat had (M, C, H, W) int16 (``cfg.observation``'s planes), its action mask
+    (M, A) bool, the action FloBot executed (M,) (pass included), the tick (M,), and the discounted
+    return from that tick on (M,) float32 (the paper's reward, ``cfg.gamma``: the value targets).
+    FloBot vs FloBot gives both seats; FloBot vs the random mover gives FloBot's seat, which
     alternates between games."""
-    parts = {k: [] for k in DEMO_KEYS}
+    parts = {k: [] for k in ("obs", "mask", "actions", "tick", "returns")}
     plan = [("flobot", cfg.budget("demo_games")), ("random", cfg.budget("demo_random_games"))]
     bar = evaluate.tqdm(total=sum(n for _, n in plan), desc="demonstrations", disable=not cfg.progress, leave=False)
     for opponent, n_games in plan:
         for first in range(0, n_games, 64):
             n = min(64, n_games - first)
             env = generals_env.GeneralsEnv(n, max_ticks=cfg.max_ticks, autoreset=False,
+                                           memory=cfg.observation == "memory",
                                            seed=cfg.seed * 7919 + first + (0 if opponent == "flobot" else 10 ** 6))
             if opponent == "flobot":
                 players, expert = [flobot.FloBotAgent(n, (0, 1))], np.ones((n, 2), dtype=bool)
@@ -132,68 +129,29 @@ def collect_demonstrations(cfg: GeneralsConfig) -> dict:
                 players = [flobot.FloBotAgent(n, flo_seat[:, None]),
                            flobot.RandomAgent(n, (1 - flo_seat)[:, None], seed=cfg.seed + first)]
                 expert = np.stack([flo_seat == 0, flo_seat == 1], axis=1)
-            games_of_record = []
+            recorded_games = []
 
             def record(env, obs, info, actions, active):
-                games = np.flatnonzero(active)
-                for key, value in (("kind", env.kind), ("owner", env.owner), ("army", env.army),
-                                   ("tick", env.tick), ("actions", actions), ("expert", expert)):
-                    parts[key].append(np.array(value[games]))
-                games_of_record.append(games)
+                games, seats = np.nonzero(active[:, None] & expert)
+                for key, value in (("obs", obs), ("mask", info["action_mask"]), ("actions", actions)):
+                    parts[key].append(value[games, seats])
+                parts["tick"].append(env.tick[games].copy())
+                recorded_games.append((games, seats))
 
             out = evaluate.play(env, players, cfg.step_penalty, on_step=record)
-            game = np.concatenate(games_of_record)
-            last_reward = np.where(out["terminated"][:, None],
-                                   np.where(out["winner"][:, None] == np.arange(2), 1.0, -1.0), -cfg.step_penalty)
-            ticks_left = (out["ticks"][game] - np.concatenate(parts["tick"][-len(games_of_record):]))[:, None]
-            parts["returns"].append(discounted_returns(ticks_left, last_reward[game], cfg.step_penalty,
+            games, seats = (np.concatenate(x) for x in zip(*recorded_games))
+            last_reward = np.where(out["terminated"][games], np.where(out["winner"][games] == seats, 1.0, -1.0),
+                                   -cfg.step_penalty)
+            ticks_left = out["ticks"][games] - np.concatenate(parts["tick"][-len(recorded_games):])
+            parts["returns"].append(discounted_returns(ticks_left, last_reward, cfg.step_penalty,
                                                        cfg.gamma).astype(np.float32))
             bar.update(n)
     bar.close()
     return {k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()}
 
 
-def save_demonstrations(path: Path, demos: dict, key: dict) -> None:
-    ppo.atomic_write(path, lambda f: torch.save({**demos, "key": json.dumps(key, sort_keys=True)}, f))
-
-
-def load_demonstrations(path: Path) -> tuple[dict, dict]:
-    """(demos, key) from a demonstrations file; errors name the file and the problem."""
-    try:
-        data = torch.load(path, weights_only=True)
-        demos, key = {k: data[k] for k in DEMO_KEYS}, json.loads(data["key"])
-    except FileNotFoundError:
-        raise
-    except Exception as e:
-        raise ppo.CheckpointError(f"demonstrations file {path} is corrupt or not a demonstrations file: "
-                                  f"{ppo.load_error_reason(e)}") from None
-    lengths = {len(v) for v in demos.values()}
-    if len(lengths) != 1 or demos["actions"].shape[1:] != (2,):
-        raise ppo.CheckpointError(f"demonstrations file {path} has inconsistent arrays")
-    return demos, key
-
-
-def expert_samples(demos: dict, chunk: int = 512) -> tuple[torch.Tensor, ...]:
-    """The observations (M, C, H, W) int16, masks (M, A), actions (M,) and returns (M,) of every
-    FloBot seat, observations rebuilt from the recorded states by the engine (so the dataset
-    file stays compact)."""
-    kind, owner, army, tick = (demos[k].numpy() for k in ("kind", "owner", "army", "tick"))
-    H, W = kind.shape[1:]
-    obs_parts, mask_parts = [], []
-    for start in range(0, len(kind), chunk):
-        stop = min(start + chunk, len(kind))
-        env = generals_env.GeneralsEnv(stop - start, height=H, width=W)
-        obs, info = env.set_state(kind[start:stop], owner[start:stop], army[start:stop], tick[start:stop])
-        expert = demos["expert"][start:stop].numpy()
-        obs_parts.append(obs[expert])
-        mask_parts.append(info["action_mask"][expert])
-    expert = demos["expert"]
-    return (torch.from_numpy(np.concatenate(obs_parts)), torch.from_numpy(np.concatenate(mask_parts)),
-            demos["actions"][expert], demos["returns"][expert])
-
-
 # What each stage's result depends on (beyond the files it reads, which the manifest checks by digest).
-DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale")
+DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "bc_epochs", "bc_lr", "bc_value_coef", "precision")
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
@@ -203,26 +161,13 @@ def stage_key(cfg: GeneralsConfig, fields: tuple, **extra) -> dict:
     return {**{name: getattr(cfg, name) for name in fields}, **extra}
 
 
-def demonstrations(run: Run) -> dict:
-    """The demonstrations, from ``demos.pt`` when it was collected with this config (it is a cache:
-    not part of the run, not committed)."""
-    cfg, path = run.cfg, run.path("demos.pt")
-    key = stage_key(cfg, DEMO_FIELDS)
-    if path.exists():
-        demos, stored = load_demonstrations(path)
-        if stored == key:
-            return demos
-    demos = collect_demonstrations(cfg)
-    save_demonstrations(path, demos, key)
-    return demos
-
-
 def build_bc(run: Run) -> dict:
     """Behavioural cloning of FloBot into a fresh ConvPolicy (the imitation warm start)."""
     cfg = run.cfg
-    obs, mask, actions, returns = expert_samples(demonstrations(run))
+    demos = collect_demonstrations(cfg)  # cheap (FloBot plays about 15,000 ticks/s): never cached
+    obs, mask, actions, returns = demos["obs"], demos["mask"], demos["actions"], demos["returns"]
     torch.manual_seed(cfg.seed)
-    net = ppo.ConvPolicy(generals_env.N_CHANNELS, channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head)
+    net = ppo.ConvPolicy(obs.shape[1], channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head)
     started = time.perf_counter()
     metrics = ppo.imitate(net, obs, mask, actions, value_targets=returns if cfg.bc_value_coef else None,
                           vf_coef=cfg.bc_value_coef, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
@@ -259,7 +204,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
                             update_epochs=cfg.update_epochs, lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma,
                             precision=cfg.precision)
-    env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed)
+    env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0)
     started = time.perf_counter()

@@ -104,6 +104,9 @@ class GeneralsConfig(StageFlags):
     bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0)
     bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC (0: policy only)",
                                   "training")
+    observation: str = option("classic", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
+                                         "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
+                              choices=["classic", "memory"])
     precision: str = option("fp32", "fp32, or bf16 autocast for every network pass (about 2x faster on CPUs with "
                                     "AMX / AVX-512 bf16; falls back to fp32 elsewhere)", "training",
                             choices=list(ppo.PRECISIONS))
@@ -430,16 +433,20 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
     if spec.startswith("random-ens:"):
         bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
                                  device, precision)
-        return lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed)
-    path = check_spec(spec)
-    net, metadata = ppo.load_checkpoint(path, device=device)
-    if type(net).__name__ == "MetaPolicy":
-        subs = hasp_sub_policy_files(path, metadata)
-        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
-        return lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)
-    if type(net).__name__ != "ConvPolicy":
-        raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
-    return lambda n, seats: ppo.PolicyAgent(net, n, seats, device, precision=precision)
+        make, nets = (lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed)), bank.nets
+    else:
+        path = check_spec(spec)
+        net, metadata = ppo.load_checkpoint(path, device=device)
+        if type(net).__name__ == "MetaPolicy":
+            subs = hasp_sub_policy_files(path, metadata)
+            bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
+            make, nets = (lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)), [net, *bank.nets]
+        elif type(net).__name__ == "ConvPolicy":
+            make, nets = (lambda n, seats: ppo.PolicyAgent(net, n, seats, device, precision=precision)), [net]
+        else:
+            raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
+    make.channels = max(n.kwargs["in_channels"] for n in nets)  # the planes its networks read
+    return make
 
 
 # =========================================================================== the paper's reward
@@ -521,12 +528,19 @@ def play(env: generals_env.GeneralsEnv, agents: Sequence[ppo.Agent], step_penalt
     return dict(winner=winner, ticks=ticks, terminated=terminated_at, reward=reward_sum)
 
 
-def maps(n: int, seed: int, first: int, max_ticks: int, preset: str | None = None) -> generals_env.GeneralsEnv:
+def maps(n: int, seed: int, first: int, max_ticks: int, preset: str | None = None,
+         memory: bool = False) -> generals_env.GeneralsEnv:
     """Games first..first+n-1 of the evaluation maps of ``seed`` (12x12 as in the paper, or a
     ``generals_env`` preset such as ``1v1``): every pair evaluated with the same seed meets the
-    same maps."""
+    same maps. ``memory``: observations with the memory planes too (the maps are the same)."""
     extra = {} if preset is None else dict(preset=preset)
-    return generals_env.GeneralsEnv(n, max_ticks=max_ticks, seed=seed * 100003 + first, autoreset=False, **extra)
+    return generals_env.GeneralsEnv(n, max_ticks=max_ticks, seed=seed * 100003 + first, autoreset=False,
+                                    memory=memory, **extra)
+
+
+def needs_memory(*factories) -> bool:
+    """Whether any agent reads more planes than the classic ones."""
+    return any(getattr(f, "channels", 0) > generals_env.N_CHANNELS for f in factories)
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -562,7 +576,7 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     bar = tqdm(total=games, desc=desc, disable=not progress, leave=False)
     for first in range(0, games, batch):
         n = min(batch, games - first)
-        env = maps(n, seed, first, max_ticks, preset)
+        env = maps(n, seed, first, max_ticks, preset, memory=needs_memory(make_a, make_b))
         seat_a = (first + np.arange(n)) % 2
         agent_a, agent_b = make_a(n, seat_a[:, None]), make_b(n, (1 - seat_a)[:, None])
         frames = GifRecorder(env, a, b, agent_a) if gif is not None and first == 0 else None
@@ -628,6 +642,7 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         raise ValueError(f"--games must be at least 1, got {games}")
     net, _ = ppo.load_checkpoint(check_spec(checkpoint), expected_class="ConvPolicy", device=device)
     net.eval()
+    memory = net.kwargs["in_channels"] > generals_env.N_CHANNELS
     counts = dict(samples=0, correct=0, moves=0, correct_moves=0)
 
     @torch.no_grad()
@@ -647,7 +662,7 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
 
     for first in tqdm(range(0, games, batch), desc="imitation", disable=not progress, leave=False):
         n = min(batch, games - first)
-        play(maps(n, seed, first, max_ticks), [flobot.FloBotAgent(n, (0, 1))], on_step=score)
+        play(maps(n, seed, first, max_ticks, memory=memory), [flobot.FloBotAgent(n, (0, 1))], on_step=score)
     return dict(accuracy=counts["correct"] / counts["samples"], samples=counts["samples"],
                 move_accuracy=counts["correct_moves"] / max(counts["moves"], 1), moves=counts["moves"])
 
@@ -671,7 +686,7 @@ def land_shares(spec: str, games: int, seed: int, max_ticks: int = 400, device: 
 
     for first in range(0, games, batch):
         n = min(batch, games - first)
-        play(maps(n, seed, first, max_ticks), [make(n, 0), make(n, 1)], on_step=count)
+        play(maps(n, seed, first, max_ticks, memory=needs_memory(make)), [make(n, 0), make(n, 1)], on_step=count)
     return {name: float(total / land_ticks[0]) for name, total in totals.items()}
 
 
@@ -682,9 +697,10 @@ def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_tick
     rng = np.random.default_rng(seed)
     take_at = rng.integers(20, 150, size=n_states)
     bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in sub_policies])
+    memory = max(net.kwargs["in_channels"] for net in bank.nets) > generals_env.N_CHANNELS
     env = generals_env.GeneralsEnv(n_states, max_ticks=min(max_ticks, int(take_at.max()) + 1), seed=seed,
-                                   autoreset=False)
-    probes = np.zeros((n_states, generals_env.N_CHANNELS, env.height, env.width), dtype=generals_env.OBS_DTYPE)
+                                   autoreset=False, memory=memory)
+    probes = np.zeros((n_states, env.n_channels, env.height, env.width), dtype=generals_env.OBS_DTYPE)
 
     def keep(env, obs, info, actions, active):
         now = active & (env.tick <= take_at)

@@ -116,7 +116,7 @@ class HASPEnv:
 
 
 HASP_FIELDS = ("seed", "max_ticks", "step_penalty", "gamma", "n_envs", "n_steps", "lr", "hasp_iterations",
-               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "precision")
+               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "precision", "observation")
 
 
 def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
@@ -125,8 +125,10 @@ def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
     bank = ppo.SubPolicyBank([ppo.load_checkpoint(run.path(f), "ConvPolicy")[0] for f in subs], cfg.device,
                              cfg.precision)
     torch.manual_seed(seed)
-    meta = ppo.MetaPolicy(generals_env.N_CHANNELS, len(subs), channels=cfg.meta_channels)
-    env = HASPEnv(generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed), bank)
+    memory = cfg.observation == "memory"
+    engine = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=memory)
+    meta = ppo.MetaPolicy(engine.n_channels, len(subs), channels=cfg.meta_channels)
+    env = HASPEnv(engine, bank)
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.hasp_iterations, n_steps=cfg.n_steps,
                             update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
                             gamma=cfg.gamma, precision=cfg.precision)

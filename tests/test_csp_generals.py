@@ -78,39 +78,30 @@ def test_discounted_returns_match_a_plain_sum():
 def test_demonstration_value_targets_are_the_games_returns():
     cfg = GeneralsConfig(demo_games=1, demo_random_games=0, max_ticks=400, gamma=0.99, progress=False)
     demos = csp.collect_demonstrations(cfg)
-    returns = demos["returns"].numpy()
-    assert (np.diff(demos["tick"].numpy()) == 1).all()          # one game, tick by tick
-    assert sorted(returns[-1].round(6).tolist()) == [-1.0, 1.0]  # FloBot captured FloBot
-    assert np.allclose(returns[:-1], -0.005 + 0.99 * returns[1:], atol=1e-5)
+    tick, returns = demos["tick"].numpy(), demos["returns"].numpy()
+    assert (tick[0::2] == tick[1::2]).all() and (np.diff(tick[0::2]) == 1).all()  # both seats, tick by tick
+    assert sorted(returns[-2:].round(6).tolist()) == [-1.0, 1.0]                  # FloBot captured FloBot
+    for seat in (0, 1):
+        r = returns[seat::2]
+        assert np.allclose(r[:-1], -0.005 + 0.99 * r[1:], atol=1e-5)
 
 
-def test_demonstrations_rebuild_the_observations_seen_in_play(tmp_path):
-    cfg = GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False)
+@pytest.mark.parametrize("observation", ["classic", "memory"])
+def test_demonstrations_are_flobots_seats_with_their_observations(observation):
+    cfg = GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False, observation=observation)
     demos = csp.collect_demonstrations(cfg)
-    assert demos["expert"][:, 0].any() and demos["expert"][:, 1].any()
-    assert (demos["expert"].sum(1) >= 1).all()
-    # FloBot never moves before tick 24 (its opening), then its executed moves are legal.
-    early = (demos["tick"] < 24)[:, None] & demos["expert"]
-    assert (demos["actions"][early] == ge.pass_action(12, 12)).all()
-    assert (demos["actions"][~early & demos["expert"]] != ge.pass_action(12, 12)).any()
-    obs, mask, actions, returns = csp.expert_samples(demos, chunk=37)
-    assert len(obs) == len(actions) == len(returns) == int(demos["expert"].sum())
-    assert obs.shape[1:] == (ge.N_CHANNELS, 12, 12) and mask.gather(1, actions[:, None]).all()
-
-    # Replaying the first game's recorded states gives the same planes as a direct observation.
-    env = ge.GeneralsEnv(1, seed=0)
-    i = int(np.flatnonzero(demos["tick"].numpy() == 30)[0])
-    o, info = env.set_state(*(demos[k][i:i + 1].numpy() for k in ("kind", "owner", "army", "tick")))
-    seat = int(np.flatnonzero(demos["expert"][i].numpy())[0])
-    row = int(demos["expert"][:i].sum()) + (0 if seat == 0 or not demos["expert"][i, 0] else 1)
-    assert (obs[row].numpy() == o[0, seat]).all()
-    path = tmp_path / "demos.pt"
-    csp.save_demonstrations(path, demos, {"seed": 0})
-    loaded, key = csp.load_demonstrations(path)
-    assert key == {"seed": 0} and all(torch.equal(loaded[k], demos[k]) for k in csp.DEMO_KEYS)
-    path.write_bytes(b"garbage")
-    with pytest.raises(ppo.CheckpointError, match="demos.pt"):
-        csp.load_demonstrations(path)
+    obs, mask, actions, tick = demos["obs"], demos["mask"], demos["actions"], demos["tick"]
+    channels = ge.N_CHANNELS if observation == "classic" else ge.N_MEMORY_CHANNELS
+    assert obs.shape[1:] == (channels, 12, 12) and obs.dtype == torch.int16
+    assert len(obs) == len(mask) == len(actions) == len(tick) == len(demos["returns"])
+    assert mask.gather(1, actions[:, None]).all()                  # every recorded action was legal
+    # FloBot never moves before tick 24 (its opening), then its executed moves are legal moves.
+    assert (actions[tick < 24] == ge.pass_action(12, 12)).all()
+    assert (actions[tick >= 24] != ge.pass_action(12, 12)).any()
+    # 2 FloBot-vs-FloBot games give two seats a tick, 2 against the random mover one: 3 x 2 x 80 ticks at most
+    assert 2 * 80 < len(obs) <= 6 * 80
+    if observation == "memory":
+        assert (obs[:, ge.N_CHANNELS] == tick[:, None, None]).all()  # the absolute tick plane
 
 
 NAMES = ["bc", "csp_0", "csp_1", "csp_2", "csp_3", "heldout_expand_left", "heldout_expand_right",
