@@ -106,22 +106,51 @@ def discounted_returns(ticks_left: np.ndarray, last_reward: np.ndarray, step_pen
     return -step_penalty * (1 - gamma ** (n - 1)) / (1 - gamma) + gamma ** (n - 1) * last_reward
 
 
+def record_games(cfg: GeneralsConfig, env, players: list, recorded: np.ndarray, first_game: int,
+                 labeler=None) -> dict[str, np.ndarray]:
+    """Play env's games (autoreset off) to their end and keep one sample per tick and recorded seat
+    ((n, 2) bool): the seat's observation (M, C, H, W) int16, action mask (M, A), label (M,) (the
+    action the seat executed, or ``labeler(env, obs, info, actions, active)`` -> (n, 2)'s), tick
+    (M,), game (M,) (first_game + slot), and the seat's discounted return from that tick on (M,)
+    float32 (the paper's reward, ``cfg.gamma``: the value targets)."""
+    parts = {k: [] for k in ("obs", "mask", "actions", "tick", "game", "seat")}
+
+    def record(env, obs, info, actions, active):
+        games, seats = np.nonzero(active[:, None] & recorded)
+        labels = actions if labeler is None else labeler(env, obs, info, actions, active)
+        for key, value in (("obs", obs), ("mask", info["action_mask"]), ("actions", labels)):
+            parts[key].append(value[games, seats])
+        parts["tick"].append(env.tick[games].copy())
+        parts["game"].append(games)
+        parts["seat"].append(seats)
+
+    out = evaluate.play(env, players, cfg.step_penalty, on_step=record)
+    samples = {k: np.concatenate(v) for k, v in parts.items()}
+    games, seats = samples.pop("game"), samples.pop("seat")
+    last_reward = np.where(out["terminated"][games], np.where(out["winner"][games] == seats, 1.0, -1.0),
+                           -cfg.step_penalty)
+    samples["returns"] = discounted_returns(out["ticks"][games] - samples["tick"], last_reward, cfg.step_penalty,
+                                            cfg.gamma).astype(np.float32)
+    samples["game"] = games + first_game
+    return samples
+
+
+def as_tensors(batches: list[dict]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.concatenate([b[k] for b in batches])) for k in batches[0]}
+
+
 def collect_demonstrations(cfg: GeneralsConfig) -> dict[str, torch.Tensor]:
-    """FloBot's games as training samples, one per tick and FloBot seat of every running game: the
-    observation FloBot's seat had (M, C, H, W) int16 (``cfg.observation``'s planes), its action mask
-    (M, A) bool, the action FloBot executed (M,) (pass included), the tick (M,), and the discounted
-    return from that tick on (M,) float32 (the paper's reward, ``cfg.gamma``: the value targets).
-    FloBot vs FloBot gives both seats; FloBot vs the random mover gives FloBot's seat, which
-    alternates between games."""
-    parts = {k: [] for k in ("obs", "mask", "actions", "tick", "returns")}
-    plan = [("flobot", cfg.budget("demo_games")), ("random", cfg.budget("demo_random_games"))]
+    """FloBot's games as training samples (see record_games; ``cfg.observation``'s planes), one per
+    tick and FloBot seat: FloBot vs FloBot gives both seats, FloBot vs the random mover FloBot's
+    seat, which alternates between games."""
+    batches, plan = [], [("flobot", cfg.budget("demo_games")), ("random", cfg.budget("demo_random_games"))]
     bar = evaluate.tqdm(total=sum(n for _, n in plan), desc="demonstrations", disable=not cfg.progress, leave=False)
     for opponent, n_games in plan:
         for first in range(0, n_games, 64):
             n = min(64, n_games - first)
+            first_game = first + (0 if opponent == "flobot" else 10 ** 6)
             env = generals_env.GeneralsEnv(n, max_ticks=cfg.max_ticks, autoreset=False,
-                                           memory=cfg.observation == "memory",
-                                           seed=cfg.seed * 7919 + first + (0 if opponent == "flobot" else 10 ** 6))
+                                           memory=cfg.observation == "memory", seed=cfg.seed * 7919 + first_game)
             if opponent == "flobot":
                 players, expert = [flobot.FloBotAgent(n, (0, 1))], np.ones((n, 2), dtype=bool)
             else:
@@ -129,30 +158,36 @@ def collect_demonstrations(cfg: GeneralsConfig) -> dict[str, torch.Tensor]:
                 players = [flobot.FloBotAgent(n, flo_seat[:, None]),
                            flobot.RandomAgent(n, (1 - flo_seat)[:, None], seed=cfg.seed + first)]
                 expert = np.stack([flo_seat == 0, flo_seat == 1], axis=1)
-            recorded_games = []
-
-            def record(env, obs, info, actions, active):
-                games, seats = np.nonzero(active[:, None] & expert)
-                for key, value in (("obs", obs), ("mask", info["action_mask"]), ("actions", actions)):
-                    parts[key].append(value[games, seats])
-                parts["tick"].append(env.tick[games].copy())
-                recorded_games.append((games, seats))
-
-            out = evaluate.play(env, players, cfg.step_penalty, on_step=record)
-            games, seats = (np.concatenate(x) for x in zip(*recorded_games))
-            last_reward = np.where(out["terminated"][games], np.where(out["winner"][games] == seats, 1.0, -1.0),
-                                   -cfg.step_penalty)
-            ticks_left = out["ticks"][games] - np.concatenate(parts["tick"][-len(recorded_games):])
-            parts["returns"].append(discounted_returns(ticks_left, last_reward, cfg.step_penalty,
-                                                       cfg.gamma).astype(np.float32))
+            batches.append(record_games(cfg, env, players, expert, first_game))
             bar.update(n)
     bar.close()
-    return {k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()}
+    return as_tensors(batches)
+
+
+def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int) -> dict[str, torch.Tensor]:
+    """DAgger's data: ``make_player`` (an agent factory: the clone) plays FloBot, seats alternated,
+    while a shadow FloBot on the player's seat, fed the same views so that its plans follow the
+    player's game, labels every state the player met with the move FloBot would execute there
+    (see record_games for the samples)."""
+    batches = []
+    for first in range(0, n_games, 64):
+        n = min(64, n_games - first)
+        env = generals_env.GeneralsEnv(n, max_ticks=cfg.max_ticks, autoreset=False, seed=seed * 7919 + first,
+                                       memory=cfg.observation == "memory")
+        seat = (np.arange(n) % 2)[:, None]
+        shadow = flobot.FloBotAgent(n, seat)
+
+        def labeler(env, obs, info, actions, active):
+            return shadow.place(shadow.act(env, obs, info["action_mask"], active), actions.copy())
+        batches.append(record_games(cfg, env, [make_player(n, seat), flobot.FloBotAgent(n, 1 - seat)],
+                                    np.concatenate([seat == 0, seat == 1], axis=1), 2 * 10 ** 6 + first, labeler))
+    return as_tensors(batches)
 
 
 # What each stage's result depends on (beyond the files it reads, which the manifest checks by digest).
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
-BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "bc_epochs", "bc_lr", "bc_value_coef", "precision")
+BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "bc_epochs", "bc_lr", "bc_value_coef",
+                           "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs", "precision")
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
@@ -162,21 +197,34 @@ def stage_key(cfg: GeneralsConfig, fields: tuple, **extra) -> dict:
 
 
 def build_bc(run: Run) -> dict:
-    """Behavioural cloning of FloBot into a fresh ConvPolicy (the imitation warm start)."""
-    cfg = run.cfg
-    demos = collect_demonstrations(cfg)  # cheap (FloBot plays about 15,000 ticks/s): never cached
-    obs, mask, actions, returns = demos["obs"], demos["mask"], demos["actions"], demos["returns"]
+    """The imitation warm start: behavioural cloning of FloBot into a fresh ConvPolicy (with
+    --bc-patience, early stopping on held-out games), then --dagger-rounds rounds of DAgger, each
+    fitting the clone on all samples so far plus those its own games met, labelled by FloBot."""
+    cfg, started = run.cfg, time.perf_counter()
+    data = collect_demonstrations(cfg)  # cheap (FloBot plays about 15,000 ticks/s): never cached
+    expert_samples = len(data["actions"])
+    pass_share = float((data["actions"] == generals_env.pass_action(*data["obs"].shape[2:])).float().mean())
     torch.manual_seed(cfg.seed)
-    net = ppo.ConvPolicy(obs.shape[1], channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head)
-    started = time.perf_counter()
-    metrics = ppo.imitate(net, obs, mask, actions, value_targets=returns if cfg.bc_value_coef else None,
-                          vf_coef=cfg.bc_value_coef, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
-                          device=cfg.device, precision=cfg.precision, desc="behavioural cloning", progress=cfg.progress)
-    pass_share = float((actions == generals_env.pass_action(*obs.shape[2:])).float().mean())
+    net = ppo.ConvPolicy(data["obs"].shape[1], channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head,
+                         trunk=cfg.trunk)
+
+    def fit(epochs: int, desc: str) -> dict:
+        # held out: whole games when early stopping (consecutive states look alike), else samples
+        return ppo.imitate(net, data["obs"], data["mask"], data["actions"],
+                           groups=data["game"] if cfg.bc_patience else None,
+                           value_targets=data["returns"] if cfg.bc_value_coef else None, vf_coef=cfg.bc_value_coef,
+                           epochs=epochs, lr=cfg.bc_lr, patience=cfg.bc_patience or None, seed=cfg.seed,
+                           device=cfg.device, precision=cfg.precision, desc=desc, progress=cfg.progress)
+    metrics = fit(cfg.bc_epochs, "behavioural cloning")
+    for r in range(cfg.dagger_rounds):
+        labelled = shadow_labels(cfg, frozen(net, cfg), cfg.dagger_games, cfg.seed + 500 + r)
+        data = {k: torch.cat([data[k], labelled[k]]) for k in data}
+        metrics = fit(cfg.dagger_epochs, f"DAgger round {r + 1}/{cfg.dagger_rounds}")
     facts = save_stage(run, "bc.pt", net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed,
-                                                    samples=len(actions), pass_share=pass_share,
+                                                    samples=len(data["actions"]), pass_share=pass_share,
                                                     seconds=time.perf_counter() - started, metrics=metrics))
-    return dict(facts, samples=0, demonstration_samples=len(actions), pass_share=pass_share, metrics=metrics)
+    return dict(facts, samples=0, demonstration_samples=expert_samples, pass_share=pass_share, metrics=metrics,
+                dagger_samples=len(data["actions"]) - expert_samples)
 
 
 # =========================================================================== generals.io: PPO stages

@@ -7,7 +7,8 @@
 An agent spec is ``flobot``, ``random``, ``idle``, the path of any trained generals checkpoint
 (a ConvPolicy such as ``runs/generals/csp_3.pt``, or a HASP high-level policy such as
 ``runs/generals/hasp_0.pt``, which brings the sub-policies it was trained over), or
-``random-ens:RUN_DIR`` (a uniformly random sub-policy of that run every tick).
+``random-ens:RUN_DIR`` (a uniformly random sub-policy of that run every tick); ``greedy:PATH`` plays a
+ConvPolicy's most likely action instead of sampling it.
 
 ``match`` plays N games of A against B on maps seeded by S, A in seat 0 in even-numbered
 games, and prints A's side: wins, draws, losses, score = (wins + draws/2) / games, win rate and
@@ -95,6 +96,9 @@ class GeneralsConfig(StageFlags):
     scale: float = option(1.0, "multiplies the sub-policies' training budgets (iterations, demonstration games)",
                           "training", above=0)
     channels: int = option(32, "ConvPolicy width", "training", minimum=1)
+    trunk: str = option("plain", "ConvPolicy's shared layers: plain 3x3 convs (the paper's), or board: residual "
+                                 "blocks with dilated convs and a global pooling bias, which see the whole board",
+                        "training", choices=["plain", "board"])
     n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training", minimum=1)
     n_head: int = option(2, "conv layers of each head", "training", minimum=0)
     demo_games: int = option(300, "FloBot vs FloBot demonstration games (both seats recorded)", "training", minimum=1)
@@ -102,6 +106,12 @@ class GeneralsConfig(StageFlags):
                                     "training", minimum=0)
     bc_epochs: int = option(4, "behavioural cloning epochs", "training", minimum=1)
     bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0)
+    bc_patience: int = option(0, "stop cloning once the loss on held-out games has not improved for this many "
+                                 "epochs, keeping the best (0: run every --bc-epochs)", "training", minimum=0)
+    dagger_rounds: int = option(0, "DAgger rounds after cloning: the clone plays FloBot, a shadow FloBot labels "
+                                   "its states, the clone is fitted on everything so far", "training", minimum=0)
+    dagger_games: int = option(100, "games the clone plays per DAgger round", "training", minimum=1)
+    dagger_epochs: int = option(2, "cloning epochs per DAgger round", "training", minimum=1)
     bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC (0: policy only)",
                                   "training")
     observation: str = option("classic", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
@@ -163,6 +173,8 @@ def validate(cfg) -> None:
     (``minimum``, ``above``, ``maximum`` in the field's metadata)."""
     for f in dataclasses.fields(cfg):
         value, limits = getattr(cfg, f.name), f.metadata
+        if "choices" in limits and value not in limits["choices"]:
+            raise ValueError(f"{flag(f.name)} must be one of {', '.join(limits['choices'])}, got {value!r}")
         for bound, fails, text in (("minimum", lambda v, b: v < b, ">="), ("above", lambda v, b: v <= b, ">"),
                                    ("maximum", lambda v, b: v > b, "<=")):
             if bound in limits and fails(value, limits[bound]):
@@ -227,6 +239,8 @@ class Run:
         if given.get("quick") and "run_dir" not in given:
             preset["run_dir"] = f"runs/quick/{game}"
         asked = {**preset, **given}  # --quick's budgets count as asked for
+        if asked.get("precision") == "bf16":  # what will run: fp32 where the device has no bf16 units
+            asked["precision"] = ppo.resolve_precision("bf16", ppo.check_device(asked.get("device", "cpu")))
         run_dir = Path(asked.get("run_dir", config_cls.run_dir))
         recorded = {}
         if (run_dir / "manifest.json").exists():
@@ -241,8 +255,6 @@ class Run:
         values.update(asked)
         cfg = config_cls(**values)
         validate(cfg)
-        if hasattr(cfg, "precision"):
-            cfg = dataclasses.replace(cfg, precision=ppo.resolve_precision(cfg.precision, cfg.device))
         torch.set_num_threads(cfg.threads)
         return cls(cfg, game)
 
@@ -405,6 +417,7 @@ def hasp_sub_policy_files(path: Path, metadata: dict) -> list[Path]:
 
 def spec_files(spec: str) -> list[Path]:
     """The checkpoint files an agent spec plays with (for the digests of an evaluation)."""
+    spec = spec.removeprefix("greedy:")
     if spec in SCRIPTED:
         return []
     if spec.startswith("random-ens:"):
@@ -416,14 +429,16 @@ def spec_files(spec: str) -> list[Path]:
 def check_spec(spec: str) -> Path:
     path = Path(spec)
     if path.suffix != ".pt":
-        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(SCRIPTED)}, random-ens:RUN_DIR "
-                         f"or a checkpoint path (.pt)")
+        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(SCRIPTED)}, random-ens:RUN_DIR, "
+                         f"a checkpoint path (.pt) or greedy:PATH (a ConvPolicy playing its most likely action)")
     return path
 
 
 def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str = "fp32") -> AgentFactory:
     """(n_envs, seats) -> Agent for an agent spec (see the module docstring); ``seed`` seeds the
     random mover and Random-Ens, ``precision`` the networks' passes. Checkpoints are loaded once, here."""
+    greedy = spec.startswith("greedy:")
+    spec = spec.removeprefix("greedy:")
     if spec == "flobot":
         return flobot.FloBotAgent
     if spec == "idle":
@@ -442,7 +457,7 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
             bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
             make, nets = (lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)), [net, *bank.nets]
         elif type(net).__name__ == "ConvPolicy":
-            make, nets = (lambda n, seats: ppo.PolicyAgent(net, n, seats, device, precision=precision)), [net]
+            make, nets = (lambda n, seats: ppo.PolicyAgent(net, n, seats, device, greedy, precision)), [net]
         else:
             raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
     make.channels = max(n.kwargs["in_channels"] for n in nets)  # the planes its networks read

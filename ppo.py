@@ -23,6 +23,7 @@ PPO never bootstraps across either.
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import dataclasses
 import hashlib
@@ -86,6 +87,24 @@ class MLPPolicy(nn.Module):
         return self.actor(x), self.critic(x).squeeze(-1)
 
 
+class BoardBlock(nn.Module):
+    """A residual block that sees the whole board: ``h + relu(conv(h) + bias(pool(h)))`` with a
+    dilated 3x3 conv and a per-channel bias read off the board's mean and max (KataGo's global
+    pooling bias). forward((B, C, H, W)) -> (B, C, H, W)."""
+
+    def __init__(self, channels: int, dilation: int):
+        super().__init__()
+        self.conv = layer_init(nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation))
+        self.pool_bias = layer_init(nn.Linear(2 * channels, channels))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
+        return h + torch.relu(self.conv(h) + self.pool_bias(pooled)[:, :, None, None])
+
+
+BOARD_DILATIONS = (1, 2, 4)  # with the stem, 3 blocks see 15x15 tiles; the pooling bias the rest
+
+
 @register_network
 class ConvPolicy(nn.Module):
     """The paper's fully convolutional generals network (section 3.1, figure 3).
@@ -94,18 +113,24 @@ class ConvPolicy(nn.Module):
     shares 3); each head adds ``n_head`` 3x3 conv layers of its own. The policy head ends
     in a 1x1 conv with 8 channels per cell (channel = direction*2 + half) and a pass
     logit read from globally pooled features; the value head pools globally. Padding
-    keeps the board size, so one network plays any height x width.
+    keeps the board size, so one network plays any height x width. ``trunk="board"`` makes
+    the shared layers a 3x3 stem and ``n_shared`` BoardBlocks (dilations 1, 2, 4, 1, 2, 4, ...),
+    so every cell's features depend on the whole board.
 
     forward(obs (B, C >= in_channels, H, W), int16 planes; the first in_channels are read) ->
         logits (B, H*W*8 + 1) with index ((row*W + col)*4 + direction)*2 + half and the
         last index = pass; value (B,).
     """
 
-    def __init__(self, in_channels: int, channels: int = 32, n_shared: int = 3, n_head: int = 1):
+    def __init__(self, in_channels: int, channels: int = 32, n_shared: int = 3, n_head: int = 1,
+                 trunk: str = "plain"):
         super().__init__()
-        if n_shared < 1 or n_head < 0:
-            raise ValueError(f"ConvPolicy needs n_shared >= 1 and n_head >= 0, got {n_shared}, {n_head}")
+        if n_shared < 1 or n_head < 0 or trunk not in ("plain", "board"):
+            raise ValueError(f"ConvPolicy needs n_shared >= 1, n_head >= 0 and trunk plain or board, "
+                             f"got {n_shared}, {n_head}, {trunk!r}")
         self.kwargs = dict(in_channels=in_channels, channels=channels, n_shared=n_shared, n_head=n_head)
+        if trunk != "plain":  # checkpoints of plain networks keep the kwargs they always had
+            self.kwargs["trunk"] = trunk
 
         def convs(n: int, first_in: int) -> list[nn.Module]:
             layers = []
@@ -113,7 +138,11 @@ class ConvPolicy(nn.Module):
                 layers += [layer_init(nn.Conv2d(first_in if i == 0 else channels, channels, 3, padding=1)), nn.ReLU()]
             return layers
 
-        self.shared = nn.Sequential(*convs(n_shared, in_channels))
+        if trunk == "plain":
+            self.shared = nn.Sequential(*convs(n_shared, in_channels))
+        else:
+            self.shared = nn.Sequential(*convs(1, in_channels), *[
+                BoardBlock(channels, BOARD_DILATIONS[i % len(BOARD_DILATIONS)]) for i in range(n_shared)])
         self.policy_trunk = nn.Sequential(*convs(n_head, channels))
         self.value_trunk = nn.Sequential(*convs(n_head, channels))
         self.move_logits = layer_init(nn.Conv2d(channels, 8, 1), std=0.01)
@@ -584,6 +613,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
 def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, actions: torch.Tensor, *,
             value_targets: torch.Tensor | None = None, vf_coef: float = 0.5,
             epochs: int = 10, batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.1,
+            groups: torch.Tensor | None = None, patience: int | None = None,
             seed: int = 0, device: str = "cpu", precision: str = "fp32", desc: str = "imitate",
             progress: bool = True) -> dict:
     """Behavioural cloning: minimise cross-entropy of the masked policy on expert actions.
@@ -592,8 +622,12 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     With ``value_targets`` (M,) (the expert's discounted returns), the value head is fitted to
     them too (``vf_coef`` x mean squared error), so that PPO starts from the clone with a critic
     that already knows the game instead of advantages that are pure noise.
-    A seeded ``val_fraction`` of the samples is held out. Returns dict(train_loss, val_loss,
-    val_accuracy, val_value_mse) measured after the last epoch (val_* NaN when nothing is held out).
+    A seeded ``val_fraction`` of the samples is held out, or with ``groups`` (M,) (e.g. the game of
+    each sample, whose consecutive states look alike) that fraction of the groups. With
+    ``patience``, the held-out loss is measured after every epoch, training stops once it has not
+    improved for ``patience`` epochs, and the best epoch's weights are kept (early stopping).
+    Returns dict(train_loss, val_loss, val_accuracy, val_value_mse, epochs, best_epoch), the
+    held-out figures of the weights returned (NaN when nothing is held out).
     """
     M = len(actions)
     if not (len(obs) == len(action_mask) == M) or M == 0:
@@ -604,9 +638,16 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     if not action_mask.gather(1, actions.long()[:, None]).all():
         raise ValueError("imitate: some expert actions are illegal under their action mask")
     generator = torch.Generator().manual_seed(seed)
-    order = torch.randperm(M, generator=generator)
-    n_val = int(M * val_fraction)
-    val_idx, train_idx = order[:n_val], order[n_val:]
+    if groups is None:
+        order = torch.randperm(M, generator=generator)
+        n_val = int(M * val_fraction)
+        val_idx, train_idx = order[:n_val], order[n_val:]
+    else:
+        names = torch.unique(groups)
+        held = names[torch.randperm(len(names), generator=generator)[:int(len(names) * val_fraction)]]
+        is_val = torch.isin(groups, held)
+        val_idx, train_idx = torch.nonzero(is_val).squeeze(1), torch.nonzero(~is_val).squeeze(1)
+        n_val = len(val_idx)
     torch.manual_seed(seed)
     net.to(device).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
@@ -621,8 +662,19 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
                     else ((value - value_targets[idx].to(device)) ** 2).sum())
         return F.nll_loss(log_probs, a, reduction="sum"), (log_probs.argmax(-1) == a).sum(), value_se
 
-    train_loss = float("nan")
-    for _ in tqdm(range(epochs), desc=desc, disable=not progress, leave=False):
+    def held_out() -> dict:
+        nan = float("nan")
+        if not n_val:
+            return dict(val_loss=nan, val_accuracy=nan, val_value_mse=nan)
+        net.eval()
+        with torch.no_grad():
+            sums = [losses(mb) for mb in val_idx.split(batch_size)]
+        net.train()
+        return dict(val_loss=sum(s[0].item() for s in sums) / n_val, val_accuracy=sum(s[1].item() for s in sums) / n_val,
+                    val_value_mse=nan if value_targets is None else sum(s[2].item() for s in sums) / n_val)
+
+    train_loss, best, epoch = float("nan"), None, 0
+    for epoch in tqdm(range(1, epochs + 1), desc=desc, disable=not progress, leave=False):
         total = 0.0
         for mb in train_idx[torch.randperm(len(train_idx), generator=generator)].split(batch_size):
             loss, _, value_se = losses(mb)
@@ -631,15 +683,16 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
             optimizer.step()
             total += loss.item()
         train_loss = total / max(len(train_idx), 1)
-    val_loss = val_accuracy = val_value_mse = float("nan")
-    if n_val:
-        with torch.no_grad():
-            sums = [losses(mb) for mb in val_idx.split(batch_size)]
-        val_loss = sum(s[0].item() for s in sums) / n_val
-        val_accuracy = sum(s[1].item() for s in sums) / n_val
-        if value_targets is not None:
-            val_value_mse = sum(s[2].item() for s in sums) / n_val
-    return dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy, val_value_mse=val_value_mse)
+        if patience is not None and n_val:
+            scores = held_out()
+            if best is None or scores["val_loss"] < best[1]["val_loss"]:
+                best = (epoch, dict(scores, train_loss=train_loss), copy.deepcopy(net.state_dict()))
+            elif epoch - best[0] > patience:
+                break
+    if best is not None:
+        net.load_state_dict(best[2])
+        return dict(best[1], epochs=epoch, best_epoch=best[0])
+    return dict(train_loss=train_loss, **held_out(), epochs=epoch, best_epoch=epoch)
 
 
 # --------------------------------------------------------------------------- files and checkpoints

@@ -175,3 +175,24 @@ def test_stage_keys_name_real_config_fields_and_nest():
     assert all(set(fields) <= names for fields in chain)
     assert all(set(a) < set(b) for a, b in zip(chain, chain[1:]))   # a later stage depends on the earlier ones
     assert not set(evaluate.RUNTIME_FIELDS) & set(csp.SELFPLAY_FIELDS)
+
+
+def test_shadow_flobot_labels_what_flobot_plays_when_the_player_is_flobot():
+    cfg = GeneralsConfig(max_ticks=120, progress=False)
+    labelled = csp.shadow_labels(cfg, flobot.FloBotAgent, 4, seed=3)
+    env = ge.GeneralsEnv(4, max_ticks=120, autoreset=False, seed=3 * 7919)
+    seat = (np.arange(4) % 2)[:, None]
+    played = csp.record_games(cfg, env, [flobot.FloBotAgent(4, seat), flobot.FloBotAgent(4, 1 - seat)],
+                              np.concatenate([seat == 0, seat == 1], axis=1), 2 * 10 ** 6)
+    assert len(labelled["actions"]) == len(played["actions"]) > 4 * 24
+    assert (labelled["actions"].numpy() == played["actions"]).all()
+    assert (labelled["obs"].numpy() == played["obs"]).all()
+    assert (labelled["actions"] != ge.pass_action(12, 12)).any()
+
+
+def test_dagger_adds_the_clones_states_to_the_warm_start(tmp_path):
+    run = evaluate.Run.open(GeneralsConfig, "generals", dict(
+        quick=True, run_dir=str(tmp_path), progress=False, dagger_rounds=1, dagger_games=2, bc_patience=1))
+    facts = csp.build_bc(run)
+    assert facts["dagger_samples"] > 2 * 20 and facts["demonstration_samples"] > 0
+    assert ppo.load_checkpoint(tmp_path / "bc.pt")[1]["samples"] == facts["demonstration_samples"] + facts["dagger_samples"]

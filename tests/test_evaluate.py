@@ -62,3 +62,10 @@ def test_gif_says_who_is_who_and_who_won(tmp_path, capsys):
     recorder = Capture(evaluate.maps(1, 0, 0, 30), "flobot", "idle", None)
     recorder.save(tmp_path / "x.gif", {"winner": evaluate.np.array([-1])})
     assert frames == ["red: flobot\nblue: idle\na draw at the tick cap"]
+
+
+def test_greedy_spec_plays_the_most_likely_action():
+    greedy = evaluate.match(f"greedy:{RUN}/bc.pt", "idle", 2, seed=4, max_ticks=60)
+    assert greedy == evaluate.match(f"greedy:{RUN}/bc.pt", "idle", 2, seed=4, max_ticks=60)
+    make = evaluate.agent_factory(f"greedy:{RUN}/bc.pt")
+    assert make(2, 0).greedy and not evaluate.agent_factory(f"{RUN}/bc.pt")(2, 0).greedy

@@ -369,3 +369,33 @@ def test_ppo_trains_under_bf16():
     cfg = ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3, precision="bf16")
     history = ppo.train(rps_env.RPSEnv(128), net, cfg, opponents=[rock], progress=False)
     assert history[-1]["win_rate"] > 0.9
+
+
+def test_board_trunk_sees_the_whole_board_and_the_plain_one_does_not(tmp_path):
+    torch.manual_seed(0)
+    for trunk, seen in (("plain", 0.25), ("board", 1.0)):   # the corner cell's move logit
+        net = ppo.ConvPolicy(6, channels=8, n_shared=3, n_head=2, trunk=trunk)
+        obs = (torch.rand(1, 6, 12, 12) * 5).requires_grad_(True)
+        net(obs)[0][0, 0].backward()
+        assert (obs.grad.abs().sum(1) > 0).float().mean().item() == seen
+    ppo.save_checkpoint(tmp_path / "board.pt", net, {})
+    loaded = ppo.load_checkpoint(tmp_path / "board.pt", expected_class="ConvPolicy")[0]
+    assert loaded.kwargs["trunk"] == "board" and torch.equal(loaded(obs.detach())[0], net(obs.detach())[0])
+    assert "trunk" not in ppo.ConvPolicy(6, channels=8).kwargs  # plain checkpoints keep their kwargs
+
+
+def test_imitate_holds_out_whole_groups_and_stops_early():
+    torch.manual_seed(0)
+    obs = torch.randn(600, rps_env.OBS_DIM)
+    mask, actions = torch.ones(600, 3, dtype=torch.bool), torch.randint(0, 3, (600,))
+    groups = torch.arange(600) // 60  # ten "games" of 60 samples
+    net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, hidden=8)
+    # lr 0: the held-out loss never improves after the first epoch, so patience 2 stops at epoch 4
+    metrics = ppo.imitate(net, obs, mask, actions, epochs=20, lr=0.0, groups=groups, val_fraction=0.2, patience=2,
+                          progress=False)
+    assert (metrics["epochs"], metrics["best_epoch"]) == (4, 1)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    metrics = ppo.imitate(net, obs, mask, actions, epochs=30, lr=3e-2, groups=groups, val_fraction=0.2, patience=1,
+                          progress=False)
+    assert metrics["epochs"] < 30 and metrics["best_epoch"] <= metrics["epochs"]  # random labels: it overfits
+    assert any(not torch.equal(before[k], v) for k, v in net.state_dict().items())
