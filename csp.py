@@ -164,7 +164,8 @@ def collect_demonstrations(cfg: GeneralsConfig) -> dict[str, torch.Tensor]:
     return as_tensors(batches)
 
 
-def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int) -> dict[str, torch.Tensor]:
+def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int,
+                  first_game: int = 2 * 10 ** 6) -> dict[str, torch.Tensor]:
     """DAgger's data: ``make_player`` (an agent factory: the clone) plays FloBot, seats alternated,
     while a shadow FloBot on the player's seat, fed the same views so that its plans follow the
     player's game, labels every state the player met with the move FloBot would execute there
@@ -180,7 +181,7 @@ def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int) -> 
         def labeler(env, obs, info, actions, active):
             return shadow.place(shadow.act(env, obs, info["action_mask"], active), actions.copy())
         batches.append(record_games(cfg, env, [make_player(n, seat), flobot.FloBotAgent(n, 1 - seat)],
-                                    np.concatenate([seat == 0, seat == 1], axis=1), 2 * 10 ** 6 + first, labeler))
+                                    np.concatenate([seat == 0, seat == 1], axis=1), first_game + first, labeler))
     return as_tensors(batches)
 
 
@@ -217,7 +218,8 @@ def build_bc(run: Run) -> dict:
                            device=cfg.device, precision=cfg.precision, desc=desc, progress=cfg.progress)
     metrics = fit(cfg.bc_epochs, "behavioural cloning")
     for r in range(cfg.dagger_rounds):
-        labelled = shadow_labels(cfg, frozen(net, cfg), cfg.dagger_games, cfg.seed + 500 + r)
+        labelled = shadow_labels(cfg, frozen(net, cfg), cfg.dagger_games, cfg.seed + 500 + r,
+                                 first_game=(2 + r) * 10 ** 6)  # game ids unique across rounds
         data = {k: torch.cat([data[k], labelled[k]]) for k in data}
         metrics = fit(cfg.dagger_epochs, f"DAgger round {r + 1}/{cfg.dagger_rounds}")
     facts = save_stage(run, "bc.pt", net.cpu(), dict(config=dataclasses.asdict(cfg), seed=cfg.seed,
@@ -276,10 +278,20 @@ def warm_start(run: Run) -> dict:
     record = run.stage("bc", stage_key(run.cfg, BC_FIELDS), [], lambda: build_bc(run))
     print(f"bc: held-out action accuracy {record['metrics']['val_accuracy']:.1%} on "
           f"{record['demonstration_samples']} FloBot samples ({record['pass_share']:.0%} of its actions are passes)")
-    against = {name: run.evaluate(f"bc vs {label}", "bc.pt", name, run.cfg.eval_games, run.cfg.seed + 1)
+    cfg = run.cfg
+    against = {name: run.evaluate(f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.seed + 1)
                for name, label in (("flobot", "FloBot"), ("random", "random mover"))}
+    # how well it imitates on FloBot-vs-FloBot games of maps it never trained on (seed + 1000)
+    games = max(2, cfg.eval_games // 5)
+    imitation = run.stage("bc imitation", dict(games=games, seed=cfg.seed + 1000, max_ticks=cfg.max_ticks,
+                                               precision=cfg.precision), ["bc.pt"], lambda: dict(
+        files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.seed + 1000, cfg.max_ticks,
+                                                    cfg.device, precision=cfg.precision)))
+    print(f"  bc imitates FloBot on unseen maps: {imitation['accuracy']:.1%} of {imitation['samples']} states, "
+          f"its moves {imitation['move_accuracy']:.1%}")
     return dict(record["metrics"], samples=record["demonstration_samples"], pass_share=record["pass_share"],
-                vs_flobot=against["flobot"], vs_random=against["random"])
+                vs_flobot=against["flobot"], vs_random=against["random"],
+                imitation={k: imitation[k] for k in ("games", "accuracy", "samples", "move_accuracy", "moves")})
 
 
 def counter_self_play(run: Run) -> list[dict]:
@@ -397,10 +409,16 @@ def tsne_data(run: Run) -> None:
 
 
 def run_generals(run: Run) -> None:
-    results = dict(bc=warm_start(run), chain=counter_self_play(run), heldout_land=held_out_agents(run),
-                   table3=table3(run))
-    self_play_baseline(run)
-    tsne_data(run)
+    """The stages in order; --until STAGE stops after STAGE (e.g. bc, for an ablation of the warm start)."""
+    results = {}
+    for stage, section, run_stage in (("bc", "bc", warm_start), ("csp", "chain", counter_self_play),
+                                      ("heldout", "heldout_land", held_out_agents), ("table3", "table3", table3)):
+        results[section] = run_stage(run)
+        if run.cfg.until == stage:
+            break
+    else:
+        self_play_baseline(run)
+        tsne_data(run)
     run.write_results("csp", results)
     print(f"wrote {run.path('results.json')} and {run.manifest_path}")
 

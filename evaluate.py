@@ -141,6 +141,8 @@ class GeneralsConfig(StageFlags):
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp")
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
     eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp")
+    until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only)", "run",
+                        choices=["bc", "csp", "heldout", "table3", "all"])
     eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation", minimum=2)
     hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation", minimum=2)
     probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures", minimum=2)
@@ -160,7 +162,7 @@ class GeneralsConfig(StageFlags):
 CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
 # Flags that say how and where a command runs, or how many games an evaluation plays (a smaller
 # evaluation never replaces a larger one), not what the run is: never compared with the manifest.
-RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "eval_only", "eval_games",
+RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "eval_only", "until", "eval_games",
                   "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
 
 

@@ -206,8 +206,11 @@ def phase1_tables(csp: dict) -> list[str]:
         [name] + [f"{100 * shares[half]:.1f}%" for half in ("left", "right", "top", "bottom")]
         for name, shares in csp["heldout_land"].items()])
     return ["### Behavioural cloning warm start",
-            f"Held-out action accuracy {100 * bc['val_accuracy']:.1f}% on {bc['samples']:,} FloBot samples; "
-            "score = (wins + draws/2) / games.", against,
+            f"Held-out action accuracy {100 * bc['val_accuracy']:.1f}% on {bc['samples']:,} FloBot samples"
+            + (f"; on {bc['imitation']['games']} FloBot-vs-FloBot games of unseen maps, FloBot's action "
+               f"{100 * bc['imitation']['accuracy']:.1f}% of {bc['imitation']['samples']:,} states and its moves "
+               f"{100 * bc['imitation']['move_accuracy']:.1f}% of {bc['imitation']['moves']:,}" if "imitation" in bc else "")
+            + ". Score = (wins + draws/2) / games.", against,
             "### Counter Self-Play: each generation against the one it was trained against",
             f"{chain[0]['vs_predecessor']['games']} games per generation, seats alternated.", chain_table,
             "### Held-out agents: share of their land in each half of the board",

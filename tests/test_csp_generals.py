@@ -196,3 +196,12 @@ def test_dagger_adds_the_clones_states_to_the_warm_start(tmp_path):
     facts = csp.build_bc(run)
     assert facts["dagger_samples"] > 2 * 20 and facts["demonstration_samples"] > 0
     assert ppo.load_checkpoint(tmp_path / "bc.pt")[1]["samples"] == facts["demonstration_samples"] + facts["dagger_samples"]
+
+
+def test_until_bc_stops_after_the_warm_start_and_its_evaluation(tmp_path):
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path),
+                     "--observation", "memory", "--until", "bc"]) == 0
+    assert sorted(p.name for p in tmp_path.glob("*.pt")) == ["bc.pt"]
+    results = json.loads((tmp_path / "results.json").read_text())["csp"]
+    assert list(results) == ["bc"] and 0 < results["bc"]["imitation"]["accuracy"] <= 1
+    assert ppo.load_checkpoint(tmp_path / "bc.pt")[0].kwargs["in_channels"] == ge.N_MEMORY_CHANNELS
