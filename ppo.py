@@ -860,6 +860,7 @@ class BenchConfig:
     seed: int = field(default=1, metadata={"help": "seed"})
     precision: str = field(default="both", metadata={"help": "fp32, bf16, or both in turn",
                                                       "choices": [*PRECISIONS, "both"]})
+    memory: bool = field(default=False, metadata={"help": "observations with the memory planes (31 instead of 18)"})
 
 
 def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
@@ -880,9 +881,9 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
         return time.perf_counter() - start
 
     device = torch.device(cfg.device)
-    env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed)
+    env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed, memory=cfg.memory)
     torch.manual_seed(cfg.seed)
-    net = ConvPolicy(generals_env.N_CHANNELS, channels=cfg.channels).to(device)
+    net = ConvPolicy(env.n_channels, channels=cfg.channels).to(device)
     ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
     samples = cfg.n_steps * cfg.n_envs * 2
     minibatch = samples // ppo_cfg.n_minibatches
@@ -937,7 +938,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     for precision in dict.fromkeys(chosen):
         result = bench(cfg, precision)
-        print(f"{precision}: end to end {result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound "
+        print(f"{precision}, {'memory' if cfg.memory else 'classic'} planes: end to end "
+              f"{result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound "
               f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
               f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "
               f"{result['threads']} threads)")
