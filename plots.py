@@ -191,12 +191,22 @@ def win_rate(result: dict) -> str:
     return f"{100 * result['win_rate']:.1f} ({100 * low:.1f}-{100 * high:.1f})"
 
 
-def phase1_tables(csp: dict) -> list[str]:
-    """The warm start, the CSP chain and the held-out agents' land."""
-    bc = csp["bc"]
-    against = markdown_table(["BC agent against", "games", "W / D / L", "score % (95% CI)", "reward (95% CI)"], [
-        [name, r["games"], wdl(r), score(r), f"{signed(r['mean_reward'])} +- {r['reward_ci']:.2f}"]
+def warm_start_tables(bc: dict) -> list[str]:
+    """The FloBot clone: its accuracy and its games against FloBot and the random mover."""
+    against = markdown_table(["BC agent against", "games", "W / D / L", "score % (95% CI)", "win rate % (95% CI)",
+                              "reward (95% CI)"], [
+        [name, r["games"], wdl(r), score(r), win_rate(r), f"{signed(r['mean_reward'])} +- {r['reward_ci']:.2f}"]
         for name, r in (("FloBot", bc["vs_flobot"]), ("random mover", bc["vs_random"]))])
+    return ["### Behavioural cloning warm start",
+            f"Held-out action accuracy {100 * bc['val_accuracy']:.1f}% on {bc['samples']:,} FloBot samples"
+            + (f"; on {bc['imitation']['games']} FloBot-vs-FloBot games of unseen maps, FloBot's action "
+               f"{100 * bc['imitation']['accuracy']:.1f}% of {bc['imitation']['samples']:,} states and its moves "
+               f"{100 * bc['imitation']['move_accuracy']:.1f}% of {bc['imitation']['moves']:,}" if "imitation" in bc else "")
+            + ". Score = (wins + draws/2) / games.", against]
+
+
+def phase1_tables(csp: dict) -> list[str]:
+    """The CSP chain and the held-out agents' land."""
     chain = csp["chain"]
     chain_table = markdown_table(["generation"] + [f"csp_{g['generation']}" for g in chain], [
         ["score % vs its predecessor (95% CI)"] + [score(g["vs_predecessor"]) for g in chain],
@@ -205,13 +215,7 @@ def phase1_tables(csp: dict) -> list[str]:
     land = markdown_table(["agent", "left", "right", "top", "bottom"], [
         [name] + [f"{100 * shares[half]:.1f}%" for half in ("left", "right", "top", "bottom")]
         for name, shares in csp["heldout_land"].items()])
-    return ["### Behavioural cloning warm start",
-            f"Held-out action accuracy {100 * bc['val_accuracy']:.1f}% on {bc['samples']:,} FloBot samples"
-            + (f"; on {bc['imitation']['games']} FloBot-vs-FloBot games of unseen maps, FloBot's action "
-               f"{100 * bc['imitation']['accuracy']:.1f}% of {bc['imitation']['samples']:,} states and its moves "
-               f"{100 * bc['imitation']['move_accuracy']:.1f}% of {bc['imitation']['moves']:,}" if "imitation" in bc else "")
-            + ". Score = (wins + draws/2) / games.", against,
-            "### Counter Self-Play: each generation against the one it was trained against",
+    return ["### Counter Self-Play: each generation against the one it was trained against",
             f"{chain[0]['vs_predecessor']['games']} games per generation, seats alternated.", chain_table,
             "### Held-out agents: share of their land in each half of the board",
             "Over every tick of self-play games (the agent in both seats).", land]
@@ -342,11 +346,18 @@ def plot_flobot_budget(path: Path, results: dict) -> None:
 
 def run_generals(run: Run) -> None:
     results = run.results()
-    for section, made_by in (("csp", "python csp.py --game generals"), ("hasp", "python hasp.py --game generals")):
-        if section not in results:
-            raise FileNotFoundError(f"{run.path('results.json')} has no {section} results; run {made_by} first")
-    text = "\n\n".join(phase1_tables(results["csp"]) + phase2_tables(results["csp"], results["hasp"])
-                       + curve_and_times(results, run.manifest)) + "\n"
+    if "csp" not in results:
+        raise FileNotFoundError(f"{run.path('results.json')} has no csp results; run python csp.py --game generals first")
+    if list(results["csp"]) == ["bc"]:  # a warm-start run (csp.py --until bc): its table only
+        text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + curve_and_times(results, run.manifest)) + "\n"
+        ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+        print(text)
+        print(f"wrote tables.md in {run.dir} (a warm-start run: no figures)")
+        return
+    if "hasp" not in results:
+        raise FileNotFoundError(f"{run.path('results.json')} has no hasp results; run python hasp.py --game generals first")
+    text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + phase1_tables(results["csp"])
+                       + phase2_tables(results["csp"], results["hasp"]) + curve_and_times(results, run.manifest)) + "\n"
     ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
     data = np.load(run.path("tsne_inputs.npz"))
     points, names = data["points"].astype(np.float32), [str(n) for n in data["labels"]]

@@ -10,6 +10,7 @@ import csp
 import evaluate
 import flobot
 import generals_env as ge
+import plots
 import ppo
 from evaluate import GeneralsConfig
 from generals_env import GENERAL
@@ -205,3 +206,5 @@ def test_until_bc_stops_after_the_warm_start_and_its_evaluation(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())["csp"]
     assert list(results) == ["bc"] and 0 < results["bc"]["imitation"]["accuracy"] <= 1
     assert ppo.load_checkpoint(tmp_path / "bc.pt")[0].kwargs["in_channels"] == ge.N_MEMORY_CHANNELS
+    assert plots.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 0
+    assert "| FloBot | 8 |" in (tmp_path / "tables.md").read_text()
