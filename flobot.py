@@ -26,7 +26,6 @@ Contents
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
