@@ -286,7 +286,7 @@ def warm_start(run: Run) -> dict:
     imitation = run.stage("bc imitation", dict(games=games, seed=cfg.seed + 1000, max_ticks=cfg.max_ticks,
                                                precision=cfg.precision), ["bc.pt"], lambda: dict(
         files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.seed + 1000, cfg.max_ticks,
-                                                    cfg.device, precision=cfg.precision)))
+                                                    cfg.device, precision=cfg.precision)), at_least="games")
     print(f"  bc imitates FloBot on unseen maps: {imitation['accuracy']:.1%} of {imitation['samples']} states, "
           f"its moves {imitation['move_accuracy']:.1%}")
     return dict(record["metrics"], samples=record["demonstration_samples"], pass_share=record["pass_share"],

@@ -270,13 +270,22 @@ class Run:
             return None
         return {n: ppo.file_digest(self.path(n)) for n in names}
 
-    def stage(self, name: str, key: dict, inputs: Sequence[str], build: Callable[[], dict]) -> dict:
+    def stage(self, name: str, key: dict, inputs: Sequence[str], build: Callable[[], dict],
+              at_least: str | None = None) -> dict:
         """Run ``build`` unless stage ``name`` is up to date; return its record.
 
         build() writes the stage's files and returns dict(files=[names], **facts) (seconds,
-        samples, metrics: plain data kept in the record)."""
+        samples, metrics: plain data kept in the record). ``at_least``: a key field (a number of
+        games) for which a record with a larger value is up to date too, so that a smaller
+        measurement never replaces a larger one."""
         record = self.manifest["stages"].get(name)
-        if record is not None and record["key"] == key and self.digests(list(record["inputs"])) == record["inputs"] \
+
+        def same_key(stored: dict) -> bool:
+            if at_least is None:
+                return stored == key
+            return ({k: v for k, v in stored.items() if k != at_least} == {k: v for k, v in key.items() if k != at_least}
+                    and stored.get(at_least, -1) >= key[at_least])
+        if record is not None and same_key(record["key"]) and self.digests(list(record["inputs"])) == record["inputs"] \
                 and self.digests(list(record["files"])) == record["files"] and set(record["inputs"]) == set(inputs):
             return record
         missing = [n for n in inputs if not self.path(n).is_file()]

@@ -165,3 +165,17 @@ def test_a_run_of_another_game_is_refused(tmp_path, capsys):
     assert "holds a 'generals' run, not 'rps'" in capsys.readouterr().err
     assert os.listdir(tmp_path) == ["manifest.json"]
     assert isinstance(Run.open(RPSConfig, "rps", {"run_dir": str(tmp_path / "new")}).cfg, RPSConfig)
+
+
+def test_a_smaller_measurement_stage_never_replaces_a_larger_one(tmp_path):
+    run = Run.open(RPSConfig, "rps", {"run_dir": str(tmp_path)})
+    builds = []
+
+    def build(games):
+        builds.append(games)
+        return dict(files=[], games=games)
+    for games in (10, 5, 10, 20):
+        record = run.stage("measure", dict(games=games, seed=1), [], lambda: build(games), at_least="games")
+    assert builds == [10, 20] and record["games"] == 20
+    run.stage("measure", dict(games=5, seed=2), [], lambda: build(5), at_least="games")  # another seed: measured
+    assert builds == [10, 20, 5]
