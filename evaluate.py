@@ -446,16 +446,16 @@ def check_spec(spec: str) -> Path:
 
 def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str = "fp32") -> AgentFactory:
     """(n_envs, seats) -> Agent for an agent spec (see the module docstring); ``seed`` seeds the
-    random mover and Random-Ens, ``precision`` the networks' passes. Checkpoints are loaded once, here."""
+    random mover and Random-Ens, ``precision`` the networks' passes. Checkpoints are loaded once, here.
+    ``.channels`` of the factory: the planes its networks read (0 for a scripted agent)."""
     greedy = spec.startswith("greedy:")
     spec = spec.removeprefix("greedy:")
-    if spec == "flobot":
-        return flobot.FloBotAgent
-    if spec == "idle":
-        return flobot.IdleAgent
-    if spec == "random":
-        return lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)
-    if spec.startswith("random-ens:"):
+    scripted = {"flobot": lambda n, seats: flobot.FloBotAgent(n, seats),
+                "idle": lambda n, seats: flobot.IdleAgent(n, seats),
+                "random": lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)}
+    if spec in scripted:
+        make, nets = scripted[spec], []
+    elif spec.startswith("random-ens:"):
         bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
                                  device, precision)
         make, nets = (lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed)), bank.nets
@@ -470,7 +470,7 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
             make, nets = (lambda n, seats: ppo.PolicyAgent(net, n, seats, device, greedy, precision)), [net]
         else:
             raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
-    make.channels = max(n.kwargs["in_channels"] for n in nets)  # the planes its networks read
+    make.channels = max((n.kwargs["in_channels"] for n in nets), default=0)  # the planes its networks read
     return make
 
 
@@ -563,9 +563,9 @@ def maps(n: int, seed: int, first: int, max_ticks: int, preset: str | None = Non
                                     memory=memory, **extra)
 
 
-def needs_memory(*factories) -> bool:
-    """Whether any agent reads more planes than the classic ones."""
-    return any(getattr(f, "channels", 0) > generals_env.N_CHANNELS for f in factories)
+def needs_memory(*channels: int) -> bool:
+    """Whether a network reading this many planes needs the memory planes beside the classic ones."""
+    return max(channels, default=0) > generals_env.N_CHANNELS
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -601,7 +601,7 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     bar = tqdm(total=games, desc=desc, disable=not progress, leave=False)
     for first in range(0, games, batch):
         n = min(batch, games - first)
-        env = maps(n, seed, first, max_ticks, preset, memory=needs_memory(make_a, make_b))
+        env = maps(n, seed, first, max_ticks, preset, memory=needs_memory(make_a.channels, make_b.channels))
         seat_a = (first + np.arange(n)) % 2
         agent_a, agent_b = make_a(n, seat_a[:, None]), make_b(n, (1 - seat_a)[:, None])
         frames = GifRecorder(env, a, b, agent_a) if gif is not None and first == 0 else None
@@ -667,7 +667,7 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         raise ValueError(f"--games must be at least 1, got {games}")
     net, _ = ppo.load_checkpoint(check_spec(checkpoint), expected_class="ConvPolicy", device=device)
     net.eval()
-    memory = net.kwargs["in_channels"] > generals_env.N_CHANNELS
+    memory = needs_memory(net.kwargs["in_channels"])
     counts = dict(samples=0, correct=0, moves=0, correct_moves=0)
 
     @torch.no_grad()
@@ -711,7 +711,7 @@ def land_shares(spec: str, games: int, seed: int, max_ticks: int = 400, device: 
 
     for first in range(0, games, batch):
         n = min(batch, games - first)
-        play(maps(n, seed, first, max_ticks, memory=needs_memory(make)), [make(n, 0), make(n, 1)], on_step=count)
+        play(maps(n, seed, first, max_ticks, memory=needs_memory(make.channels)), [make(n, 0), make(n, 1)], on_step=count)
     return {name: float(total / land_ticks[0]) for name, total in totals.items()}
 
 
@@ -722,7 +722,7 @@ def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_tick
     rng = np.random.default_rng(seed)
     take_at = rng.integers(20, 150, size=n_states)
     bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in sub_policies])
-    memory = max(net.kwargs["in_channels"] for net in bank.nets) > generals_env.N_CHANNELS
+    memory = needs_memory(*(net.kwargs["in_channels"] for net in bank.nets))
     env = generals_env.GeneralsEnv(n_states, max_ticks=min(max_ticks, int(take_at.max()) + 1), seed=seed,
                                    autoreset=False, memory=memory)
     probes = np.zeros((n_states, env.n_channels, env.height, env.width), dtype=generals_env.OBS_DTYPE)

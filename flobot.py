@@ -20,8 +20,8 @@ Contents
 * ``FloBotAgent``, ``RandomAgent``, ``IdleAgent``: batched agents for ``generals_env``
   speaking the project's agent API (``ppo.Agent``: ``act(env, obs, action_mask, active)``),
   see their docstrings.
-* A CLI: ``python flobot.py --games N --opponent {flobot,random,idle}`` and
-  ``python flobot.py bench``.
+* ``python flobot.py bench`` (FloBot updates per second); games against any opponent are
+  ``python evaluate.py match flobot OPPONENT``.
 """
 from __future__ import annotations
 
