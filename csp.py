@@ -188,8 +188,9 @@ def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int,
 # What each stage's result depends on (beyond the files it reads, which the manifest checks by digest).
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "bc_epochs", "bc_lr", "bc_value_coef",
-                           "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs", "precision")
-PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef")
+                           "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
+PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef",
+                          "anneal_lr", "gae_lambda", "kl_coef", "shaping", "ppo_seed")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
@@ -247,18 +248,22 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
                           region: str | None = None) -> dict:
     """PPO from the weights of checkpoint ``start``, saved as ``name``: self-play in both seats when
     ``opponent`` (an agent factory) is None, else seat 0 against it; the paper's reward, plus the
-    achievement bonus for ``region``."""
+    achievement bonus for ``region`` and the potential-based shaping of --shaping; with
+    --kl-coef, kept near the FloBot imitator (bc.pt)."""
     cfg = run.cfg
     net = ppo.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
-    iterations = cfg.budget("iterations")
+    iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.update_epochs, lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma,
+                            update_epochs=cfg.update_epochs, lr=cfg.lr, anneal_lr=cfg.anneal_lr,
+                            ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, kl_coef=cfg.kl_coef,
                             precision=cfg.precision)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
-    reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0)
+    reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,
+                                        shaping=cfg.shaping, gamma=cfg.gamma)
     started = time.perf_counter()
     history = ppo.train(env, net, ppo_cfg, learner_seats=seats, opponents=opponents, reward_fn=reward_fn,
+                        reference=load(run, "bc.pt") if cfg.kl_coef else None,
                         log_path=run.path(f"logs/{Path(name).stem}.csv"), desc=desc, progress=cfg.progress)
     return save_stage(run, name, net.cpu(), dict(
         config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed, iterations=iterations,
@@ -283,8 +288,8 @@ def warm_start(run: Run) -> dict:
                for name, label in (("flobot", "FloBot"), ("random", "random mover"))}
     # how well it imitates on FloBot-vs-FloBot games of maps it never trained on (seed + 1000)
     games = max(2, cfg.eval_games // 5)
-    imitation = run.stage("bc imitation", dict(games=games, seed=cfg.seed + 1000, max_ticks=cfg.max_ticks,
-                                               precision=cfg.precision), ["bc.pt"], lambda: dict(
+    imitation = run.stage("bc imitation", dict(games=games, seed=cfg.seed + 1000, max_ticks=cfg.max_ticks),
+                          ["bc.pt"], lambda: dict(
         files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.seed + 1000, cfg.max_ticks,
                                                     cfg.device, precision=cfg.precision)), at_least="games")
     print(f"  bc imitates FloBot on unseen maps: {imitation['accuracy']:.1%} of {imitation['samples']} states, "
@@ -298,22 +303,46 @@ def counter_self_play(run: Run) -> list[dict]:
     """Algorithm 1, lines 1-9: the achievement-seeded sub-policy csp_0, then each generation from
     the BC weights (re-initialised), trained only against the frozen previous generation."""
     cfg, key = run.cfg, stage_key(run.cfg, PPO_FIELDS)
-    run.stage("csp_0", key, ["bc.pt"], lambda: train_generals_policy(
-        run, "csp_0.pt", "bc.pt", cfg.seed, "csp_0: self-play + top-half achievement", region="top"))
-    chain = []
-    for i in range(1, cfg.n_subpolicies + 1):
+    if cfg.seed_policy:
+        run.stage("csp_0", dict(seed_policy=ppo.file_digest(checked_seed_policy(run))), ["bc.pt"],
+                  lambda: copy_file(cfg.seed_policy, run.path("csp_0.pt")))
+    else:
+        run.stage("csp_0", key, ["bc.pt"], lambda: train_generals_policy(
+            run, "csp_0.pt", "bc.pt", cfg.seed, "csp_0: self-play + top-half achievement", region="top"))
+    chain, last = [], 1 if cfg.until == "csp_1" else cfg.n_subpolicies
+    for i in range(1, last + 1):
         previous = f"csp_{i - 1}.pt"
         run.stage(f"csp_{i}", key, ["bc.pt", previous], lambda: train_generals_policy(
             run, f"csp_{i}.pt", "bc.pt", cfg.seed + i, f"csp_{i} vs csp_{i - 1}",
             opponent=frozen(load(run, previous), cfg)))
         # where the generation started (the BC weights) against the same opponent on the same maps,
-        # so the chain table shows what training gained beside what the restart gave away
+        # so the chain table shows what training gained beside what the restart gave away; and
+        # against FloBot, which no generation trains against
         chain.append(dict(
             generation=i, vs_predecessor=run.evaluate(f"csp_{i} vs csp_{i - 1}", f"csp_{i}.pt", previous,
                                                       cfg.eval_games, cfg.seed + 1),
-            start_vs_predecessor=run.evaluate(f"bc vs csp_{i - 1}", "bc.pt", previous, cfg.eval_games, cfg.seed + 1)))
-    run.set_members(bc="bc.pt", sub_policies=[f"csp_{i}.pt" for i in range(cfg.n_subpolicies + 1)])
+            start_vs_predecessor=run.evaluate(f"bc vs csp_{i - 1}", "bc.pt", previous, cfg.eval_games, cfg.seed + 1),
+            vs_flobot=run.evaluate(f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.seed + 1)))
+    run.set_members(bc="bc.pt", sub_policies=[f"csp_{i}.pt" for i in range(last + 1)])
     return chain
+
+
+def copy_file(source: str, target: Path) -> dict:
+    """The same bytes (so evaluations cached by digest still apply); no training here."""
+    data = Path(source).read_bytes()
+    ppo.atomic_write(target, lambda f: f.write(data))
+    return dict(files=[target.name], copied_from=str(source), seconds=0.0, samples=0)
+
+
+def checked_seed_policy(run: Run) -> str:
+    """--seed-policy, once it is known to be a ConvPolicy of the clone's shape."""
+    path, clone = run.cfg.seed_policy, load(run, "bc.pt")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"--seed-policy {path}: no such file")
+    seed_net = ppo.load_checkpoint(path, "ConvPolicy")[0]
+    if {k: v.shape for k, v in seed_net.state_dict().items()} != {k: v.shape for k, v in clone.state_dict().items()}:
+        raise ValueError(f"--seed-policy {path} is not a network of the shape of {run.path('bc.pt')}")
+    return path
 
 
 HELD_OUT = {"expand_left": "left", "expand_right": "right", "expand_more": "all"}
@@ -331,8 +360,7 @@ def held_out_agents(run: Run) -> dict:
     land = {}
     for name in [*HELD_OUT, "bc"]:
         file = "bc.pt" if name == "bc" else f"heldout_{name}.pt"
-        record = run.stage(f"land {name}", dict(games=cfg.eval_games, max_ticks=cfg.max_ticks,
-                                                precision=cfg.precision), [file],
+        record = run.stage(f"land {name}", dict(games=cfg.eval_games, max_ticks=cfg.max_ticks), [file],
                            lambda: dict(files=[], shares=evaluate.land_shares(
                                str(run.path(file)), cfg.eval_games, cfg.seed + 1, cfg.max_ticks, cfg.device,
                                precision=cfg.precision)))
@@ -414,7 +442,7 @@ def run_generals(run: Run) -> None:
     for stage, section, run_stage in (("bc", "bc", warm_start), ("csp", "chain", counter_self_play),
                                       ("heldout", "heldout_land", held_out_agents), ("table3", "table3", table3)):
         results[section] = run_stage(run)
-        if run.cfg.until == stage:
+        if run.cfg.until == stage or (stage == "csp" and run.cfg.until == "csp_1"):
             break
     else:
         self_play_baseline(run)

@@ -116,19 +116,34 @@ class GeneralsConfig(StageFlags):
     observation: str = option("classic", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
                                          "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
                               choices=["classic", "memory"])
-    precision: str = option("fp32", "fp32, or bf16 autocast for every network pass (about 2x faster on CPUs with "
-                                    "AMX / AVX-512 bf16; falls back to fp32 elsewhere)", "training",
-                            choices=list(ppo.PRECISIONS))
+    precision: str = option("auto", "bf16 autocast for every network pass (about 2x faster on CPUs with AMX / "
+                                    "AVX-512 bf16; falls back to fp32 elsewhere), or fp32; auto: bf16 where native. "
+                                    "How a command runs, like --device: each stage records what it used", "run",
+                            choices=["auto", *ppo.PRECISIONS])
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
     iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
     update_epochs: int = option(2, "PPO passes over each rollout (on a CPU, 2 run at 1.7x the samples/s of 4)",
                                 "training", minimum=1)
-    lr: float = option(3e-4, "PPO Adam learning rate, annealed linearly", "training", above=0)
+    lr: float = option(3e-4, "PPO Adam learning rate", "training", above=0)
+    anneal_lr: bool = option(True, "anneal PPO's learning rate linearly to 0 over each policy's iterations "
+                                   "(--no-anneal-lr: constant)", "training")
     ent_coef: float = option(0.003, "PPO entropy bonus", "training")
+    gae_lambda: float = option(0.95, "PPO's GAE lambda", "training", minimum=0, maximum=1)
+    kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
+                                 "that keeps the clone's skills (0: off)", "training", minimum=0)
+    shaping: float = option(0.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "
+                                 "city balance (GeneralsReward; the optimal policy is unchanged; 0: off)",
+                            "training", minimum=0)
+    ppo_seed: int = option(0, "added to every PPO stage's seed (the demonstrations and the clone keep --seed, "
+                              "the evaluation maps too): repeats of the same training on other seeds", "training",
+                           minimum=0)
     n_subpolicies: int = option(6, "CSP generations after the seed sub-policy (the paper: 6)", "training",
                                 minimum=3, why="Table 3 uses sub-policies 1-3")
     achievement_coef: float = option(0.1, "achievement bonus per tile gained in the rewarded area", "training")
+    seed_policy: str = option("", "take csp_0 from this checkpoint instead of training it, so that every arm of an "
+                                  "ablation of the later generations meets the same csp_0 (default: trained)",
+                              "training")
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
     selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training",
                                        minimum=0, maximum=1)
@@ -140,8 +155,9 @@ class GeneralsConfig(StageFlags):
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp")
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
     eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp")
-    until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only)", "run",
-                        choices=["bc", "csp", "heldout", "table3", "all"])
+    until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "
+                               "csp_1: csp_0 and one generation against it, a PPO ablation)", "run",
+                        choices=["bc", "csp_1", "csp", "heldout", "table3", "all"])
     eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation", minimum=2)
     hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation", minimum=2)
     probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures", minimum=2)
@@ -161,7 +177,8 @@ class GeneralsConfig(StageFlags):
 CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
 # Flags that say how and where a command runs, or how many games an evaluation plays (a smaller
 # evaluation never replaces a larger one), not what the run is: never compared with the manifest.
-RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "eval_only", "until", "eval_games",
+RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "precision", "eval_only", "until",
+                  "eval_games",
                   "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
 
 
@@ -240,8 +257,6 @@ class Run:
         if given.get("quick") and "run_dir" not in given:
             preset["run_dir"] = f"runs/quick/{game}"
         asked = {**preset, **given}  # --quick's budgets count as asked for
-        if asked.get("precision") == "bf16":  # what will run: fp32 where the device has no bf16 units
-            asked["precision"] = ppo.resolve_precision("bf16", ppo.check_device(asked.get("device", "cpu")))
         run_dir = Path(asked.get("run_dir", config_cls.run_dir))
         recorded = {}
         if (run_dir / "manifest.json").exists():
@@ -256,6 +271,8 @@ class Run:
         values.update(asked)
         cfg = config_cls(**values)
         validate(cfg)
+        if hasattr(cfg, "precision"):  # what will run: auto, or bf16 where the device has no bf16 units
+            cfg.precision = ppo.resolve_precision(cfg.precision, cfg.device)
         torch.set_num_threads(cfg.threads)
         return cls(cfg, game)
 
@@ -294,6 +311,8 @@ class Run:
         facts = build()
         files = facts.pop("files")
         record = dict(key=key, inputs=self.digests(sorted(set(inputs))), files=self.digests(files), **facts)
+        if hasattr(self.cfg, "precision"):  # how it ran (not what it is: not in the key)
+            record["precision"] = self.cfg.precision
         self.manifest["stages"][name] = record
         self.save()
         return record
@@ -332,14 +351,14 @@ class Run:
             inputs.update({str(p.relative_to(self.dir) if p.is_relative_to(self.dir) else p): ppo.file_digest(p)
                            for p in spec_files(spec)})
         settings = dict(a=a, b=b, inputs=inputs, seed=seed, max_ticks=self.cfg.max_ticks,
-                        step_penalty=self.cfg.step_penalty, precision=self.cfg.precision)
+                        step_penalty=self.cfg.step_penalty)
         stored = self.evaluations.get(name)
         if stored is not None and {k: stored.get(k) for k in settings} == settings and stored["games"] >= games:
             return stored
         result = match(*resolved, games=games, seed=seed, max_ticks=self.cfg.max_ticks,
                        step_penalty=self.cfg.step_penalty, device=self.cfg.device,
                        progress=self.cfg.progress, desc=desc or name, precision=self.cfg.precision)
-        self.evaluations[name] = {**settings, **result}
+        self.evaluations[name] = {**settings, **result, "precision": self.cfg.precision}
         write_json(self.evaluations_path, self.evaluations)
         print(f"  {name}: {describe(result)}")
         return self.evaluations[name]
@@ -492,14 +511,20 @@ def region_mask(region: str, height: int, width: int) -> np.ndarray:
 class GeneralsReward:
     """The paper's reward (+1 win, -1 loss, -step_penalty on every tick that ends no game),
     plus, with ``region``, an achievement bonus of ``coef`` per own tile gained in that region
-    (and -coef per tile lost there): shaping on the land held there, paid as it changes.
+    (and -coef per tile lost there): shaping on the land held there, paid as it changes;
+    plus, with ``shaping`` > 0, potential-based shaping ``shaping * (gamma Phi(s') - Phi(s))``
+    with Phi(s') = 0 once the game has ended, which leaves the optimal policy unchanged (Ng,
+    Harada and Russell 1999); Phi is ``potential``.
 
     Called by ppo.train as reward_fn(env, reward, terminated, truncated, info) -> (n_envs, n_players).
     """
 
-    def __init__(self, step_penalty: float, region: str | None = None, coef: float = 0.0):
+    def __init__(self, step_penalty: float, region: str | None = None, coef: float = 0.0,
+                 shaping: float = 0.0, gamma: float = 0.995):
         self.step_penalty, self.region, self.coef = step_penalty, region, coef
+        self.shaping, self.gamma = shaping, gamma
         self.previous = None  # (n_envs, n_players) land in the region after the last step
+        self.previous_potential = None  # (n_envs, n_players) Phi after the last step; None: game starts
 
     def land_in_region(self, env) -> np.ndarray:
         area = region_mask(self.region, env.height, env.width)
@@ -507,14 +532,39 @@ class GeneralsReward:
 
     def __call__(self, env, reward, terminated, truncated, info) -> np.ndarray:
         shaped = np.where(terminated[:, None], reward, reward - self.step_penalty).astype(np.float32)
+        ended = terminated | truncated  # those slots already hold a new game: nothing carries across games
+        if self.shaping:
+            phi = potential(env)
+            # every game starts symmetric (one general each, army 1, no cities): Phi(s_0) = 0
+            before = np.zeros_like(phi) if self.previous_potential is None else self.previous_potential
+            after = np.where(ended[:, None], 0.0, self.gamma * phi)
+            shaped += (self.shaping * (after - before)).astype(np.float32)
+            self.previous_potential = phi  # of the new game's first state where a game ended
         if self.region is None:
             return shaped
         land = self.land_in_region(env)
         if self.previous is not None:
-            ended = terminated | truncated  # those slots already hold a new game: no bonus across games
             shaped += np.where(ended[:, None], 0.0, self.coef * (land - self.previous)).astype(np.float32)
         self.previous = land
         return shaped
+
+
+def potential(env) -> np.ndarray:
+    """Phi for a 1v1 position, (n_envs, 2), antisymmetric (Phi_1 = -Phi_0), in [-1, 1]:
+    0.3 clip(log(army ratio) / log 1.6, -1, 1) + 0.3 clip(log(land ratio) / log 1.3, -1, 1)
+    + 0.4 (own cities - enemy cities) / cities on the map (Straka and Schmid 2025). It reads the
+    true state, which a reward may: the policy still sees only its observation."""
+    if env.n_players != 2:
+        raise ValueError(f"potential-based shaping is defined for 1v1 games, not {env.n_players} players")
+    owner, army, city = env.owner, env.army, env.kind == generals_env.CITY
+    mine, theirs = owner == 0, owner == 1
+    total = lambda x: x.sum(axis=(1, 2)).astype(np.float64)  # noqa: E731
+    log_ratio = lambda a, b: np.log(np.maximum(a, 1.0) / np.maximum(b, 1.0))  # noqa: E731
+    army_term = np.clip(log_ratio(total(army * mine), total(army * theirs)) / np.log(1.6), -1, 1)
+    land_term = np.clip(log_ratio(total(mine), total(theirs)) / np.log(1.3), -1, 1)
+    city_term = (total(city & mine) - total(city & theirs)) / np.maximum(total(city), 1.0)
+    phi0 = 0.3 * army_term + 0.3 * land_term + 0.4 * city_term
+    return np.stack([phi0, -phi0], axis=1)
 
 
 # =========================================================================== the game loop
@@ -828,8 +878,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub.add_argument("--json", action="store_true", help="print one JSON object")
         sub.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     for sub in (m, i):
-        sub.add_argument("--precision", default="fp32", choices=ppo.PRECISIONS,
-                         help="the networks' passes: fp32, or bf16 autocast (default: fp32)")
+        sub.add_argument("--precision", default="fp32", choices=["auto", *ppo.PRECISIONS],
+                         help="the networks' passes: fp32, bf16 autocast, or auto (bf16 where the device has "
+                              "native bf16 units) (default: fp32)")
         sub.add_argument("--seed", type=int, default=0, help="seeds the maps and the agents (default: 0)")
         sub.add_argument("--max-ticks", type=int, default=400, help="tick cap; a game still running is a draw "
                                                                     "(default: 400)")

@@ -116,7 +116,7 @@ class HASPEnv:
 
 
 HASP_FIELDS = ("seed", "max_ticks", "step_penalty", "gamma", "n_envs", "n_steps", "lr", "hasp_iterations",
-               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "precision", "observation")
+               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "observation")
 
 
 def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
@@ -181,7 +181,7 @@ def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
                               cfg.step_penalty, cfg.device, gif=run.path("hasp_vs_flobot.gif"), precision=cfg.precision)
         outcome = "won" if game["wins"] else "drew" if game["draws"] else "lost"
         return dict(files=["hasp_vs_flobot.gif"], outcome=outcome)
-    key = dict(seed=cfg.seed, gif_ticks=cfg.gif_ticks, max_ticks=cfg.max_ticks, precision=cfg.precision)
+    key = dict(seed=cfg.seed, gif_ticks=cfg.gif_ticks, max_ticks=cfg.max_ticks)
     return run.stage("gif", key, [hasp_file, *subs], build)
 
 

@@ -3,6 +3,7 @@
     python plots.py --game rps        # after csp.py and hasp.py --game rps
     python plots.py --game generals   # after csp.py and hasp.py --game generals
     python plots.py                   # both games in turn, RPS first
+    python plots.py ablation DIR      # a PPO ablation: DIR/<arm>_s<seed>/ from csp.py --until csp_1
 
 This script plays no game and runs no network: it reads the run directory's ``results.json``,
 ``manifest.json``, ``logs/*.csv`` and ``tsne_inputs.npz`` and writes
@@ -12,7 +13,9 @@ This script plays no game and runs no network: it reads the run directory's ``re
   the Nash mixture was solved on);
 - generals: ``tables.md`` (the warm start, the CSP chain, Tables 3, 4 and 5, the win rates
   against FloBot, the FloBot budget curve when ``evaluate.py curve`` measured it, and each
-  stage's training time), ``tsne.png``, ``learning_curves.png`` and ``flobot_budget.png``.
+  stage's training time), ``tsne.png``, ``learning_curves.png`` and ``flobot_budget.png``;
+- an ablation directory: ``tables.md`` (one row per arm, mean +- sd over its seeds) and
+  ``curves.png`` (csp_1's training curves, the seeds' range shaded).
 
 Sub-policies are named as their files everywhere: RPS tables number them 1..n as the paper
 does (sub-policy k = ``csp_{k-1}.pt``), generals tables and figures call them ``csp_i``.
@@ -211,7 +214,9 @@ def phase1_tables(csp: dict) -> list[str]:
     chain_table = markdown_table(["generation"] + [f"csp_{g['generation']}" for g in chain], [
         ["score % vs its predecessor (95% CI)"] + [score(g["vs_predecessor"]) for g in chain],
         ["W / D / L"] + [wdl(g["vs_predecessor"]) for g in chain],
-        ["its start (BC) vs the same opponent"] + [score(g["start_vs_predecessor"]) for g in chain]])
+        ["its start (BC) vs the same opponent"] + [score(g["start_vs_predecessor"]) for g in chain]]
+        + ([["score % vs FloBot (never trained against)"] + [score(g["vs_flobot"]) for g in chain]]
+           if all("vs_flobot" in g for g in chain) else []))
     land = markdown_table(["agent", "left", "right", "top", "bottom"], [
         [name] + [f"{100 * shares[half]:.1f}%" for half in ("left", "right", "top", "bottom")]
         for name, shares in csp["heldout_land"].items()])
@@ -375,7 +380,117 @@ def run_generals(run: Run) -> None:
     print(f"wrote {written} in {run.dir}")
 
 
+# =========================================================================== PPO ablations
+
+def read_ablation(root: Path) -> dict[str, list[dict]]:
+    """The runs of an ablation directory, by arm: each subdirectory ``<arm>_s<k>`` is one
+    ``csp.py --until csp_1 --ppo-seed k`` run (csp_0, then csp_1 against the frozen csp_0)."""
+    arms: dict[str, list[dict]] = {}
+    for d in sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()):
+        arm, sep, seed = d.name.rpartition("_s")
+        results = evaluate.read_json(d / "results.json", "results file") if (d / "results.json").is_file() else {}
+        chain = results.get("csp", {}).get("chain")
+        if not sep or not seed.isdigit() or not chain or not (d / "logs/csp_1.csv").is_file():
+            continue  # not an ablation run, or not finished
+        manifest = evaluate.read_json(d / "manifest.json", "run manifest")
+        arms.setdefault(arm, []).append(dict(seed=int(seed), config=manifest["config"], generation=chain[0],
+                                             log=read_log(d / "logs/csp_1.csv"),
+                                             seconds=manifest["stages"]["csp_1"]["seconds"]))
+    if not arms:
+        raise FileNotFoundError(f"{root} holds no finished ablation run (<arm>_s<seed>/ from csp.py --until csp_1)")
+    return arms
+
+
+def mean_sd(values: list[float], digits: int = 1, scale: float = 100.0) -> str:
+    v = scale * np.array(values, dtype=np.float64)
+    return f"{v.mean():.{digits}f}" + (f" +- {v.std(ddof=1):.{digits}f}" if len(v) > 1 else "")
+
+
+def last_mean(values: np.ndarray, n: int = 10) -> float:
+    """Mean of the finite values among the last ``n`` (NaN: iterations in which no game ended)."""
+    tail = values[-n:][np.isfinite(values[-n:])]
+    return float(tail.mean()) if tail.size else float("nan")
+
+
+def ablation_table(arms: dict[str, list[dict]]) -> str:
+    """One row per arm: the flags that tell it apart, csp_1's score against csp_0 per seed and
+    its mean +- sd over seeds, where it started (BC against csp_0), its score against FloBot,
+    the training score and critic quality of its last 10 iterations, and its speed."""
+    configs = [r["config"] for runs in arms.values() for r in runs]
+    varying = [k for k in configs[0] if k != "ppo_seed" and len({repr(c.get(k)) for c in configs}) > 1]
+    rows = []
+    for arm, runs in arms.items():
+        runs = sorted(runs, key=lambda r: r["seed"])
+        g = [r["generation"] for r in runs]
+        flo = [x["vs_flobot"]["score"] for x in g if "vs_flobot" in x]
+        rows.append([arm, ", ".join(f"{k}={runs[0]['config'].get(k)}" for k in varying) or "-", len(runs),
+                     " / ".join(f"{100 * x['vs_predecessor']['score']:.1f}" for x in g),
+                     mean_sd([x["vs_predecessor"]["score"] for x in g]),
+                     mean_sd([x["start_vs_predecessor"]["score"] for x in g]),
+                     mean_sd(flo) if len(flo) == len(g) else "-",
+                     mean_sd([last_mean(r["log"]["win_rate"]) for r in runs]),
+                     mean_sd([last_mean(r["log"]["explained_var"]) for r in runs], 2, 1.0),
+                     f"{np.median(np.concatenate([r['log']['samples_per_s'][1:] for r in runs])):,.0f}",
+                     f"{np.mean([r['seconds'] for r in runs]) / 60:.1f}"])
+    games = g[0]["vs_predecessor"]["games"]
+    return markdown_table(
+        ["arm", "flags", "seeds", f"csp_1 vs csp_0, score % per seed ({games} games)", "mean +- sd",
+         "BC vs csp_0", "csp_1 vs FloBot", "training score, last 10 it.", "critic expl. var, last 10 it.",
+         "samples/s", "csp_1 minutes"], rows)
+
+
+def plot_ablation(path: Path, arms: dict[str, list[dict]]) -> None:
+    """csp_1's training score against the frozen csp_0 and its critic's explained variance per
+    iteration: the mean over seeds of each arm (moving average over 5), the seeds' range shaded."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for arm, runs in arms.items():
+        n = min(len(r["log"]["samples"]) for r in runs)
+        x = runs[0]["log"]["samples"][:n]
+        for ax, key, scale in ((axes[0], "win_rate", 100), (axes[1], "explained_var", 1)):
+            ys = np.array([scale * smooth(r["log"][key][:n]) for r in runs])
+            line, = ax.plot(x, ys.mean(axis=0), label=f"{arm} ({len(runs)} seeds)")
+            ax.fill_between(x, ys.min(axis=0), ys.max(axis=0), color=line.get_color(), alpha=0.15)
+    axes[0].set_ylabel("csp_1's score in training games vs csp_0, %")
+    axes[0].axhline(50, color="grey", linewidth=0.8, linestyle=":")
+    axes[1].set_ylabel("critic's explained variance")
+    for ax in axes:
+        ax.set_xlabel("PPO training samples")
+        ax.xaxis.set_major_formatter(EngFormatter())
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("PPO levers: csp_1 trained from BC against the frozen csp_0 (mean over seeds, range shaded)",
+                 fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+
+
+def run_ablation(root: Path) -> None:
+    arms = read_ablation(root)
+    text = "\n\n".join([
+        "### PPO levers: one generation trained from BC against a frozen opponent",
+        "Each run: `csp.py --until csp_1 --ppo-seed k` from the same FloBot imitator; csp_0 is the "
+        "achievement-seeded sub-policy, csp_1 is trained only against the frozen csp_0. Scores = (wins + "
+        "draws/2) / games on the same evaluation maps (seed + 1) for every run, seats alternated; mean +- sd "
+        "over training seeds.", ablation_table(arms)]) + "\n"
+    ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+    plot_ablation(root / "curves.png", arms)
+    print(text)
+    print(f"wrote tables.md and curves.png in {root}")
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["ablation"]:
+        if len(argv) != 2 or not Path(argv[1]).is_dir():
+            print("usage: python plots.py ablation DIR  (DIR holds <arm>_s<seed>/ runs of csp.py --until csp_1)",
+                  file=sys.stderr)
+            return 2
+        try:
+            run_ablation(Path(argv[1]))
+        except (FileNotFoundError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        return 0
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.")
 
 

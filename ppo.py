@@ -218,6 +218,11 @@ def entropy(log_probs: torch.Tensor) -> torch.Tensor:
     return -(log_probs.exp() * log_probs).sum(dim=-1)
 
 
+def kl_divergence(log_p: torch.Tensor, log_q: torch.Tensor) -> torch.Tensor:
+    """(B, A), (B, A) log-probabilities -> (B,) KL(p || q) in nats (masked actions add 0)."""
+    return (log_p.exp() * (log_p - log_q)).sum(dim=-1)
+
+
 # --------------------------------------------------------------------------- precision
 
 PRECISIONS = ("fp32", "bf16")
@@ -233,10 +238,13 @@ def bf16_is_native(device: str | torch.device) -> bool:
 
 
 def resolve_precision(precision: str, device: str | torch.device) -> str:
-    """``precision`` if the device runs it natively; bf16 without native support falls back to fp32
-    with a one-line notice (emulated bf16 is slower than fp32)."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    """The precision to run: ``auto`` is bf16 where the device runs it natively, else fp32; bf16
+    without native support falls back to fp32 with a one-line notice (emulated bf16 is several
+    times slower than fp32)."""
+    if precision not in (*PRECISIONS, "auto"):
+        raise ValueError(f"--precision must be one of auto, {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if bf16_is_native(device) else "fp32"
     if precision == "bf16" and not bf16_is_native(device):
         print(f"note: {device} has no native bf16 units; using fp32", file=sys.stderr)
         return "fp32"
@@ -424,6 +432,8 @@ class PPOConfig:
     n_steps: int = field(default=16, metadata={"help": "steps per env per rollout"})
     lr: float = field(default=2.5e-4, metadata={"help": "Adam learning rate"})
     anneal_lr: bool = field(default=True, metadata={"help": "linearly anneal the learning rate to 0"})
+    kl_coef: float = field(default=0.0, metadata={"help": "weight of KL(policy || reference policy), with "
+                                                           "train(reference=...)"})
     gamma: float = field(default=0.99, metadata={"help": "discount"})
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     n_minibatches: int = field(default=4, metadata={"help": "minibatches per epoch"})
@@ -465,7 +475,8 @@ RewardFn = Callable[[object, np.ndarray, np.ndarray, np.ndarray, dict], np.ndarr
 
 def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0,),
           opponents: Sequence[Agent] = (), reward_fn: RewardFn | None = None,
-          log_path: str | Path | None = None, desc: str = "ppo", progress: bool = True) -> list[dict]:
+          reference: nn.Module | None = None, log_path: str | Path | None = None, desc: str = "ppo",
+          progress: bool = True) -> list[dict]:
     """Train ``net`` in place with PPO and return one metrics dict per iteration.
 
     The learner plays ``learner_seats`` (both seats = self-play; every seat's trajectory is
@@ -474,6 +485,9 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     ``reward_fn(env, reward, terminated, truncated, info) -> reward`` reshapes the
     (n_envs, n_players) reward the learner trains on (achievement bonuses, per-tick
     penalty); win rates and returns in the metrics always use the env's own reward.
+    ``reference``: a frozen policy (e.g. the behavioural clone) that the loss keeps the learner
+    near, ``cfg.kl_coef * KL(policy || reference)`` per sample, so fine-tuning does not unlearn
+    what the reference knew; its log-probabilities are computed once per rollout step.
     ``log_path``: CSV of the metrics, rewritten atomically every iteration.
     """
     opponents, seats = list(opponents), list(learner_seats)
@@ -482,9 +496,13 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
             or any((agent.seat_array != agent.seat_array[0]).any() for agent in opponents)):
         raise ValueError(f"learner seats {seats} and opponent seats {opponent_seats} must cover "
                          f"each of the {env.n_players} seats exactly once, the same in every game")
+    if cfg.kl_coef and reference is None:
+        raise ValueError("kl_coef > 0 needs a reference policy: train(..., reference=net)")
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     net.to(device).train()
+    if reference is not None:
+        reference = reference.to(device).eval()
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
 
     n_envs, k = env.n_envs, len(seats)
@@ -500,6 +518,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     buf_mask = torch.zeros((cfg.n_steps, N, n_actions), dtype=torch.bool, device=device)
     buf_actions = torch.zeros((cfg.n_steps, N), dtype=torch.long, device=device)
     buf_logp, buf_rewards, buf_values, buf_ended = (torch.zeros((cfg.n_steps, N), device=device) for _ in range(4))
+    buf_ref_logp = torch.zeros((cfg.n_steps, N, n_actions), device=device) if cfg.kl_coef else None
 
     game_return = np.zeros((n_envs, k))  # running true return of each learner seat's current game
     history, progress_bar = [], tqdm(range(1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
@@ -519,6 +538,8 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                 logits, value = net(buf_obs[t])
                 log_probs = masked_log_probs(logits, buf_mask[t])
                 action = sample_actions(log_probs)
+                if buf_ref_logp is not None:
+                    buf_ref_logp[t] = masked_log_probs(reference(buf_obs[t])[0], buf_mask[t])
             buf_actions[t], buf_values[t] = action, value
             buf_logp[t] = log_probs.gather(1, action[:, None]).squeeze(1)
 
@@ -580,13 +601,17 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                     v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
                 ent = entropy(log_probs).mean()
                 loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+                if buf_ref_logp is not None:
+                    kl_ref = kl_divergence(log_probs, buf_ref_logp.flatten(0, 1)[mb]).mean()
+                    loss = loss + cfg.kl_coef * kl_ref
 
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
                 optimizer.step()
                 stats = dict(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=ent.item(),
-                             approx_kl=approx_kl.item())
+                             approx_kl=approx_kl.item(),
+                             kl_reference=kl_ref.item() if buf_ref_logp is not None else float("nan"))
             if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
                 break
 

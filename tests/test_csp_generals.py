@@ -50,6 +50,42 @@ def test_reward_is_the_papers_plus_the_achievement_change():
     assert ended.tolist() == [[1.0, -1.0]]                  # the game's end is not penalised
 
 
+def test_potential_is_the_army_land_and_city_balance():
+    env = ge.GeneralsEnv(1, height=4, width=4, seed=0)
+    kind, owner, army = two_player_board([[0, 0, -1, -1], [-1, -1, -1, -1], [-1, -1, -1, -1], [-1, -1, -1, 1]])
+    kind[0, 0], kind[3, 3], kind[0, 1], kind[2, 2] = GENERAL, GENERAL, ge.CITY, ge.CITY  # one city each side's
+    army[0, 0], army[0, 1], army[3, 3] = 14, 2, 10                                       # and one neutral
+    env.set_state(kind[None], owner[None], army[None], np.array([5]))
+    phi = evaluate.potential(env)
+    expected = (0.3 * min(1.0, np.log(16 / 10) / np.log(1.6)) + 0.3 * min(1.0, np.log(2) / np.log(1.3))
+                + 0.4 * (1 - 0) / 2)
+    assert np.allclose(phi, [[expected, -expected]])
+    with pytest.raises(ValueError, match="1v1"):
+        evaluate.potential(ge.GeneralsEnv(1, n_players=3, seed=0))
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_potential_shaping_sums_to_zero_over_every_game(gamma):
+    """gamma Phi(s') - Phi(s) with Phi = 0 at the end telescopes: each game's discounted sum of the
+    shaping is -Phi(s_0) = 0, so the shaped return equals the paper's return (Ng et al. 1999)."""
+    env = ge.GeneralsEnv(8, max_ticks=60, seed=3)
+    plain, shaped = evaluate.GeneralsReward(0.005), evaluate.GeneralsReward(0.005, shaping=1.0, gamma=gamma)
+    mover = ge.RandomLegalMover(seed=3)
+    obs, info = env.reset(seed=3)
+    discount, total, finished, nonzero = np.ones(8), np.zeros((8, 2)), [], 0
+    for _ in range(200):
+        obs, reward, terminated, truncated, info = env.step(mover(info["action_mask"]))
+        extra = shaped(env, reward, terminated, truncated, info) - plain(env, reward, terminated, truncated, info)
+        nonzero += int((np.abs(extra) > 1e-6).any())
+        total += discount[:, None] * extra
+        discount *= gamma
+        ended = terminated | truncated
+        finished += list(total[ended])
+        total[ended], discount[ended] = 0.0, 1.0
+    assert len(finished) >= 16 and nonzero > 100
+    assert np.allclose(finished, 0.0, atol=1e-4)
+
+
 def test_match_alternates_seats_and_counts_the_papers_reward():
     result = evaluate.match("idle", "idle", 6, seed=0, max_ticks=60)
     assert (result["wins"], result["draws"], result["losses"]) == (0, 6, 0)
@@ -208,3 +244,39 @@ def test_until_bc_stops_after_the_warm_start_and_its_evaluation(tmp_path):
     assert ppo.load_checkpoint(tmp_path / "bc.pt")[0].kwargs["in_channels"] == ge.N_MEMORY_CHANNELS
     assert plots.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 0
     assert "| FloBot | 8 |" in (tmp_path / "tables.md").read_text()
+
+
+def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_generals_run, tmp_path, capsys):
+    """--until csp_1 trains one generation; --seed-policy gives every arm the same csp_0; plots.py
+    ablation makes one row per arm over its seeds."""
+    import shutil
+    seed_policy = quick_generals_run / "csp_0.pt"
+    for arm, seed, flags in (("default", 0, []), ("default", 1, []), ("shaped", 0, ["--shaping", "1.0", "--kl-coef",
+                                                                                    "0.1", "--no-anneal-lr"])):
+        run_dir = tmp_path / f"{arm}_s{seed}"
+        run_dir.mkdir()
+        for name in ("bc.pt", "manifest.json"):
+            shutil.copy(quick_generals_run / name, run_dir / name)
+        assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--until",
+                         "csp_1", "--seed-policy", str(seed_policy), "--ppo-seed", str(seed), "--force", *flags]) == 0
+        assert sorted(p.name for p in run_dir.glob("*.pt")) == ["bc.pt", "csp_0.pt", "csp_1.pt"]
+        assert (run_dir / "csp_0.pt").read_bytes() == seed_policy.read_bytes()
+        chain = json.loads((run_dir / "results.json").read_text())["csp"]["chain"]
+        assert len(chain) == 1 and {"vs_predecessor", "start_vs_predecessor", "vs_flobot"} <= set(chain[0])
+    # the two default seeds trained differently; the KL arm logged its distance to the clone
+    weights = [ppo.load_checkpoint(tmp_path / f"default_s{s}/csp_1.pt")[0].state_dict() for s in (0, 1)]
+    assert any(not torch.equal(a, b) for a, b in zip(weights[0].values(), weights[1].values()))
+    assert "nan" not in (tmp_path / "shaped_s0/logs/csp_1.csv").read_text().splitlines()[-1].split(",")[8]
+    capsys.readouterr()
+    assert plots.main(["ablation", str(tmp_path)]) == 0
+    table = (tmp_path / "tables.md").read_text()
+    assert "| default | anneal_lr=True, kl_coef=0.0, shaping=0.0 | 2 |" in table
+    assert "| shaped | anneal_lr=False, kl_coef=0.1, shaping=1.0 | 1 |" in table
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    bad = tmp_path / "bad_s0"
+    bad.mkdir()
+    shutil.copy(quick_generals_run / "manifest.json", bad / "manifest.json")
+    shutil.copy(quick_generals_run / "bc.pt", bad / "bc.pt")
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(bad), "--until", "csp_1",
+                     "--seed-policy", str(tmp_path / "missing.pt"), "--force"]) == 1
+    assert "--seed-policy" in capsys.readouterr().err

@@ -83,6 +83,38 @@ def test_ppo_learns_to_beat_rock_only():
     assert [r["iteration"] for r in history] == list(range(1, 31))
 
 
+def test_kl_divergence_known_values_and_masked_actions():
+    p = torch.tensor([[0.5, 0.5, 0.0]])
+    q = torch.tensor([[0.25, 0.75, 0.0]])
+    mask = torch.tensor([[True, True, False]])
+    kl = ppo.kl_divergence(ppo.masked_log_probs(p.log(), mask), ppo.masked_log_probs(q.log(), mask))
+    assert torch.allclose(kl, torch.tensor([0.5 * np.log(2) + 0.5 * np.log(2 / 3)], dtype=torch.float32), atol=1e-6)
+    same = ppo.masked_log_probs(torch.randn(4, 5), torch.ones(4, 5, dtype=torch.bool))
+    assert torch.allclose(ppo.kl_divergence(same, same), torch.zeros(4), atol=1e-6)
+
+
+def test_kl_penalty_keeps_the_policy_near_its_reference():
+    """Against rock-only, plain PPO learns paper; a strong KL penalty towards a uniform reference
+    keeps the policy close to uniform."""
+    def trained(kl_coef):
+        torch.manual_seed(0)
+        net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+        reference = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+        for p in reference.parameters():
+            torch.nn.init.zeros_(p)  # logits 0: uniform
+        rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")), 128, 1)
+        cfg = ppo.PPOConfig(seed=0, iterations=30, n_steps=2, lr=3e-3, kl_coef=kl_coef)
+        history = ppo.train(rps_env.RPSEnv(128), net, cfg, opponents=[rock], reference=reference, progress=False)
+        return rps_env.win_rate(rps_env.network_table(net), rps_env.scripted_table("rock_only")), history
+    free, free_history = trained(0.0)
+    kept, kept_history = trained(10.0)
+    assert free > 0.95 and kept < 0.75
+    assert np.isnan(free_history[-1]["kl_reference"]) and kept_history[-1]["kl_reference"] < 0.1
+    with pytest.raises(ValueError, match="reference"):
+        ppo.train(rps_env.RPSEnv(4), ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS),
+                  ppo.PPOConfig(iterations=1, kl_coef=0.1), learner_seats=(0, 1), progress=False)
+
+
 def test_training_is_reproducible_and_logs_csv(tmp_path):
     def run():
         torch.manual_seed(3)
@@ -358,7 +390,7 @@ def test_bf16_falls_back_to_fp32_with_a_notice_without_native_units(monkeypatch,
     assert ppo.resolve_precision("bf16", "cpu") == "fp32"
     assert capsys.readouterr().err.count("\n") == 1
     assert ppo.resolve_precision("fp32", "cpu") == "fp32"
-    with pytest.raises(ValueError, match="--precision must be one of fp32, bf16"):
+    with pytest.raises(ValueError, match="--precision must be one of auto, fp32, bf16"):
         ppo.resolve_precision("fp16", "cpu")
 
 
