@@ -190,7 +190,7 @@ DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_pen
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "bc_epochs", "bc_lr", "bc_value_coef",
                            "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef",
-                          "anneal_lr", "gae_lambda", "kl_coef", "shaping", "ppo_seed")
+                          "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping", "ppo_seed")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
@@ -255,7 +255,8 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
                             update_epochs=cfg.update_epochs, lr=cfg.lr, anneal_lr=cfg.anneal_lr,
-                            ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, kl_coef=cfg.kl_coef,
+                            ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                            critic_warmup=cfg.critic_warmup, kl_coef=cfg.kl_coef,
                             precision=cfg.precision)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])

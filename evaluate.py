@@ -130,6 +130,8 @@ class GeneralsConfig(StageFlags):
                                    "(--no-anneal-lr: constant)", "training")
     ent_coef: float = option(0.003, "PPO entropy bonus", "training")
     gae_lambda: float = option(0.95, "PPO's GAE lambda", "training", minimum=0, maximum=1)
+    critic_warmup: int = option(0, "first PPO iterations of each policy that fit only the critic's own layers "
+                                   "(the cloned policy untouched)", "training", minimum=0)
     kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
                                  "that keeps the clone's skills (0: off)", "training", minimum=0)
     shaping: float = option(0.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "

@@ -432,6 +432,8 @@ class PPOConfig:
     n_steps: int = field(default=16, metadata={"help": "steps per env per rollout"})
     lr: float = field(default=2.5e-4, metadata={"help": "Adam learning rate"})
     anneal_lr: bool = field(default=True, metadata={"help": "linearly anneal the learning rate to 0"})
+    critic_warmup: int = field(default=0, metadata={"help": "first iterations that fit only the value-only layers "
+                                                            "(value*, critic*), the policy untouched"})
     kl_coef: float = field(default=0.0, metadata={"help": "weight of KL(policy || reference policy), with "
                                                            "train(reference=...)"})
     gamma: float = field(default=0.99, metadata={"help": "discount"})
@@ -447,6 +449,11 @@ class PPOConfig:
     target_kl: typing.Optional[float] = field(default=None, metadata={"help": "stop an update early above this KL"})
     precision: str = field(default="fp32", metadata={"help": "fp32, or bf16 autocast for the network passes",
                                                       "choices": list(PRECISIONS)})
+
+
+def value_parameters(net: nn.Module) -> list[nn.Parameter]:
+    """The critic's own parameters: those of top-level modules named value* or critic*."""
+    return [p for name, p in net.named_parameters() if name.split(".")[0].startswith(("value", "critic"))]
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, ended: torch.Tensor, next_value: torch.Tensor,
@@ -488,6 +495,9 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     ``reference``: a frozen policy (e.g. the behavioural clone) that the loss keeps the learner
     near, ``cfg.kl_coef * KL(policy || reference)`` per sample, so fine-tuning does not unlearn
     what the reference knew; its log-probabilities are computed once per rollout step.
+    ``cfg.critic_warmup``: in the first iterations only the critic's own layers learn (a cloned
+    policy's critic starts knowing nothing, and advantages it has not fitted are noise that
+    would move the policy away from the clone).
     ``log_path``: CSV of the metrics, rewritten atomically every iteration.
     """
     opponents, seats = list(opponents), list(learner_seats)
@@ -504,6 +514,9 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     if reference is not None:
         reference = reference.to(device).eval()
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+    value_only = {id(p) for p in value_parameters(net)}
+    if cfg.critic_warmup and not value_only:
+        raise ValueError(f"critic_warmup needs value-only layers (named value* or critic*) in {type(net).__name__}")
 
     n_envs, k = env.n_envs, len(seats)
     N = n_envs * k  # learner samples per step: env-major, seat-minor
@@ -601,12 +614,17 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                     v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
                 ent = entropy(log_probs).mean()
                 loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
+                warming_up = iteration <= cfg.critic_warmup
                 if buf_ref_logp is not None:
                     kl_ref = kl_divergence(log_probs, buf_ref_logp.flatten(0, 1)[mb]).mean()
                     loss = loss + cfg.kl_coef * kl_ref
 
                 optimizer.zero_grad()
-                loss.backward()
+                (cfg.vf_coef * v_loss if warming_up else loss).backward()
+                if warming_up:  # Adam skips parameters without a gradient: the policy stays as it is
+                    for p in net.parameters():
+                        if id(p) not in value_only:
+                            p.grad = None
                 nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
                 optimizer.step()
                 stats = dict(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=ent.item(),

@@ -115,6 +115,27 @@ def test_kl_penalty_keeps_the_policy_near_its_reference():
                   ppo.PPOConfig(iterations=1, kl_coef=0.1), learner_seats=(0, 1), progress=False)
 
 
+def test_critic_warmup_fits_the_critic_and_leaves_the_policy_alone():
+    def trained(iterations):
+        torch.manual_seed(0)
+        net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+        rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")), 64, 1)
+        ppo.train(rps_env.RPSEnv(64), net, ppo.PPOConfig(seed=0, iterations=iterations, n_steps=2, critic_warmup=2),
+                  opponents=[rock], progress=False)
+        return dict(net.named_parameters())
+    torch.manual_seed(0)
+    start = dict(ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS).named_parameters())
+    warmed, later = trained(2), trained(3)
+    for name in start:
+        assert torch.equal(warmed[name], start[name]) == name.startswith("actor"), name
+    assert not torch.equal(later["actor.0.weight"], start["actor.0.weight"])  # then the policy learns
+    net = ppo.MLPPolicy(2, 3)
+    assert [id(p) for p in ppo.value_parameters(net)] == [id(p) for p in net.critic.parameters()]
+    with pytest.raises(ValueError, match="value-only layers"):
+        ppo.train(rps_env.RPSEnv(4), torch.nn.Linear(1, 1), ppo.PPOConfig(iterations=1, critic_warmup=1),
+                  learner_seats=(0, 1), progress=False)
+
+
 def test_training_is_reproducible_and_logs_csv(tmp_path):
     def run():
         torch.manual_seed(3)
