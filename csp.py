@@ -295,9 +295,17 @@ def warm_start(run: Run) -> dict:
                                                     cfg.device, precision=cfg.precision)), at_least="games")
     print(f"  bc imitates FloBot on unseen maps: {imitation['accuracy']:.1%} of {imitation['samples']} states, "
           f"its moves {imitation['move_accuracy']:.1%}")
+    against_random = run.stage("bc imitation vs random", dict(games=games, seed=cfg.seed + 1000,
+                                                              max_ticks=cfg.max_ticks), ["bc.pt"], lambda: dict(
+        files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.seed + 1000, cfg.max_ticks,
+                                                    cfg.device, precision=cfg.precision, against="random")),
+        at_least="games")
+    print(f"  and in FloBot-vs-random games: {against_random['accuracy']:.1%} of {against_random['samples']} states")
     return dict(record["metrics"], samples=record["demonstration_samples"], pass_share=record["pass_share"],
                 vs_flobot=against["flobot"], vs_random=against["random"],
-                imitation={k: imitation[k] for k in ("games", "accuracy", "samples", "move_accuracy", "moves")})
+                imitation={k: imitation[k] for k in ("games", "accuracy", "samples", "move_accuracy", "moves")},
+                imitation_vs_random={k: against_random[k] for k in ("games", "accuracy", "samples", "move_accuracy",
+                                                                    "moves")})
 
 
 def counter_self_play(run: Run) -> list[dict]:

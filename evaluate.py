@@ -709,14 +709,21 @@ class GifRecorder:
         generals_env.save_gif(self.frames + [self.frame(note)] * 12, str(path), fps=12)
 
 
+IMITATION_OPPONENTS = ("flobot", "random")
+
+
 def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
-              batch: int = 100, progress: bool = False, precision: str = "fp32") -> dict:
-    """How well a checkpoint imitates FloBot: ``games`` FloBot-vs-FloBot games on the maps of
-    ``seed``; on every tick of every running game, for both seats, whether the checkpoint's most
-    likely legal action equals the action FloBot executed (a pass included). Returns accuracy,
-    samples, and the accuracy on the ticks where FloBot moved (``move_accuracy``, ``moves``)."""
+              batch: int = 100, progress: bool = False, precision: str = "fp32", against: str = "flobot") -> dict:
+    """How well a checkpoint imitates FloBot: ``games`` games on the maps of ``seed``, FloBot
+    against FloBot (both seats scored) or ``against="random"``, FloBot against the random mover
+    (FloBot's seat scored, seats alternated); on every tick of every running game, whether the
+    checkpoint's most likely legal action equals the action FloBot executed (a pass included).
+    Returns accuracy, samples, and the accuracy on the ticks where FloBot moved
+    (``move_accuracy``, ``moves``)."""
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
+    if against not in IMITATION_OPPONENTS:
+        raise ValueError(f"--against must be one of {', '.join(IMITATION_OPPONENTS)}, got {against!r}")
     net, _ = ppo.load_checkpoint(check_spec(checkpoint), expected_class="ConvPolicy", device=device)
     net.eval()
     memory = needs_memory(net.kwargs["in_channels"])
@@ -725,12 +732,13 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
     @torch.no_grad()
     def score(env, obs, info, actions, active):
         games_now = np.flatnonzero(active)
-        o = torch.as_tensor(obs[games_now].reshape(-1, *obs.shape[2:]), device=device)
-        m = torch.as_tensor(info["action_mask"][games_now].reshape(len(o), -1), device=device)
+        scored = flobot_seats[games_now]  # (g, seats scored)
+        o = torch.as_tensor(obs[games_now[:, None], scored].reshape(-1, *obs.shape[2:]), device=device)
+        m = torch.as_tensor(info["action_mask"][games_now[:, None], scored].reshape(len(o), -1), device=device)
         with ppo.autocast(precision, device):
             logits = net(o)[0]
         predicted = ppo.masked_log_probs(logits, m).argmax(-1).cpu().numpy()
-        executed = actions[games_now].reshape(-1)
+        executed = actions[games_now[:, None], scored].reshape(-1)
         moved = executed != env.pass_action
         counts["samples"] += len(executed)
         counts["correct"] += int((predicted == executed).sum())
@@ -739,7 +747,13 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
 
     for first in tqdm(range(0, games, batch), desc="imitation", disable=not progress, leave=False):
         n = min(batch, games - first)
-        play(maps(n, seed, first, max_ticks, memory=memory), [flobot.FloBotAgent(n, (0, 1))], on_step=score)
+        if against == "flobot":
+            flobot_seats = np.tile([0, 1], (n, 1))
+            players = [flobot.FloBotAgent(n, (0, 1))]
+        else:
+            flobot_seats = ((first + np.arange(n)) % 2)[:, None]
+            players = [flobot.FloBotAgent(n, flobot_seats), flobot.RandomAgent(n, 1 - flobot_seats, seed=seed + first)]
+        play(maps(n, seed, first, max_ticks, memory=memory), players, on_step=score)
     return dict(accuracy=counts["correct"] / counts["samples"], samples=counts["samples"],
                 move_accuracy=counts["correct_moves"] / max(counts["moves"], 1), moves=counts["moves"])
 
@@ -873,6 +887,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     m.add_argument("--preset", help="map preset: 1v1 draws real 1v1 sizes and terrain (default: the paper's 12x12)")
     i = commands.add_parser("imitation", help="how often a checkpoint picks FloBot's action in FloBot's games")
     i.add_argument("checkpoint", help="a ConvPolicy checkpoint (.pt)")
+    i.add_argument("--against", default="flobot", choices=IMITATION_OPPONENTS,
+                   help="FloBot's opponent in the scored games: FloBot (both seats scored) or the random mover "
+                        "(default: flobot)")
     c = commands.add_parser("curve", help="the FloBot budget curve of a run, into its results.json")
     c.add_argument("--run-dir", default="runs/generals", help="a generals run directory (default: runs/generals)")
     for sub, games in ((m, 200), (i, 100), (c, 200)):
@@ -900,7 +917,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             text = f"{args.a} vs {args.b}: {describe(result)}"
         elif args.command == "imitation":
             result = imitation(args.checkpoint, args.games, args.seed, args.max_ticks, args.device,
-                               progress=not args.json, precision=precision)
+                               progress=not args.json, precision=precision, against=args.against)
             out = {k: result[k] for k in ("accuracy", "samples")}
             text = (f"{args.checkpoint}: FloBot's action {result['accuracy']:.1%} of {result['samples']} states, "
                     f"its moves {result['move_accuracy']:.1%} of {result['moves']}")

@@ -205,6 +205,9 @@ def warm_start_tables(bc: dict) -> list[str]:
             + (f"; on {bc['imitation']['games']} FloBot-vs-FloBot games of unseen maps, FloBot's action "
                f"{100 * bc['imitation']['accuracy']:.1f}% of {bc['imitation']['samples']:,} states and its moves "
                f"{100 * bc['imitation']['move_accuracy']:.1f}% of {bc['imitation']['moves']:,}" if "imitation" in bc else "")
+            + (f"; on {bc['imitation_vs_random']['games']} FloBot-vs-random games, FloBot's action "
+               f"{100 * bc['imitation_vs_random']['accuracy']:.1f}% of {bc['imitation_vs_random']['samples']:,} states"
+               if "imitation_vs_random" in bc else "")
             + ". Score = (wins + draws/2) / games.", against]
 
 

@@ -30,6 +30,11 @@ def test_imitation_scores_the_clone_on_flobots_states(capsys):
     result = json.loads(capsys.readouterr().out)
     assert list(result) == ["accuracy", "samples"] and 0.3 < result["accuracy"] <= 1.0
     assert result["samples"] > 2 * 100  # both seats of every tick of two games
+    assert evaluate.main(["imitation", f"{RUN}/bc.pt", "--games", "2", "--seed", "0", "--max-ticks", "120",
+                          "--against", "random", "--json"]) == 0
+    against_random = json.loads(capsys.readouterr().out)
+    assert 24 < against_random["samples"] <= 2 * 120  # FloBot's seat only
+    assert 0.3 < against_random["accuracy"] <= 1.0
 
 
 def test_bad_specs_and_flags_are_one_line_errors(capsys, tmp_path):
