@@ -95,9 +95,10 @@ class GeneralsConfig(StageFlags):
     scale: float = option(1.0, "multiplies the sub-policies' training budgets (iterations, demonstration games)",
                           "training", above=0)
     channels: int = option(32, "ConvPolicy width", "training", minimum=1)
-    trunk: str = option("plain", "ConvPolicy's shared layers: plain 3x3 convs (the paper's), or board: residual "
-                                 "blocks with dilated convs and a global pooling bias, which see the whole board",
-                        "training", choices=["plain", "board"])
+    trunk: str = option("plain", "ConvPolicy's shared layers: plain 3x3 convs (the paper's); board: residual "
+                                 "blocks with dilated convs and a global pooling bias; unet: a small U-Net "
+                                 "(12 -> 6 -> 3 and back, with skips); the last two see the whole board",
+                        "training", choices=list(ppo.TRUNKS))
     n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training", minimum=1)
     n_head: int = option(2, "conv layers of each head", "training", minimum=0)
     demo_games: int = option(300, "FloBot vs FloBot demonstration games (both seats recorded)", "training", minimum=1)

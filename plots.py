@@ -3,7 +3,7 @@
     python plots.py --game rps        # after csp.py and hasp.py --game rps
     python plots.py --game generals   # after csp.py and hasp.py --game generals
     python plots.py                   # both games in turn, RPS first
-    python plots.py ablation DIR      # a PPO ablation: DIR/<arm>_s<seed>/ from csp.py --until csp_1
+    python plots.py ablation DIR      # an ablation: DIR/<arm>_s<seed>/ from csp.py --until csp_1 or bc
 
 This script plays no game and runs no network: it reads the run directory's ``results.json``,
 ``manifest.json``, ``logs/*.csv`` and ``tsne_inputs.npz`` and writes
@@ -14,8 +14,8 @@ This script plays no game and runs no network: it reads the run directory's ``re
 - generals: ``tables.md`` (the warm start, the CSP chain, Tables 3, 4 and 5, the win rates
   against FloBot, the FloBot budget curve when ``evaluate.py curve`` measured it, and each
   stage's training time), ``tsne.png``, ``learning_curves.png`` and ``flobot_budget.png``;
-- an ablation directory: ``tables.md`` (one row per arm, mean +- sd over its seeds) and
-  ``curves.png`` (csp_1's training curves, the seeds' range shaded).
+- an ablation directory: ``tables.md`` (one row per arm, mean +- sd over its seeds) and, for
+  PPO ablations, ``curves.png`` (csp_1's training curves, the seeds' range shaded).
 
 Sub-policies are named as their files everywhere: RPS tables number them 1..n as the paper
 does (sub-policy k = ``csp_{k-1}.pt``), generals tables and figures call them ``csp_i``.
@@ -386,22 +386,39 @@ def run_generals(run: Run) -> None:
 # =========================================================================== PPO ablations
 
 def read_ablation(root: Path) -> dict[str, list[dict]]:
-    """The runs of an ablation directory, by arm: each subdirectory ``<arm>_s<k>`` is one
-    ``csp.py --until csp_1 --ppo-seed k`` run (csp_0, then csp_1 against the frozen csp_0)."""
+    """The runs of an ablation directory, by arm: each subdirectory ``<arm>_s<k>`` is one run,
+    either ``csp.py --until csp_1 --ppo-seed k`` (csp_0, then csp_1 against the frozen csp_0) or
+    ``csp.py --until bc`` (a warm start)."""
     arms: dict[str, list[dict]] = {}
     for d in sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()):
         arm, sep, seed = d.name.rpartition("_s")
         results = evaluate.read_json(d / "results.json", "results file") if (d / "results.json").is_file() else {}
-        chain = results.get("csp", {}).get("chain")
-        if not sep or not seed.isdigit() or not chain or not (d / "logs/csp_1.csv").is_file():
+        csp, manifest = results.get("csp", {}), evaluate.read_json(d / "manifest.json", "run manifest")
+        if not sep or not seed.isdigit() or "bc" not in csp:
             continue  # not an ablation run, or not finished
-        manifest = evaluate.read_json(d / "manifest.json", "run manifest")
-        arms.setdefault(arm, []).append(dict(seed=int(seed), config=manifest["config"], generation=chain[0],
-                                             log=read_log(d / "logs/csp_1.csv"),
-                                             seconds=manifest["stages"]["csp_1"]["seconds"]))
+        run = dict(seed=int(seed), config=manifest["config"], bc=csp["bc"],
+                   bc_seconds=manifest["stages"]["bc"].get("seconds", float("nan")))
+        if "chain" in csp:
+            if not (d / "logs/csp_1.csv").is_file():
+                continue
+            run.update(generation=csp["chain"][0], log=read_log(d / "logs/csp_1.csv"),
+                       seconds=manifest["stages"]["csp_1"]["seconds"])
+        arms.setdefault(arm, []).append(run)
     if not arms:
-        raise FileNotFoundError(f"{root} holds no finished ablation run (<arm>_s<seed>/ from csp.py --until csp_1)")
+        raise FileNotFoundError(f"{root} holds no finished ablation run (<arm>_s<seed>/ from csp.py --until "
+                                f"csp_1 or --until bc)")
     return arms
+
+
+def varying_flags(arms: dict[str, list[dict]]) -> list[str]:
+    """The config fields whose values differ between the runs (seeds and shared inputs aside)."""
+    configs = [r["config"] for runs in arms.values() for r in runs]
+    return [k for k in configs[0] if k not in ("ppo_seed", "seed_policy")
+            and len({repr(c.get(k)) for c in configs}) > 1]
+
+
+def flags_of(run: dict, varying: list[str]) -> str:
+    return ", ".join(f"{k}={run['config'].get(k)}" for k in varying) or "-"
 
 
 def mean_sd(values: list[float], digits: int = 1, scale: float = 100.0) -> str:
@@ -419,14 +436,13 @@ def ablation_table(arms: dict[str, list[dict]]) -> str:
     """One row per arm: the flags that tell it apart, csp_1's score against csp_0 per seed and
     its mean +- sd over seeds, where it started (BC against csp_0), its score against FloBot,
     the training score and critic quality of its last 10 iterations, and its speed."""
-    configs = [r["config"] for runs in arms.values() for r in runs]
-    varying = [k for k in configs[0] if k != "ppo_seed" and len({repr(c.get(k)) for c in configs}) > 1]
+    varying = varying_flags(arms)
     rows = []
     for arm, runs in arms.items():
         runs = sorted(runs, key=lambda r: r["seed"])
         g = [r["generation"] for r in runs]
         flo = [x["vs_flobot"]["score"] for x in g if "vs_flobot" in x]
-        rows.append([arm, ", ".join(f"{k}={runs[0]['config'].get(k)}" for k in varying) or "-", len(runs),
+        rows.append([arm, flags_of(runs[0], varying), len(runs),
                      " / ".join(f"{100 * x['vs_predecessor']['score']:.1f}" for x in g),
                      mean_sd([x["vs_predecessor"]["score"] for x in g]),
                      mean_sd([x["start_vs_predecessor"]["score"] for x in g]),
@@ -467,25 +483,60 @@ def plot_ablation(path: Path, arms: dict[str, list[dict]]) -> None:
     save_figure(fig, path, dpi=110)
 
 
+def warm_start_ablation_table(arms: dict[str, list[dict]]) -> str:
+    """One row per warm-start arm (mean over its seeds): demonstrations, accuracy on held-out
+    samples, on unseen FloBot-vs-FloBot and FloBot-vs-random games, score against FloBot, and the
+    stage's wall time (demonstrations, cloning and DAgger)."""
+    varying, rows = varying_flags(arms), []
+    for arm, runs in arms.items():
+        bc = [r["bc"] for r in runs]
+
+        def mean(get, digits=1, scale=100.0):
+            values = [get(b) for b in bc if get(b) is not None]
+            return mean_sd(values, digits, scale) if len(values) == len(bc) else "-"
+        rows.append([arm, flags_of(runs[0], varying), len(runs), f"{np.mean([b['samples'] for b in bc]):,.0f}",
+                     mean(lambda b: b["val_accuracy"]),
+                     mean(lambda b: b.get("imitation", {}).get("accuracy")),
+                     mean(lambda b: b.get("imitation", {}).get("move_accuracy")),
+                     mean(lambda b: b.get("imitation_vs_random", {}).get("accuracy")),
+                     mean(lambda b: b["vs_flobot"]["score"]),
+                     f"{np.mean([r['bc_seconds'] for r in runs]) / 60:.1f}"])
+    games = bc[0]["vs_flobot"]["games"]
+    return markdown_table(["arm", "flags", "seeds", "FloBot samples", "held-out accuracy %",
+                           "unseen FloBot-vs-FloBot %", "on FloBot's moves %", "unseen FloBot-vs-random %",
+                           f"score % vs FloBot ({games} games)", "warm start minutes"], rows)
+
+
 def run_ablation(root: Path) -> None:
     arms = read_ablation(root)
-    text = "\n\n".join([
-        "### PPO levers: one generation trained from BC against a frozen opponent",
-        "Each run: `csp.py --until csp_1 --ppo-seed k` from the same FloBot imitator; csp_0 is the "
-        "achievement-seeded sub-policy, csp_1 is trained only against the frozen csp_0. Scores = (wins + "
-        "draws/2) / games on the same evaluation maps (seed + 1) for every run, seats alternated; mean +- sd "
-        "over training seeds.", ablation_table(arms)]) + "\n"
+    ppo_arms = {a: runs for a, runs in arms.items() if all("generation" in r for r in runs)}
+    bc_arms = {a: runs for a, runs in arms.items() if a not in ppo_arms}
+    parts, written = [], ["tables.md"]
+    if ppo_arms:
+        parts += ["### PPO levers: one generation trained from BC against a frozen opponent",
+                  "Each run: `csp.py --until csp_1 --ppo-seed k` from one FloBot imitator; csp_0 is the "
+                  "achievement-seeded sub-policy, csp_1 is trained only against the frozen csp_0. Scores = (wins + "
+                  "draws/2) / games on the same evaluation maps (seed + 1) for every run, seats alternated; "
+                  "mean +- sd over training seeds.", ablation_table(ppo_arms)]
+        plot_ablation(root / "curves.png", ppo_arms)
+        written.append("curves.png")
+    if bc_arms:
+        parts += ["### Warm-start levers: the FloBot imitator",
+                  "Each run: `csp.py --until bc`. Accuracy = how often the clone's most likely action is FloBot's; "
+                  "unseen = games on maps of seed + 1000 that no demonstration used; mean +- sd over seeds.",
+                  warm_start_ablation_table(bc_arms)]
+    text = "\n\n".join(parts) + "\n"
     ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
-    plot_ablation(root / "curves.png", arms)
     print(text)
-    print(f"wrote tables.md and curves.png in {root}")
+    print(f"wrote {' and '.join(written)} in {root}")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["ablation"]:
         if len(argv) != 2 or not Path(argv[1]).is_dir():
-            print("usage: python plots.py ablation DIR  (DIR holds <arm>_s<seed>/ runs of csp.py --until csp_1)",
+            print("usage: python plots.py ablation DIR  (DIR holds <arm>_s<seed>/ runs of csp.py --until csp_1 "
+                  "or --until bc)",
                   file=sys.stderr)
             return 2
         try:

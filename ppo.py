@@ -105,6 +105,38 @@ class BoardBlock(nn.Module):
 BOARD_DILATIONS = (1, 2, 4)  # with the stem, 3 blocks see 15x15 tiles; the pooling bias the rest
 
 
+class UNetTrunk(nn.Module):
+    """A small U-Net: ``levels`` stride-2 3x3 convs down (12 -> 6 -> 3 on a 12x12 board), then up
+    again, each step up adding the features of the same size on the way down (skips); at the
+    coarsest level a bias read off the board's mean and max (as in BoardBlock) lets every cell see
+    the whole board, while the skips keep its own detail. Any H x W: the way up resizes to the
+    skip's size. forward((B, C_in, H, W)) -> (B, channels, H, W)."""
+
+    def __init__(self, in_channels: int, channels: int, levels: int = 2):
+        super().__init__()
+        self.stem = nn.Sequential(layer_init(nn.Conv2d(in_channels, channels, 3, padding=1)), nn.ReLU())
+        self.down = nn.ModuleList(nn.Sequential(layer_init(nn.Conv2d(channels, channels, 3, stride=2, padding=1)),
+                                                nn.ReLU()) for _ in range(levels))
+        self.up = nn.ModuleList(nn.Sequential(layer_init(nn.Conv2d(2 * channels, channels, 3, padding=1)), nn.ReLU())
+                                for _ in range(levels))
+        self.pool_bias = layer_init(nn.Linear(2 * channels, channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = [self.stem(x)]
+        for down in self.down:
+            skips.append(down(skips[-1]))
+        h = skips.pop()
+        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
+        h = torch.relu(h + self.pool_bias(pooled)[:, :, None, None])
+        for up in self.up:
+            skip = skips.pop()
+            h = up(torch.cat([nn.functional.interpolate(h, size=skip.shape[-2:], mode="nearest"), skip], dim=1))
+        return h
+
+
+TRUNKS = ("plain", "board", "unet")
+
+
 @register_network
 class ConvPolicy(nn.Module):
     """The paper's fully convolutional generals network (section 3.1, figure 3).
@@ -115,7 +147,8 @@ class ConvPolicy(nn.Module):
     logit read from globally pooled features; the value head pools globally. Padding
     keeps the board size, so one network plays any height x width. ``trunk="board"`` makes
     the shared layers a 3x3 stem and ``n_shared`` BoardBlocks (dilations 1, 2, 4, 1, 2, 4, ...),
-    so every cell's features depend on the whole board.
+    so every cell's features depend on the whole board; ``trunk="unet"`` makes them a
+    ``UNetTrunk`` with ``n_shared - 1`` levels down and up (at least one).
 
     forward(obs (B, C >= in_channels, H, W), int16 planes; the first in_channels are read) ->
         logits (B, H*W*8 + 1) with index ((row*W + col)*4 + direction)*2 + half and the
@@ -125,8 +158,9 @@ class ConvPolicy(nn.Module):
     def __init__(self, in_channels: int, channels: int = 32, n_shared: int = 3, n_head: int = 1,
                  trunk: str = "plain"):
         super().__init__()
-        if n_shared < 1 or n_head < 0 or trunk not in ("plain", "board"):
-            raise ValueError(f"ConvPolicy needs n_shared >= 1, n_head >= 0 and trunk plain or board, "
+        if n_shared < 1 or n_head < 0 or trunk not in TRUNKS or (trunk == "unet" and n_shared < 2):
+            raise ValueError(f"ConvPolicy needs n_shared >= 1 (unet: 2), n_head >= 0 and trunk one of "
+                             f"{', '.join(TRUNKS)}, "
                              f"got {n_shared}, {n_head}, {trunk!r}")
         self.kwargs = dict(in_channels=in_channels, channels=channels, n_shared=n_shared, n_head=n_head)
         if trunk != "plain":  # checkpoints of plain networks keep the kwargs they always had
@@ -140,6 +174,8 @@ class ConvPolicy(nn.Module):
 
         if trunk == "plain":
             self.shared = nn.Sequential(*convs(n_shared, in_channels))
+        elif trunk == "unet":
+            self.shared = UNetTrunk(in_channels, channels, levels=n_shared - 1)
         else:
             self.shared = nn.Sequential(*convs(1, in_channels), *[
                 BoardBlock(channels, BOARD_DILATIONS[i % len(BOARD_DILATIONS)]) for i in range(n_shared)])

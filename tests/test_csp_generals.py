@@ -267,9 +267,12 @@ def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_gen
     weights = [ppo.load_checkpoint(tmp_path / f"default_s{s}/csp_1.pt")[0].state_dict() for s in (0, 1)]
     assert any(not torch.equal(a, b) for a, b in zip(weights[0].values(), weights[1].values()))
     assert "nan" not in (tmp_path / "shaped_s0/logs/csp_1.csv").read_text().splitlines()[-1].split(",")[8]
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path / "clone_s0"),
+                     "--until", "bc"]) == 0  # a warm-start arm: its own table
     capsys.readouterr()
     assert plots.main(["ablation", str(tmp_path)]) == 0
     table = (tmp_path / "tables.md").read_text()
+    assert "### Warm-start levers" in table and "| clone | - | 1 |" in table
     assert "| default | anneal_lr=True, kl_coef=0.0, shaping=0.0 | 2 |" in table
     assert "| shaped | anneal_lr=False, kl_coef=0.1, shaping=1.0 | 1 |" in table
     assert (tmp_path / "curves.png").stat().st_size > 0

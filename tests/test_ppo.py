@@ -426,11 +426,12 @@ def test_ppo_trains_under_bf16():
 
 def test_board_trunk_sees_the_whole_board_and_the_plain_one_does_not(tmp_path):
     torch.manual_seed(0)
-    for trunk, seen in (("plain", 0.25), ("board", 1.0)):   # the corner cell's move logit
+    for trunk, seen in (("plain", 0.25), ("unet", 1.0), ("board", 1.0)):   # the corner cell's move logit
         net = ppo.ConvPolicy(6, channels=8, n_shared=3, n_head=2, trunk=trunk)
         obs = (torch.rand(1, 6, 12, 12) * 5).requires_grad_(True)
         net(obs)[0][0, 0].backward()
         assert (obs.grad.abs().sum(1) > 0).float().mean().item() == seen
+        assert net(torch.rand(2, 6, 17, 19) * 5)[0].shape == (2, 17 * 19 * 8 + 1)  # any board size
     ppo.save_checkpoint(tmp_path / "board.pt", net, {})
     loaded = ppo.load_checkpoint(tmp_path / "board.pt", expected_class="ConvPolicy")[0]
     assert loaded.kwargs["trunk"] == "board" and torch.equal(loaded(obs.detach())[0], net(obs.detach())[0])
