@@ -314,12 +314,18 @@ def plot_learning_curves(path: Path, run: Run, subs: list[str]) -> None:
     axes[0].set_ylabel("score in training games, % (wins + draws/2)")
     axes[0].axhline(50, color="grey", linewidth=0.8, linestyle=":")
     axes[1].set_ylabel("mean game return (+1 win, -1 loss, -0.005/tick)")
+    save_sample_axes(fig, axes, path, "Counter Self-Play generations on 12x12 generals (moving average over 5 "
+                                      "iterations)")
+
+
+def save_sample_axes(fig, axes, path: Path, title: str) -> None:
+    """Finish and save a figure whose axes plot something against PPO training samples."""
     for ax in axes:
         ax.set_xlabel("PPO training samples")
         ax.xaxis.set_major_formatter(EngFormatter())
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle("Counter Self-Play generations on 12x12 generals (moving average over 5 iterations)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
 
@@ -472,15 +478,8 @@ def plot_ablation(path: Path, arms: dict[str, list[dict]]) -> None:
     axes[0].set_ylabel("csp_1's score in training games vs csp_0, %")
     axes[0].axhline(50, color="grey", linewidth=0.8, linestyle=":")
     axes[1].set_ylabel("critic's explained variance")
-    for ax in axes:
-        ax.set_xlabel("PPO training samples")
-        ax.xaxis.set_major_formatter(EngFormatter())
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle("PPO levers: csp_1 trained from BC against the frozen csp_0 (mean over seeds, range shaded)",
-                 fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
+    save_sample_axes(fig, axes, path, "PPO levers: csp_1 trained from BC against the frozen csp_0 (mean over seeds, "
+                                      "range shaded)")
 
 
 def warm_start_ablation_table(arms: dict[str, list[dict]]) -> str:
