@@ -1030,10 +1030,19 @@ def load_replay(path) -> Replay:
 def play_replay(replay: Replay) -> dict:
     """Replay a game in the engine, checking every recorded move against the rules.
 
+    Each tick runs in the order of the server's replay core: the tick's AFK entries, then its
+    moves, then growth, and only then the test whether the game is over. The first AFK entry of
+    a living player kills it without moving land (its later moves are not executed; in 1v1 the
+    game ends after this tick, whose moves still count, so its general can still be captured);
+    a second entry neutralises its land, its general becoming a city (rules section 9).
+
     Returns dict(final_tick, winner (-1 if none), kills [(killer, victim, tick)],
-    illegal_moves [(player, start, end, tick)], tiles (final land per player)). The first AFK
-    entry of a living player kills it without moving land (1v1: the opponent wins at once); a
-    second entry neutralises its land, its general becoming a city (rules section 9).
+    land [tiles per player], army [army per player] (both after the last tick),
+    quits [(player, tick)] (the AFK entries that applied), general_trades [] (none before
+    version 16), executed (moves carried out), not_executed [(player, start, end, tick, why)]
+    with why one of "invalid" (not a legal move when its turn came), "source lost" (the source
+    tile was the player's at the start of the tick and taken earlier in it), "player gone" (its
+    player had quit or lost) and "after the end" (recorded past the game's end)).
     """
     if not 5 <= replay.version <= 14:
         raise ValueError(f"replay {replay.id}: version {replay.version} uses rules this "
@@ -1056,47 +1065,55 @@ def play_replay(replay: Replay) -> dict:
         moves_by_tick.setdefault(tick, []).append((player, start, end, half))
     afks = sorted(replay.afks, key=lambda a: a[1])
     quit_count = [0] * P
-    kills, illegal_moves = [], []
+    kills, quits, not_executed, executed = [], [], [], 0
     last_tick = max([m[4] for m in replay.moves] + [a[1] for a in afks] + [0])
     tick, next_afk = 0, 0
 
     def living():
         return [p for p in range(P) if quit_count[p] == 0 and env.generals[0, p] >= 0]
 
-    while tick <= last_tick + 1:
+    while tick <= last_tick:
         while next_afk < len(afks) and afks[next_afk][1] <= tick:
             q = afks[next_afk][0]
             quit_count[q] += 1
+            quits.append((int(q), int(afks[next_afk][1])))
             if quit_count[q] == 2 and env.generals[0, q] >= 0:   # neutralise
                 mine = env._owner[0] == q
                 env._owner[0, mine] = NEUTRAL
                 env._kind[0, env.generals[0, q]] = CITY
                 env._general[0, q] = -1
             next_afk += 1
-        if len(living()) <= 1:   # ended by AFK entries at the start of this tick's update
-            tick += 1
-            break
+        alive = set(living())
         actions = np.full((1, P), env.pass_action, dtype=np.int64)
+        tried = []
         for player, start, end, half in moves_by_tick.get(tick, []):
             direction = {-W: UP, 1: RIGHT, W: DOWN, -1: LEFT}.get(end - start)
-            if direction is None or (direction in (RIGHT, LEFT) and start // W != end // W):
-                illegal_moves.append((player, start, end, tick))
-                continue
-            actions[0, player] = encode_action(start // W, start % W, direction, half, W)
+            if player not in alive:
+                not_executed.append((player, start, end, tick, "player gone"))
+            elif direction is None or (direction in (RIGHT, LEFT) and start // W != end // W):
+                not_executed.append((player, start, end, tick, "invalid"))
+            else:
+                actions[0, player] = encode_action(start // W, start % W, direction, half, W)
+                tried.append((player, start, end, bool(env._owner[0, start] == player)))
         generals_before = env.generals[0].copy()
         _, reward, _, _, info = env.step(actions)
-        for player, start, end, half in moves_by_tick.get(tick, []):
+        for player, start, end, owned_before in tried:
             if info["illegal"][0, player]:
-                illegal_moves.append((player, start, end, tick))
+                not_executed.append((player, start, end, tick, "source lost" if owned_before else "invalid"))
+            else:
+                executed += 1
         for victim in np.flatnonzero(reward[0] < 0):
             kills.append((int(env._owner[0, generals_before[victim]]), int(victim), tick))
         tick += 1
         if len(living()) <= 1:
             break
+    not_executed += [(player, start, end, t, "after the end") for t in sorted(moves_by_tick) if t >= tick
+                     for player, start, end, _ in moves_by_tick[t]]
     alive = living()
     return dict(final_tick=tick, winner=alive[0] if len(alive) == 1 else -1, kills=kills,
-                illegal_moves=illegal_moves,
-                tiles=[int((env._owner[0] == p).sum()) for p in range(P)])
+                land=[int((env._owner[0] == p).sum()) for p in range(P)],
+                army=[int(env._army[0][env._owner[0] == p].sum()) for p in range(P)],
+                quits=quits, general_trades=[], executed=executed, not_executed=not_executed)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -704,7 +704,7 @@ REPLAY_OUTCOMES = {
     "s_0a5BA4F": (63, 1, []),
     "YDse0sxCr": (450, 1, []),
     "3USEbM7yQ": (689, 1, []),
-    "TuDkBnRM0": (237, 1, []),
+    "TuDkBnRM0": (237, 1, [(1, 0, 236)]),  # P0's AFK entry comes first, then P1's capturing move
     "VQc3bt1mC": (72, -1, []),
     "example": (703, 6, [(6, 1, 75), (2, 0, 90), (5, 3, 135), (6, 5, 366), (4, 7, 384),
                          (4, 2, 548)]),
@@ -713,14 +713,34 @@ REPLAY_OUTCOMES = {
 
 @pytest.mark.parametrize("name", sorted(REPLAY_OUTCOMES))
 def test_real_replays_play_back_exactly(name):
-    result = ge.play_replay(ge.load_replay(REPLAYS / f"{name}.gioreplay"))
+    replay = ge.load_replay(REPLAYS / f"{name}.gioreplay")
+    result = ge.play_replay(replay)
     final_tick, winner, kills = REPLAY_OUTCOMES[name]
-    assert result["illegal_moves"] == []
+    assert result["not_executed"] == [] and result["executed"] == len(replay.moves)
     assert (result["final_tick"], result["winner"], result["kills"]) == (final_tick, winner, kills)
-    if kills and len(result["tiles"]) == 2:
-        assert min(result["tiles"]) == 0          # a capture transfers all the loser's land
+    assert result["quits"] == sorted(replay.afks, key=lambda a: a[1])
+    if kills and len(result["land"]) == 2:
+        assert min(result["land"]) == 0 == min(result["army"])   # a capture transfers all the loser's land
     if name == "example":
-        assert result["tiles"][4] == 124 and result["tiles"][6] == 232
+        assert result["land"][4] == 124 and result["land"][6] == 232
+
+
+def test_replay_reports_every_move_it_did_not_execute_and_why():
+    """A 4x2 board whose second row is mountains, P0's general on tile 0, P1's on tile 3; P0
+    moves first on even ticks."""
+    moves = [(1, 3, 2, 0, 2), (0, 0, 1, 0, 2),   # both step out
+             (0, 0, 1, 0, 10),                   # P0 gathers 5 on tile 1
+             (0, 1, 2, 0, 12), (1, 2, 1, 0, 12),  # P0 takes tile 2 first, so P1's move from it fails
+             (1, 0, 1, 0, 13),                   # not P1's tile
+             (1, 3, 2, 0, 14),                   # P1 left in this tick, before its move
+             (0, 0, 1, 0, 20)]                   # after the game's end
+    replay = ge.Replay(13, "synthetic", 4, 2, ["a", "b"], [], [], [0, 3], [4, 5, 6, 7], moves, [(1, 14)])
+    result = ge.play_replay(replay)
+    assert (result["final_tick"], result["winner"], result["kills"], result["quits"]) == (15, 0, [], [(1, 14)])
+    assert result["executed"] == 4
+    assert result["not_executed"] == [(1, 2, 1, 12, "source lost"), (1, 0, 1, 13, "invalid"),
+                                      (1, 3, 2, 14, "player gone"), (0, 0, 1, 20, "after the end")]
+    assert result["land"] == [3, 1] and result["army"][1] == 1 + 6  # P1's general grew every other tick
 
 
 def test_replay_errors_name_the_problem(tmp_path):
