@@ -1003,18 +1003,102 @@ class Replay:
     mountains: list
     moves: list   # (player, start, end, is50, tick), in execution order
     afks: list    # (player, tick): surrender, leaving or AFK
+    neutrals: list = dataclasses.field(default_factory=list)        # plain neutral tiles with an army
+    neutral_armies: list = dataclasses.field(default_factory=list)  # parallel to neutrals
+    modifiers: list = dataclasses.field(default_factory=list)       # modifier ids (none: the classic game)
+    features: dict = dataclasses.field(default_factory=dict)        # non-classic tiles: {name: [tile, ...]}
+
+
+# Modifier ids of the replay's modifiers slot (the server's MODIFIER_INDEXES)
+MODIFIER_NAMES = ("Leapfrog", "CityState", "MistyVeil", "CrystalClear", "SilentWar", "Defenseless",
+                  "Watchtower", "Torus", "CreepingFog")
+# .gior slots of tiles that the classic game does not have (rules section 13.2)
+FEATURE_SLOTS = {16: "swamps", 19: "lights", 22: "observatories", 23: "lookouts", 24: "deserts"}
+
+
+def lz_decompress(units) -> str:
+    """lz-string's ``decompress`` over 16-bit code units (a sequence of ints): the inverse of
+    ``compress``, which ``compressToUint8Array`` writes as big-endian byte pairs. Raises
+    ValueError on data that is not a complete lz-string stream."""
+    units = list(units)
+    length, reset, position, index = len(units), 32768, 32768, 1
+    value = units[0] if units else 0
+
+    def read(n_bits: int) -> int:
+        nonlocal value, position, index
+        bits = 0
+        for power in range(n_bits):
+            if value & position:
+                bits |= 1 << power
+            position >>= 1
+            if position == 0:
+                position = reset
+                value = units[index] if index < length else 0
+                index += 1
+        return bits
+
+    dictionary = {}
+    first = read(2)
+    if first == 2:
+        return ""
+    if first not in (0, 1):
+        raise ValueError("not an lz-string stream")
+    w = chr(read(8 if first == 0 else 16))
+    dictionary[3], size, enlarge_in, n_bits, result = w, 4, 4, 3, [w]
+    while True:
+        if index > length:
+            raise ValueError("lz-string stream ends early (truncated)")
+        code = read(n_bits)
+        if code in (0, 1):
+            dictionary[size] = chr(read(8 if code == 0 else 16))
+            code, size, enlarge_in = size, size + 1, enlarge_in - 1
+        elif code == 2:
+            return "".join(result)
+        if enlarge_in == 0:
+            enlarge_in, n_bits = 2 ** n_bits, n_bits + 1
+        if code in dictionary:
+            entry = dictionary[code]
+        elif code == size:
+            entry = w + w[0]
+        else:
+            raise ValueError("corrupt lz-string stream")
+        result.append(entry)
+        dictionary[size], size, enlarge_in = w + entry[0], size + 1, enlarge_in - 1
+        w = entry
+        if enlarge_in == 0:
+            enlarge_in, n_bits = 2 ** n_bits, n_bits + 1
+
+
+def decode_gior(data: bytes) -> list:
+    """A .gior file's bytes -> its JSON array (lz-string ``compressToUint8Array`` undone)."""
+    import json
+    if len(data) % 2:
+        raise ValueError("odd number of bytes: not lz-string compressToUint8Array output (truncated?)")
+    text = lz_decompress(data[i] << 8 | data[i + 1] for i in range(0, len(data), 2))
+    # the code units are UTF-16: join surrogate pairs (a username's emoji) into one character
+    slots = json.loads(text.encode("utf-16-le", "surrogatepass").decode("utf-16-le"))
+    if not isinstance(slots, list) or len(slots) < 12:
+        raise ValueError("not a replay array (expected at least 12 slots)")
+    return slots
 
 
 def load_replay(path) -> Replay:
-    """Read a .gioreplay file (JSON, with moves as objects or as arrays)."""
+    """Read a replay: .gior (the server's lz-string compressed array) or .gioreplay (JSON, with
+    moves as objects or as arrays). Errors name the file and the problem."""
     import json
     path = str(path)
-    if path.endswith(".gior"):
-        raise ValueError(f"{path}: .gior files are lz-string compressed; convert them to "
-                         f".gioreplay first (the official converter.js)")
     try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
+        if path.endswith(".gior"):
+            with open(path, "rb") as f:
+                slots = decode_gior(f.read())
+            keys = ("version", "id", "mapWidth", "mapHeight", "usernames", "stars", "cities", "cityArmies",
+                    "generals", "mountains", "moves", "afks", "teams", "map_title", "neutrals", "neutralArmies")
+            data = {key: slots[i] for i, key in enumerate(keys) if i < len(slots)}
+            data["modifiers"] = slots[21] if len(slots) > 21 and slots[21] else []
+            data["features"] = {name: slots[i] for i, name in FEATURE_SLOTS.items() if len(slots) > i and slots[i]}
+        else:
+            with open(path, encoding="utf-8") as f:
+                data = json.load(f)
         moves = [(m["index"], m["start"], m["end"], int(m["is50"]), m["turn"])
                  if isinstance(m, dict) else tuple(int(x) for x in m[:5]) for m in data["moves"]]
         afks = [(a["index"], a["turn"]) if isinstance(a, dict) else (int(a[0]), int(a[1]))
@@ -1022,9 +1106,11 @@ def load_replay(path) -> Replay:
         return Replay(int(data["version"]), data["id"], int(data["mapWidth"]),
                       int(data["mapHeight"]), list(data["usernames"]), list(data["cities"]),
                       list(data["cityArmies"]), list(data["generals"]), list(data["mountains"]),
-                      moves, afks)
+                      moves, afks, list(data.get("neutrals") or []), list(data.get("neutralArmies") or []),
+                      list(data.get("modifiers") or []), dict(data.get("features") or {}))
     except (OSError, ValueError, KeyError, TypeError, IndexError) as error:
-        raise ValueError(f"{path}: not a readable .gioreplay file ({error})") from error
+        kind = ".gior" if path.endswith(".gior") else ".gioreplay"
+        raise ValueError(f"{path}: not a readable {kind} file ({error})") from error
 
 
 def play_replay(replay: Replay) -> dict:
@@ -1047,11 +1133,22 @@ def play_replay(replay: Replay) -> dict:
     if not 5 <= replay.version <= 14:
         raise ValueError(f"replay {replay.id}: version {replay.version} uses rules this "
                          f"simulator does not implement (classic rules cover versions 5-14)")
+    if replay.modifiers:
+        names = [MODIFIER_NAMES[m] if 0 <= m < len(MODIFIER_NAMES) else f"modifier {m}" for m in replay.modifiers]
+        raise ValueError(f"replay {replay.id}: plays with the modifiers {', '.join(names)}, which this "
+                         f"simulator does not implement")
+    if replay.features:
+        raise ValueError(f"replay {replay.id}: its map has {', '.join(replay.features)}, which the classic "
+                         f"game and this simulator do not have")
+    if len(replay.usernames) > MAX_PLAYERS:
+        raise ValueError(f"replay {replay.id}: {len(replay.usernames)} players; the simulator takes at most "
+                         f"{MAX_PLAYERS}")
     H, W, P = replay.height, replay.width, len(replay.usernames)
     N = H * W
     kind = np.zeros(N, np.int8)
     owner = np.full(N, NEUTRAL, np.int8)
     army = np.zeros(N, np.int32)
+    army[replay.neutrals] = replay.neutral_armies  # custom maps' neutral tiles that start with an army
     kind[replay.mountains] = MOUNTAIN
     kind[replay.cities], army[replay.cities] = CITY, replay.city_armies
     kind[replay.generals], owner[replay.generals] = GENERAL, np.arange(P)

@@ -725,6 +725,55 @@ def test_real_replays_play_back_exactly(name):
         assert result["land"][4] == 124 and result["land"][6] == 232
 
 
+def test_gior_files_load_directly_and_play_back():
+    replay = ge.load_replay(REPLAYS / "input.gior")  # the server's lz-string compressed array
+    assert (replay.version, replay.id, replay.width, replay.height, len(replay.usernames)) == (5, "Hc3zUXn8g", 24, 24, 8)
+    result = ge.play_replay(replay)
+    assert result["not_executed"] == [] and result["executed"] == len(replay.moves) == 1676
+    assert (result["final_tick"], result["winner"]) == (646, 4)
+    assert result["kills"] == [(3, 0, 75), (7, 1, 103), (4, 6, 113), (2, 5, 290), (4, 2, 367), (3, 7, 474), (4, 3, 645)]
+    assert result["land"] == [0, 0, 0, 0, 371, 0, 0, 0]
+
+
+# compressToUint8Array(text) of the JavaScript lz-string 1.5.0
+LZ_STRING_VECTORS = {
+    "": [64, 0], "A": [32, 144], "ABABABABAB": [32, 130, 21, 236, 72, 0],
+    '[5,"x",{"a":[1,2,3]}]': [54, 133, 96, 52, 4, 64, 30, 22, 13, 225, 2, 24, 64, 92, 192, 35, 24, 4, 198, 3, 48, 23,
+                              64, 95, 124, 128],
+    "h\u00e9llo w\u00f6rld \u2713 \U0001d11e": [5, 132, 184, 54, 96, 246, 0, 64, 238, 6, 240, 39, 48, 4, 218, 134, 71,
+                                              38, 160, 88, 55, 7, 139, 180, 0, 0],
+}
+
+
+@pytest.mark.parametrize("text", sorted(LZ_STRING_VECTORS))
+def test_lz_decompress_matches_the_javascript_library(text):
+    data = LZ_STRING_VECTORS[text]
+    units = [data[i] << 8 | data[i + 1] for i in range(0, len(data), 2)]
+    decoded = ge.lz_decompress(units)
+    # JavaScript strings are UTF-16: a character outside the BMP is a surrogate pair
+    assert decoded.encode("utf-16-le", "surrogatepass").decode("utf-16-le") == text
+
+
+def test_bad_gior_files_give_one_line_errors(tmp_path):
+    data = (REPLAYS / "input.gior").read_bytes()
+    for name, content in (("truncated.gior", data[:len(data) // 2]), ("odd.gior", data[:101]),
+                          ("noise.gior", bytes(range(256)) * 4)):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=name) as error:
+            ge.load_replay(tmp_path / name)
+        assert "\n" not in str(error.value)
+
+
+def test_replays_with_modifiers_or_new_tiles_are_refused_by_name():
+    replay = ge.load_replay(REPLAYS / "5XKpkibKU.gioreplay")
+    replay.modifiers = [1, 7]
+    with pytest.raises(ValueError, match="CityState, Torus"):
+        ge.play_replay(replay)
+    replay.modifiers, replay.features = [], {"swamps": [5]}
+    with pytest.raises(ValueError, match="swamps"):
+        ge.play_replay(replay)
+
+
 def test_replay_reports_every_move_it_did_not_execute_and_why():
     """A 4x2 board whose second row is mountains, P0's general on tile 0, P1's on tile 3; P0
     moves first on even ticks."""
