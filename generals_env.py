@@ -17,7 +17,7 @@ batch, map generation is vectorised numpy over many maps at once.
     obs, info = env.reset()
     obs, reward, terminated, truncated, info = env.step(actions)   # actions: (n_envs, n_players)
 
-State layout (all players' ids 0..n_players-1, up to 8): `kind` (n_envs, H, W) int8 in
+State layout (all players' ids 0..n_players-1, up to 16): `kind` (n_envs, H, W) int8 in
 {PLAIN, MOUNTAIN, CITY, GENERAL}; `owner` int8, NEUTRAL = -1; `army` int32; `tick` (n_envs,)
 int32. A GENERAL tile is always owned by its player; a captured general becomes a CITY.
 
@@ -41,7 +41,7 @@ NEUTRAL = -1
 UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
 DIRECTION_ROW = np.array([-1, 0, 1, 0], dtype=np.int64)
 DIRECTION_COL = np.array([0, 1, 0, -1], dtype=np.int64)
-MAX_PLAYERS = 8
+MAX_PLAYERS = 16  # real custom games have up to 16
 RECRUIT_RATE = 2   # generals and owned cities +1 on ticks t with t % 2 == 0
 FARM_RATE = 50     # every owned tile +1 on ticks t with t % 50 == 0
 
@@ -590,7 +590,7 @@ class GeneralsEnv:
     Args:
         n_envs: games in the batch.
         height, width: board size (default 12x12; with preset "1v1", drawn once if not given).
-        n_players: 2 to 8 (the experiments use 2).
+        n_players: 2 to 16 (the experiments use 2).
         max_ticks: games still running at this tick end as truncated draws (reward 0).
         preset: None (the paper's 12x12 maps) or "1v1" (real generals.io 1v1 statistics).
         seed: seeds map generation; the same seed gives the same maps and, with the same
@@ -891,7 +891,8 @@ class GeneralsEnv:
 # ----------------------------------------------------------------------------------------------
 
 _PLAYER_COLOURS = ["#e6311f", "#2770d4", "#008000", "#008080", "#f08c3b", "#800080",
-                   "#7f3c0a", "#b03060"]
+                   "#7f3c0a", "#b03060", "#4b0082", "#9acd32", "#ff1493", "#00ced1",
+                   "#daa520", "#708090", "#2e8b57", "#ff6347"]
 
 
 def render_text(board: dict, player_view: int | None = None) -> str:

@@ -444,7 +444,7 @@ def random_state(n_envs, side, n_players, rng):
     return kind.reshape(shape), owner.reshape(shape), army.reshape(shape), tick
 
 
-@pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7)])
+@pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7), (16, 9)])
 def test_fast_engine_matches_reference_on_random_trajectories(n_players, side):
     """Thousands of random ticks (mostly legal moves, some illegal ones) from crowded random
     boards where captures, ties, city fights and general kills happen often."""
