@@ -301,9 +301,104 @@ def _visible_one(owner, player, H, W):
     return visible.astype(np.bool_)
 
 
+RULES = ("classic", "v15")  # move order: parity alternation (replay versions 5-14), or the move resolver
+
+
+@numba.njit(cache=True)
+def _target(a, W, H):
+    """(start, end) of a non-pass action, end = -1 off the board."""
+    start = a // 8
+    direction = (a // 2) % 4
+    r = start // W + DIRECTION_ROW[direction]
+    c = start % W + DIRECTION_COL[direction]
+    if r < 0 or r >= H or c < 0 or c >= W:
+        return start, -1
+    return start, r * W + c
+
+
+@numba.njit(cache=True)
+def _carry_out(e, kind, owner, army, general, reward, p, start, end, half, N):
+    """Player p's valid move from start to end: the armies leave, then fight or join (rules 4-5, 7)."""
+    a_start = army[e, start]
+    sent = a_start // 2 if half else a_start - 1
+    army[e, start] = a_start - sent
+    if owner[e, end] == p:
+        army[e, end] += sent
+    elif sent > army[e, end]:
+        victim = owner[e, end]
+        army[e, end] = sent - army[e, end]
+        owner[e, end] = p
+        if kind[e, end] == GENERAL:
+            # General capture: all the victim's land to the captor, halved rounding up;
+            # the general tile keeps the surplus and becomes the captor's city.
+            kind[e, end] = CITY
+            general[e, victim] = -1
+            reward[e, victim] = -1.0
+            for i in range(N):
+                if owner[e, i] == victim:
+                    owner[e, i] = p
+                    army[e, i] = (army[e, i] + 1) // 2
+    else:
+        army[e, end] -= sent   # a tie leaves the defender owning the tile with 0
+
+
+@numba.njit(cache=True)
+def _resolved_order(e, kind, owner, army, general, moves, n):
+    """The move resolver's execution order (rules 6.2) of the n kept moves, each row of ``moves``
+    (player, start, end, half, k) with k its place in the parity order; keys read on the board
+    as it is at the start of the tick: defensive first, then not onto a general, then larger
+    army at the start, then smaller k; a move waits for one that attacks its start tile (unless
+    it is its own reverse); a cycle is broken at the first remaining move."""
+    key = np.empty((n, 4), dtype=np.int64)
+    for i in range(n):
+        p, start, end = moves[i, 0], moves[i, 1], moves[i, 2]
+        o = owner[e, end]
+        key[i, 0] = 0 if o == p else 1
+        key[i, 1] = 1 if o >= 0 and general[e, o] == end else 0
+        key[i, 2] = -army[e, start]
+        key[i, 3] = moves[i, 4]
+    ranked = np.arange(n)
+    for i in range(1, n):   # insertion sort by key (n <= 16)
+        j = i
+        while j > 0:
+            a, b = ranked[j - 1], ranked[j]
+            later = False
+            for f in range(4):
+                if key[a, f] != key[b, f]:
+                    later = key[a, f] > key[b, f]
+                    break
+            if not later:
+                break
+            ranked[j - 1], ranked[j] = b, a
+            j -= 1
+    order = np.empty(n, dtype=np.int64)
+    done = np.zeros(n, dtype=np.bool_)
+    for slot in range(n):
+        pick = -1
+        for x in ranked:
+            if done[x]:
+                continue
+            waits = False
+            for y in range(n):
+                if not done[y] and y != x and moves[y, 2] == moves[x, 1] and moves[y, 1] != moves[x, 2]:
+                    waits = True
+                    break
+            if not waits:
+                pick = x
+                break
+        if pick < 0:   # a cycle: every remaining move waits
+            for x in ranked:
+                if not done[x]:
+                    pick = x
+                    break
+        order[slot] = pick
+        done[pick] = True
+    return order
+
+
 @numba.njit(cache=True)
 def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-               city_regen, reward, terminated, truncated, winner, illegal):
+               city_regen, rules, reward, terminated, truncated, winner, illegal):
     """One tick of game e (see _step_kernel_parallel)."""
     P = actions.shape[1]
     N = H * W
@@ -315,44 +410,42 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
     terminated[e], truncated[e], winner[e] = False, False, -1
     if not active[e]:
         return
-    for k in range(P):
-        p = k if t % 2 == 0 else P - 1 - k   # parity priority: index order on even ticks
-        a = actions[e, p]
-        if a == pass_index:
-            continue
-        cell = a // 8
-        direction = (a // 2) % 4
-        r = cell // W + DIRECTION_ROW[direction]
-        c = cell % W + DIRECTION_COL[direction]
-        start = cell
-        if r < 0 or r >= H or c < 0 or c >= W:
-            illegal[e, p] = 1
-            continue
-        end = r * W + c
-        if kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
-            illegal[e, p] = 1
-            continue
-        a_start = army[e, start]
-        sent = a_start // 2 if a % 2 == 1 else a_start - 1
-        army[e, start] = a_start - sent
-        if owner[e, end] == p:
-            army[e, end] += sent
-        elif sent > army[e, end]:
-            victim = owner[e, end]
-            army[e, end] = sent - army[e, end]
-            owner[e, end] = p
-            if kind[e, end] == GENERAL:
-                # General capture: all the victim's land to the captor, halved rounding up;
-                # the general tile keeps the surplus and becomes the captor's city.
-                kind[e, end] = CITY
-                general[e, victim] = -1
-                reward[e, victim] = -1.0
-                for i in range(N):
-                    if owner[e, i] == victim:
-                        owner[e, i] = p
-                        army[e, i] = (army[e, i] + 1) // 2
-        else:
-            army[e, end] -= sent   # a tie leaves the defender owning the tile with 0
+    if rules == 0:
+        # Parity priority: index order on even ticks; each move is checked on the board as the
+        # players before it in the tick left it.
+        for k in range(P):
+            p = k if t % 2 == 0 else P - 1 - k
+            a = actions[e, p]
+            if a == pass_index:
+                continue
+            start, end = _target(a, W, H)
+            if end < 0 or kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
+                illegal[e, p] = 1
+                continue
+            _carry_out(e, kind, owner, army, general, reward, p, start, end, a % 2 == 1, N)
+    else:
+        # The move resolver: select on the start-of-tick board, order, then execute; a move whose
+        # start tile was taken, or weakened below 2, by an earlier move of the tick does nothing.
+        moves = np.empty((P, 5), dtype=np.int64)
+        n = 0
+        for k in range(P):
+            p = k if t % 2 == 0 else P - 1 - k
+            a = actions[e, p]
+            if a == pass_index:
+                continue
+            start, end = _target(a, W, H)
+            if (end < 0 or kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2
+                    or general[e, p] < 0):
+                illegal[e, p] = 1
+                continue
+            moves[n, 0], moves[n, 1], moves[n, 2], moves[n, 3], moves[n, 4] = p, start, end, a % 2, k
+            n += 1
+        for i in _resolved_order(e, kind, owner, army, general, moves, n):
+            p, start, end = moves[i, 0], moves[i, 1], moves[i, 2]
+            if owner[e, start] != p or army[e, start] < 2:
+                illegal[e, p] = 1
+                continue
+            _carry_out(e, kind, owner, army, general, reward, p, start, end, moves[i, 3] == 1, N)
     t += 1
     tick[e] = t
     recruit = t % RECRUIT_RATE == 0
@@ -380,25 +473,25 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
 
 @numba.njit(cache=True, parallel=True)
 def _step_kernel_parallel(kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                          city_regen, reward, terminated, truncated, winner, illegal):
+                          city_regen, rules, reward, terminated, truncated, winner, illegal):
     """Advance every game by one tick in place. Arrays are flat per game: kind/owner/army (n, N),
     general (n, P) tile index or -1, actions (n, P), active (n,) bool (games that already ended
     without autoreset are frozen and report nothing). Outputs: reward (n, P) float32, terminated,
     truncated (n,) bool, winner (n,) int64, illegal (n, P) int32 (1 = a non-pass action that was
     not carried out). city_regen: the legacy rule of replay version 5 (neutral cities under 40
-    armies gain +1 on recruit ticks)."""
+    armies gain +1 on recruit ticks). rules: the index in RULES of the move order."""
     for e in numba.prange(actions.shape[0]):
         _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                   city_regen, reward, terminated, truncated, winner, illegal)
+                   city_regen, rules, reward, terminated, truncated, winner, illegal)
 
 
 @numba.njit(cache=True)
 def _step_kernel_serial(kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                        city_regen, reward, terminated, truncated, winner, illegal):
+                        city_regen, rules, reward, terminated, truncated, winner, illegal):
     """_step_kernel_parallel on one thread, for small batches (threads cost more than they save)."""
     for e in range(actions.shape[0]):
         _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                   city_regen, reward, terminated, truncated, winner, illegal)
+                   city_regen, rules, reward, terminated, truncated, winner, illegal)
 
 
 @numba.njit(cache=True)
@@ -602,6 +695,13 @@ class GeneralsEnv:
             False) until reset() once every game has ended.
         city_regen: the legacy rule of replay version 5 (neutral cities under 40 regrow), only
             for replaying such files.
+        rules: the order of a tick's moves. "classic" (the paper's, replay versions 5-14):
+            players move in index order on even ticks and in reverse on odd ticks, each move
+            checked on the board as the earlier ones left it. "v15" (the current server's move
+            resolver, versions 15 and up, without version 16's general trades): every move is
+            checked on the board at the start of the tick, then moves onto one's own tiles go
+            first, then moves not onto a general, then larger source armies; a move that attacks
+            another move's source tile goes before it.
 
     step() returns obs (n_envs, n_players, N_CHANNELS, H, W) int16, reward (n_envs, n_players)
     float32 (+1 winner, -1 loser at the tick it dies, 0 otherwise), terminated and truncated
@@ -614,7 +714,7 @@ class GeneralsEnv:
     def __init__(self, n_envs: int = 1, height: int | None = None, width: int | None = None,
                  n_players: int = 2, max_ticks: int = 1000, preset: str | None = None,
                  seed: int | None = None, autoreset: bool = True, city_regen: bool = False,
-                 memory: bool = False):
+                 memory: bool = False, rules: str = "classic"):
         if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         if not 2 <= n_players <= MAX_PLAYERS:
@@ -627,7 +727,9 @@ class GeneralsEnv:
         self.rng = np.random.default_rng(seed)
         self.map_spec = make_map_spec(preset, height, width, self.rng)
         self.n_envs, self.n_players, self.max_ticks = int(n_envs), n_players, max_ticks
-        self.preset, self.autoreset, self.city_regen = preset, autoreset, city_regen
+        if rules not in RULES:
+            raise ValueError(f"rules must be one of {', '.join(RULES)}, got {rules!r}")
+        self.preset, self.autoreset, self.city_regen, self.rules = preset, autoreset, city_regen, rules
         self.height, self.width = self.map_spec.height, self.map_spec.width
         self.n_tiles = self.height * self.width
         self.n_actions = n_actions(self.height, self.width)
@@ -785,7 +887,7 @@ class GeneralsEnv:
         step_kernel = _step_kernel_parallel if self.n_envs >= PARALLEL_MIN_ENVS else _step_kernel_serial
         step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
                     self._active, self.height, self.width, self.max_ticks, self.city_regen,
-                     reward, terminated, truncated, winner, illegal)
+                    RULES.index(self.rules), reward, terminated, truncated, winner, illegal)
         if self.memory:
             self._remember_moves(actions, illegal)
         done = terminated | truncated
@@ -1008,6 +1110,7 @@ class Replay:
     neutral_armies: list = dataclasses.field(default_factory=list)  # parallel to neutrals
     modifiers: list = dataclasses.field(default_factory=list)       # modifier ids (none: the classic game)
     features: dict = dataclasses.field(default_factory=dict)        # non-classic tiles: {name: [tile, ...]}
+    general_trades: list = dataclasses.field(default_factory=list)  # (player a, player b, tick), version 16+
 
 
 # Modifier ids of the replay's modifiers slot (the server's MODIFIER_INDEXES)
@@ -1097,6 +1200,7 @@ def load_replay(path) -> Replay:
             data = {key: slots[i] for i, key in enumerate(keys) if i < len(slots)}
             data["modifiers"] = slots[21] if len(slots) > 21 and slots[21] else []
             data["features"] = {name: slots[i] for i, name in FEATURE_SLOTS.items() if len(slots) > i and slots[i]}
+            data["generalTrades"] = slots[27] if len(slots) > 27 and slots[27] else []
         else:
             with open(path, encoding="utf-8") as f:
                 data = json.load(f)
@@ -1108,7 +1212,8 @@ def load_replay(path) -> Replay:
                       int(data["mapHeight"]), list(data["usernames"]), list(data["cities"]),
                       list(data["cityArmies"]), list(data["generals"]), list(data["mountains"]),
                       moves, afks, list(data.get("neutrals") or []), list(data.get("neutralArmies") or []),
-                      list(data.get("modifiers") or []), dict(data.get("features") or {}))
+                      list(data.get("modifiers") or []), dict(data.get("features") or {}),
+                      [tuple(int(x) for x in trade[:3]) for trade in data.get("generalTrades") or []])
     except (OSError, ValueError, KeyError, TypeError, IndexError) as error:
         kind = ".gior" if path.endswith(".gior") else ".gioreplay"
         raise ValueError(f"{path}: not a readable {kind} file ({error})") from error
@@ -1118,7 +1223,8 @@ def play_replay(replay: Replay) -> dict:
     """Replay a game in the engine, checking every recorded move against the rules.
 
     Each tick runs in the order of the server's replay core: the tick's AFK entries, then its
-    moves, then growth, and only then the test whether the game is over. The first AFK entry of
+    moves, then growth, and only then the test whether the game is over. Versions 5-14 play
+    under the classic move order, 15 and up under the move resolver (``rules="v15"``). The first AFK entry of
     a living player kills it without moving land (its later moves are not executed; in 1v1 the
     game ends after this tick, whose moves still count, so its general can still be captured);
     a second entry neutralises its land, its general becoming a city (rules section 9).
@@ -1127,13 +1233,18 @@ def play_replay(replay: Replay) -> dict:
     land [tiles per player], army [army per player] (both after the last tick),
     quits [(player, tick)] (the AFK entries that applied), general_trades [] (none before
     version 16), executed (moves carried out), not_executed [(player, start, end, tick, why)]
-    with why one of "invalid" (not a legal move when its turn came), "source lost" (the source
-    tile was the player's at the start of the tick and taken earlier in it), "player gone" (its
-    player had quit or lost) and "after the end" (recorded past the game's end)).
+    with why one of "invalid" (not a legal move on the board it was checked on), "source lost"
+    (a legal move at the start of the tick whose source tile an earlier move of the tick took),
+    "source weakened" (the same, its source left with under 2 armies), "player gone" (its player
+    had quit or lost), "never reached" (a second move of one player in one tick) and "after the
+    end" (recorded past the game's end)).
     """
-    if not 5 <= replay.version <= 14:
+    if not 5 <= replay.version <= 16:
         raise ValueError(f"replay {replay.id}: version {replay.version} uses rules this "
-                         f"simulator does not implement (classic rules cover versions 5-14)")
+                         f"simulator does not implement (it covers versions 5-16)")
+    if replay.general_trades:
+        raise ValueError(f"replay {replay.id}: has {len(replay.general_trades)} general trades (version 16), "
+                         f"which this simulator does not implement")
     if replay.modifiers:
         names = [MODIFIER_NAMES[m] if 0 <= m < len(MODIFIER_NAMES) else f"modifier {m}" for m in replay.modifiers]
         raise ValueError(f"replay {replay.id}: plays with the modifiers {', '.join(names)}, which this "
@@ -1155,7 +1266,7 @@ def play_replay(replay: Replay) -> dict:
     kind[replay.generals], owner[replay.generals] = GENERAL, np.arange(P)
     army[replay.generals] = 1
     env = GeneralsEnv(1, height=H, width=W, n_players=P, max_ticks=2 ** 30, autoreset=False,
-                      city_regen=replay.version < 6)
+                      city_regen=replay.version < 6, rules="classic" if replay.version <= 14 else "v15")
     shape = (1, H, W)
     env.set_state(kind.reshape(shape), owner.reshape(shape), army.reshape(shape), np.zeros(1, int))
     moves_by_tick = {}
@@ -1183,23 +1294,29 @@ def play_replay(replay: Replay) -> dict:
             next_afk += 1
         alive = set(living())
         actions = np.full((1, P), env.pass_action, dtype=np.int64)
-        tried = []
+        tried = {}
         for player, start, end, half in moves_by_tick.get(tick, []):
             direction = {-W: UP, 1: RIGHT, W: DOWN, -1: LEFT}.get(end - start)
             if player not in alive:
                 not_executed.append((player, start, end, tick, "player gone"))
+            elif player in tried:
+                not_executed.append((player, start, end, tick, "never reached"))
             elif direction is None or (direction in (RIGHT, LEFT) and start // W != end // W):
                 not_executed.append((player, start, end, tick, "invalid"))
             else:
                 actions[0, player] = encode_action(start // W, start % W, direction, half, W)
-                tried.append((player, start, end, bool(env._owner[0, start] == player)))
+                tried[player] = (start, end, bool(env._owner[0, start] == player and env._army[0, start] >= 2
+                                                  and env._kind[0, end] != MOUNTAIN))
         generals_before = env.generals[0].copy()
         _, reward, _, _, info = env.step(actions)
-        for player, start, end, owned_before in tried:
-            if info["illegal"][0, player]:
-                not_executed.append((player, start, end, tick, "source lost" if owned_before else "invalid"))
-            else:
+        for player, (start, end, valid_at_start) in tried.items():
+            if not info["illegal"][0, player]:
                 executed += 1
+            elif not valid_at_start:
+                not_executed.append((player, start, end, tick, "invalid"))
+            else:
+                lost = env._owner[0, start] != player
+                not_executed.append((player, start, end, tick, "source lost" if lost else "source weakened"))
         for victim in np.flatnonzero(reward[0] < 0):
             kills.append((int(env._owner[0, generals_before[victim]]), int(victim), tick))
         tick += 1
@@ -1281,13 +1398,15 @@ def __getattr__(name):
 # CLI: benchmark and demo
 # ----------------------------------------------------------------------------------------------
 
-def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0, memories=(False, True)):
+def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0, memories=(False, True), rules_list=RULES):
     """Ticks per second of GeneralsEnv on 12x12 (one tick = both players act, obs and masks of
-    both produced), with the classic planes and with the memory planes; the cost of picking
-    random legal moves is timed separately."""
+    both produced), with the classic planes and with the memory planes, under each move order
+    (the memory planes under the classic order only); the cost of picking random legal moves is
+    timed separately."""
     results = {}
-    for n_envs, memory in ((n, m) for m in memories for n in n_envs_list):
-        env = GeneralsEnv(n_envs, seed=seed, memory=memory)
+    cases = [(n, m, r) for r in rules_list for m in memories for n in n_envs_list if r == "classic" or not m]
+    for n_envs, memory, rules in cases:
+        env = GeneralsEnv(n_envs, seed=seed, memory=memory, rules=rules)
         mover = RandomLegalMover(seed)
         obs, info = env.reset()
         for _ in range(5):  # warm-up (compilation)
@@ -1302,9 +1421,10 @@ def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0, memories=(False, True)):
             pick_time += t1 - t0
             env_time += t2 - t1
             steps += 1
-        result = results[n_envs, memory] = dict(ticks_per_s=steps * n_envs / env_time,
-                                                pick_ticks_per_s=steps * n_envs / pick_time)
-        print(f"n_envs={n_envs:5d}, {'memory' if memory else 'classic'} planes: {result['ticks_per_s']:12,.0f} "
+        result = results[n_envs, memory, rules] = dict(ticks_per_s=steps * n_envs / env_time,
+                                                       pick_ticks_per_s=steps * n_envs / pick_time)
+        print(f"n_envs={n_envs:5d}, {rules} rules, {'memory' if memory else 'classic'} planes: "
+              f"{result['ticks_per_s']:12,.0f} "
               f"ticks/s (engine: step + obs + masks, both players); random-legal picking alone "
               f"{result['pick_ticks_per_s']:12,.0f} ticks/s")
     print(f"numba threads: {numba.get_num_threads()}")

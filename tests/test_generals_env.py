@@ -37,11 +37,11 @@ def board(rows):
     return kind, owner, army
 
 
-def scenario(rows, tick=0, n_players=2, max_ticks=1000, autoreset=False):
+def scenario(rows, tick=0, n_players=2, max_ticks=1000, autoreset=False, rules="classic"):
     kind, owner, army = board(rows)
     H, W = kind.shape
     env = GeneralsEnv(1, height=H, width=W, n_players=n_players, max_ticks=max_ticks,
-                      autoreset=autoreset, seed=0)
+                      autoreset=autoreset, seed=0, rules=rules)
     obs, info = env.set_state(kind[None], owner[None], army[None], np.array([tick]))
     return env
 
@@ -325,11 +325,41 @@ def test_set_state_validation():
         env.set_state(two[None], own2[None], army[None], np.array([0]))
 
 
+def test_move_resolver_lands_an_attack_before_the_attacked_tile_moves_away():
+    """Tick 11 (odd: P1 first under the classic order). P0's 9 on A attack P1's 6 on B while B
+    moves right. Classic: B leaves first (5 go, 1 stays), and 8 take B with 7. Move resolver:
+    the larger army goes first and B waits for the move that attacks it, so 8 meet all 6 and take
+    B with 2; B's move finds its tile lost and does nothing."""
+    rows = ["A9 B6 . .", "A1G # # B1G"]
+    for rules, expected in (("classic", [[1, 7, 5, 0], [2, 0, 0, 2]]), ("v15", [[1, 2, 0, 0], [2, 0, 0, 2]])):
+        env = scenario(rows, tick=11, rules=rules)
+        _, _, _, _, info = step(env, move(env, 0, 0, RIGHT), move(env, 0, 1, RIGHT))
+        assert env.army[0].tolist() == expected, rules
+        assert info["illegal"][0].tolist() == ([0, 0] if rules == "classic" else [0, 1])
+    with pytest.raises(ValueError, match="rules must be one of classic, v15"):
+        GeneralsEnv(1, rules="v16")
+
+
+def test_move_resolver_orders_defence_first_and_general_attacks_last():
+    """Tick 10 (even: P0 first under the classic order). P0's 11 attack P1's general (2) while P1
+    brings 8 from its 9 to it. Classic: 10 > 2 take the general before the help arrives. Move
+    resolver: the defensive move goes first (10 on the general), and 10 against 10 is a tie that
+    leaves the general P1's with 0."""
+    rows = ["A11 B2G B9 .", "A1G # # ."]
+    classic = scenario(rows, tick=10)
+    step(classic, move(classic, 0, 0, RIGHT), move(classic, 0, 2, LEFT))
+    assert classic.generals[0, 1] == -1 and classic.owner[0, 0].tolist() == [0, 0, 0, -1]
+    resolver = scenario(rows, tick=10, rules="v15")
+    step(resolver, move(resolver, 0, 0, RIGHT), move(resolver, 0, 2, LEFT))
+    assert resolver.generals[0, 1] == 1 and resolver.owner[0, 0].tolist() == [0, 1, 1, -1]
+    assert resolver.army[0, 0].tolist() == [1, 0, 1, 0]
+
+
 # ---------------------------------------------------------------------------------------------
 # Reference stepper: one game, plain Python, written from the rules text
 # ---------------------------------------------------------------------------------------------
 
-def reference_step(kind, owner, army, tick, actions, max_ticks):
+def reference_step(kind, owner, army, tick, actions, max_ticks, rules="classic"):
     """Returns new (kind, owner, army, tick), reward list, terminated, truncated, winner."""
     kind, owner, army = kind.copy(), owner.copy(), army.copy()
     H, W = kind.shape
@@ -337,16 +367,22 @@ def reference_step(kind, owner, army, tick, actions, max_ticks):
     alive = [bool(((kind == GENERAL) & (owner == p)).any()) for p in range(P)]
     reward = [0.0] * P
     order = list(range(P)) if tick % 2 == 0 else list(reversed(range(P)))
-    for p in order:
+
+    def target(p):
+        """((r, c), (rr, cc), half) of p's move if it is valid on the board as it is now."""
         decoded = ge.decode_action(actions[p], H, W)
         if decoded is None:
-            continue
+            return None
         r, c, d, half = decoded
         rr, cc = r + [-1, 0, 1, 0][d], c + [0, 1, 0, -1][d]
         if not (0 <= rr < H and 0 <= cc < W) or kind[rr, cc] == MOUNTAIN:
-            continue
+            return None
         if owner[r, c] != p or army[r, c] < 2:
-            continue
+            return None
+        return (r, c), (rr, cc), half
+
+    def carry_out(p, start, end, half):
+        (r, c), (rr, cc) = start, end
         a = army[r, c]
         sent = a // 2 if half else a - 1
         army[r, c] = a - sent
@@ -368,6 +404,29 @@ def reference_step(kind, owner, army, tick, actions, max_ticks):
                 reward[victim] = -1.0
         else:
             army[rr, cc] -= sent
+
+    if rules == "classic":
+        for p in order:
+            move = target(p)
+            if move is not None:
+                carry_out(p, *move)
+    else:  # the move resolver (rules section 6.2), every key read on the start-of-tick board
+        kept = [(p, *target(p), k) for k, p in enumerate(order) if alive[p] and target(p) is not None]
+
+        def is_general(tile):
+            return kind[tile] == GENERAL and owner[tile] >= 0
+
+        kept.sort(key=lambda m: (owner[m[2]] != m[0], is_general(m[2]), -army[m[1]], m[4]))
+        remaining, execution = list(kept), []
+        while remaining:
+            free = [x for x in remaining
+                    if not any(y is not x and y[2] == x[1] and y[1] != x[2] for y in remaining)]
+            pick = free[0] if free else remaining[0]
+            execution.append(pick)
+            remaining.remove(pick)
+        for p, start, end, half, _ in execution:
+            if owner[start] == p and army[start] >= 2:
+                carry_out(p, start, end, half)
     tick += 1
     for i in range(H):
         for j in range(W):
@@ -444,13 +503,15 @@ def random_state(n_envs, side, n_players, rng):
     return kind.reshape(shape), owner.reshape(shape), army.reshape(shape), tick
 
 
+@pytest.mark.parametrize("rules", ge.RULES)
 @pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7), (16, 9)])
-def test_fast_engine_matches_reference_on_random_trajectories(n_players, side):
+def test_fast_engine_matches_reference_on_random_trajectories(n_players, side, rules):
     """Thousands of random ticks (mostly legal moves, some illegal ones) from crowded random
-    boards where captures, ties, city fights and general kills happen often."""
+    boards where captures, ties, city fights and general kills happen often; under both move
+    orders."""
     n_envs, n_ticks, max_ticks = 16, 60, 230
     env = GeneralsEnv(n_envs, height=side, width=side, n_players=n_players,
-                      max_ticks=max_ticks, seed=side * 10 + n_players, autoreset=True)
+                      max_ticks=max_ticks, seed=side * 10 + n_players, autoreset=True, rules=rules)
     rng = np.random.default_rng(n_players * 100 + side)
     outcomes = {"terminated": 0, "truncated": 0, "kills": 0}
     for t in range(n_ticks):
@@ -469,7 +530,7 @@ def test_fast_engine_matches_reference_on_random_trajectories(n_players, side):
         for e in range(n_envs):
             kind, owner, army, tick, ref_reward, ref_term, ref_trunc, ref_winner = reference_step(
                 before["kind"][e], before["owner"][e], before["army"][e], int(before["tick"][e]),
-                actions[e].tolist(), max_ticks)
+                actions[e].tolist(), max_ticks, rules)
             assert reward[e].tolist() == ref_reward
             assert (terminated[e], truncated[e], info["winner"][e]) == (ref_term, ref_trunc,
                                                                         ref_winner)
@@ -774,21 +835,53 @@ def test_replays_with_modifiers_or_new_tiles_are_refused_by_name():
         ge.play_replay(replay)
 
 
+# Real games under the current server's rules. Their source states no licence, so they are not
+# copied into this repository; the test runs where the developer set beside it is present.
+V15_REPLAYS = Path(__file__).resolve().parents[2] / "shared" / "replays" / "v15plus"
+V15_OUTCOMES = {  # from that folder's README: executed moves, final tick, winner, kills, land, army
+    "MyNuwrc4g": (1054, 337, 2, [(2, 3, 162), (0, 1, 222), (4, 0, 248), (5, 4, 249), (2, 5, 336)],
+                  [0, 0, 312, 0, 0, 0], [0, 0, 793, 0, 0, 0]),
+    "wccUXL95D": (5414, 2076, 7, [(2, 0, 136), (2, 4, 177), (3, 5, 191), (3, 1, 200), (3, 6, 1350), (7, 3, 1886),
+                                  (7, 2, 2075)], [0] * 7 + [638], [0] * 7 + [11666]),
+}
+
+
+@pytest.mark.skipif(not V15_REPLAYS.is_dir(), reason="the version 15-16 developer replays are not present")
+@pytest.mark.parametrize("name", sorted(V15_OUTCOMES))
+def test_version_15_and_16_replays_play_back_under_the_move_resolver(name):
+    replay = ge.load_replay(V15_REPLAYS / f"{name}.gior")
+    result = ge.play_replay(replay)
+    assert replay.version >= 15
+    assert (result["executed"], result["final_tick"], result["winner"], result["kills"], result["land"],
+            result["army"]) == V15_OUTCOMES[name]
+    assert len(replay.moves) - result["executed"] == len(result["not_executed"])
+
+
+def test_classic_replays_under_the_move_resolver_lose_moves():
+    """The replays' README: with the v15 resolver instead of the parity order, XTEqEX_AH loses 17
+    recorded moves and ends otherwise."""
+    replay = ge.load_replay(REPLAYS / "XTEqEX_AH.gioreplay")
+    replay.version = 15
+    result = ge.play_replay(replay)
+    assert len(result["not_executed"]) == 17 and result["winner"] != 0
+
+
 def test_replay_reports_every_move_it_did_not_execute_and_why():
     """A 4x2 board whose second row is mountains, P0's general on tile 0, P1's on tile 3; P0
     moves first on even ticks."""
     moves = [(1, 3, 2, 0, 2), (0, 0, 1, 0, 2),   # both step out
-             (0, 0, 1, 0, 10),                   # P0 gathers 5 on tile 1
-             (0, 1, 2, 0, 12), (1, 2, 1, 0, 12),  # P0 takes tile 2 first, so P1's move from it fails
-             (1, 0, 1, 0, 13),                   # not P1's tile
-             (1, 3, 2, 0, 14),                   # P1 left in this tick, before its move
-             (0, 0, 1, 0, 20)]                   # after the game's end
-    replay = ge.Replay(13, "synthetic", 4, 2, ["a", "b"], [], [], [0, 3], [4, 5, 6, 7], moves, [(1, 14)])
+             (1, 3, 2, 0, 8),                    # P1 brings 3 to tile 2 (4 there)
+             (0, 0, 1, 0, 16),                   # P0 gathers 8 on tile 1
+             (0, 1, 2, 0, 18), (1, 2, 1, 0, 18),  # P0 takes tile 2 first, so P1's legal move from it fails
+             (1, 0, 1, 0, 19),                   # not P1's tile
+             (1, 3, 2, 0, 20),                   # P1 left in this tick, before its move
+             (0, 0, 1, 0, 30)]                   # after the game's end
+    replay = ge.Replay(13, "synthetic", 4, 2, ["a", "b"], [], [], [0, 3], [4, 5, 6, 7], moves, [(1, 20)])
     result = ge.play_replay(replay)
-    assert (result["final_tick"], result["winner"], result["kills"], result["quits"]) == (15, 0, [], [(1, 14)])
-    assert result["executed"] == 4
-    assert result["not_executed"] == [(1, 2, 1, 12, "source lost"), (1, 0, 1, 13, "invalid"),
-                                      (1, 3, 2, 14, "player gone"), (0, 0, 1, 20, "after the end")]
+    assert (result["final_tick"], result["winner"], result["kills"], result["quits"]) == (21, 0, [], [(1, 20)])
+    assert result["executed"] == 5
+    assert result["not_executed"] == [(1, 2, 1, 18, "source lost"), (1, 0, 1, 19, "invalid"),
+                                      (1, 3, 2, 20, "player gone"), (0, 0, 1, 30, "after the end")]
     assert result["land"] == [3, 1] and result["army"][1] == 1 + 6  # P1's general grew every other tick
 
 
@@ -798,6 +891,9 @@ def test_replay_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match="bad.gioreplay"):
         ge.load_replay(bad)
     replay = ge.load_replay(REPLAYS / "5XKpkibKU.gioreplay")
-    replay.version = 16
-    with pytest.raises(ValueError, match="version 16"):
+    replay.version = 18
+    with pytest.raises(ValueError, match="version 18"):
+        ge.play_replay(replay)
+    replay.version, replay.general_trades = 16, [(0, 1, 40)]
+    with pytest.raises(ValueError, match="general trades"):
         ge.play_replay(replay)
