@@ -1111,6 +1111,11 @@ class Replay:
     modifiers: list = dataclasses.field(default_factory=list)       # modifier ids (none: the classic game)
     features: dict = dataclasses.field(default_factory=dict)        # non-classic tiles: {name: [tile, ...]}
     general_trades: list = dataclasses.field(default_factory=list)  # (player a, player b, tick), version 16+
+    source: str = ""  # the file it was read from
+
+    @property
+    def name(self) -> str:
+        return self.source or f"replay {self.id}"
 
 
 # Modifier ids of the replay's modifiers slot (the server's MODIFIER_INDEXES)
@@ -1213,7 +1218,7 @@ def load_replay(path) -> Replay:
                       list(data["cityArmies"]), list(data["generals"]), list(data["mountains"]),
                       moves, afks, list(data.get("neutrals") or []), list(data.get("neutralArmies") or []),
                       list(data.get("modifiers") or []), dict(data.get("features") or {}),
-                      [tuple(int(x) for x in trade[:3]) for trade in data.get("generalTrades") or []])
+                      [tuple(int(x) for x in trade[:3]) for trade in data.get("generalTrades") or []], path)
     except (OSError, ValueError, KeyError, TypeError, IndexError) as error:
         kind = ".gior" if path.endswith(".gior") else ".gioreplay"
         raise ValueError(f"{path}: not a readable {kind} file ({error})") from error
@@ -1240,20 +1245,20 @@ def play_replay(replay: Replay) -> dict:
     end" (recorded past the game's end)).
     """
     if not 5 <= replay.version <= 16:
-        raise ValueError(f"replay {replay.id}: version {replay.version} uses rules this "
+        raise ValueError(f"{replay.name}: version {replay.version} uses rules this "
                          f"simulator does not implement (it covers versions 5-16)")
     if replay.general_trades:
-        raise ValueError(f"replay {replay.id}: has {len(replay.general_trades)} general trades (version 16), "
+        raise ValueError(f"{replay.name}: has {len(replay.general_trades)} general trades (version 16), "
                          f"which this simulator does not implement")
     if replay.modifiers:
         names = [MODIFIER_NAMES[m] if 0 <= m < len(MODIFIER_NAMES) else f"modifier {m}" for m in replay.modifiers]
-        raise ValueError(f"replay {replay.id}: plays with the modifiers {', '.join(names)}, which this "
+        raise ValueError(f"{replay.name}: plays with the modifiers {', '.join(names)}, which this "
                          f"simulator does not implement")
     if replay.features:
-        raise ValueError(f"replay {replay.id}: its map has {', '.join(replay.features)}, which the classic "
+        raise ValueError(f"{replay.name}: its map has {', '.join(replay.features)}, which the classic "
                          f"game and this simulator do not have")
     if len(replay.usernames) > MAX_PLAYERS:
-        raise ValueError(f"replay {replay.id}: {len(replay.usernames)} players; the simulator takes at most "
+        raise ValueError(f"{replay.name}: {len(replay.usernames)} players; the simulator takes at most "
                          f"{MAX_PLAYERS}")
     H, W, P = replay.height, replay.width, len(replay.usernames)
     N = H * W

@@ -892,7 +892,7 @@ def test_replay_errors_name_the_problem(tmp_path):
         ge.load_replay(bad)
     replay = ge.load_replay(REPLAYS / "5XKpkibKU.gioreplay")
     replay.version = 18
-    with pytest.raises(ValueError, match="version 18"):
+    with pytest.raises(ValueError, match="5XKpkibKU.gioreplay: version 18"):
         ge.play_replay(replay)
     replay.version, replay.general_trades = 16, [(0, 1, 40)]
     with pytest.raises(ValueError, match="general trades"):
