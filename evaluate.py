@@ -101,12 +101,13 @@ class GeneralsConfig(StageFlags):
                         "training", choices=list(ppo.TRUNKS))
     n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training", minimum=1)
     n_head: int = option(2, "conv layers of each head", "training", minimum=0)
-    demo_games: int = option(300, "FloBot vs FloBot demonstration games (both seats recorded)", "training", minimum=1)
-    demo_random_games: int = option(100, "FloBot vs random-mover demonstration games (FloBot's seat recorded)",
+    demo_games: int = option(1800, "FloBot vs FloBot demonstration games (both seats recorded)", "training",
+                             minimum=1)
+    demo_random_games: int = option(600, "FloBot vs random-mover demonstration games (FloBot's seat recorded)",
                                     "training", minimum=0)
-    bc_epochs: int = option(4, "behavioural cloning epochs", "training", minimum=1)
+    bc_epochs: int = option(13, "behavioural cloning epochs (at most, with --bc-patience)", "training", minimum=1)
     bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0)
-    bc_patience: int = option(0, "stop cloning once the loss on held-out games has not improved for this many "
+    bc_patience: int = option(2, "stop cloning once the loss on held-out games has not improved for this many "
                                  "epochs, keeping the best (0: run every --bc-epochs)", "training", minimum=0)
     dagger_rounds: int = option(0, "DAgger rounds after cloning: the clone plays FloBot, a shadow FloBot labels "
                                    "its states, the clone is fitted on everything so far", "training", minimum=0)
@@ -114,7 +115,7 @@ class GeneralsConfig(StageFlags):
     dagger_epochs: int = option(2, "cloning epochs per DAgger round", "training", minimum=1)
     bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC (0: policy only)",
                                   "training")
-    observation: str = option("classic", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
+    observation: str = option("memory", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
                                          "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
                               choices=["classic", "memory"])
     precision: str = option("auto", "bf16 autocast for every network pass (about 2x faster on CPUs with AMX / "
@@ -135,7 +136,7 @@ class GeneralsConfig(StageFlags):
                                    "(the cloned policy untouched)", "training", minimum=0)
     kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
                                  "that keeps the clone's skills (0: off)", "training", minimum=0)
-    shaping: float = option(0.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "
+    shaping: float = option(1.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "
                                  "city balance (GeneralsReward; the optimal policy is unchanged; 0: off)",
                             "training", minimum=0)
     ppo_seed: int = option(0, "added to every PPO stage's seed (the demonstrations and the clone keep --seed, "

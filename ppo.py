@@ -723,7 +723,8 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
         val_idx, train_idx = order[:n_val], order[n_val:]
     else:
         names = torch.unique(groups)
-        held = names[torch.randperm(len(names), generator=generator)[:int(len(names) * val_fraction)]]
+        n_held = max(1, int(len(names) * val_fraction)) if len(names) > 1 else 0  # early stopping needs one
+        held = names[torch.randperm(len(names), generator=generator)[:n_held]]
         is_val = torch.isin(groups, held)
         val_idx, train_idx = torch.nonzero(is_val).squeeze(1), torch.nonzero(~is_val).squeeze(1)
         n_val = len(val_idx)

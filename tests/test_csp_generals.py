@@ -217,7 +217,7 @@ def test_stage_keys_name_real_config_fields_and_nest():
 def test_shadow_flobot_labels_what_flobot_plays_when_the_player_is_flobot():
     cfg = GeneralsConfig(max_ticks=120, progress=False)
     labelled = csp.shadow_labels(cfg, flobot.FloBotAgent, 4, seed=3)
-    env = ge.GeneralsEnv(4, max_ticks=120, autoreset=False, seed=3 * 7919)
+    env = ge.GeneralsEnv(4, max_ticks=120, autoreset=False, seed=3 * 7919, memory=cfg.observation == "memory")
     seat = (np.arange(4) % 2)[:, None]
     played = csp.record_games(cfg, env, [flobot.FloBotAgent(4, seat), flobot.FloBotAgent(4, 1 - seat)],
                               np.concatenate([seat == 0, seat == 1], axis=1), 2 * 10 ** 6)
@@ -251,7 +251,7 @@ def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_gen
     ablation makes one row per arm over its seeds."""
     import shutil
     seed_policy = quick_generals_run / "csp_0.pt"
-    for arm, seed, flags in (("default", 0, []), ("default", 1, []), ("shaped", 0, ["--shaping", "1.0", "--kl-coef",
+    for arm, seed, flags in (("default", 0, []), ("default", 1, []), ("shaped", 0, ["--shaping", "0.5", "--kl-coef",
                                                                                     "0.1", "--no-anneal-lr"])):
         run_dir = tmp_path / f"{arm}_s{seed}"
         run_dir.mkdir()
@@ -273,8 +273,8 @@ def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_gen
     assert plots.main(["ablation", str(tmp_path)]) == 0
     table = (tmp_path / "tables.md").read_text()
     assert "### Warm-start levers" in table and "| clone | - | 1 |" in table
-    assert "| default | anneal_lr=True, kl_coef=0.0, shaping=0.0 | 2 |" in table
-    assert "| shaped | anneal_lr=False, kl_coef=0.1, shaping=1.0 | 1 |" in table
+    assert "| default | anneal_lr=True, kl_coef=0.0, shaping=1.0 | 2 |" in table
+    assert "| shaped | anneal_lr=False, kl_coef=0.1, shaping=0.5 | 1 |" in table
     assert (tmp_path / "curves.png").stat().st_size > 0
     bad = tmp_path / "bad_s0"
     bad.mkdir()
