@@ -402,13 +402,13 @@ def read_ablation(root: Path) -> dict[str, list[dict]]:
         csp, manifest = results.get("csp", {}), evaluate.read_json(d / "manifest.json", "run manifest")
         if not sep or not seed.isdigit() or "bc" not in csp:
             continue  # not an ablation run, or not finished
-        run = dict(seed=int(seed), config=manifest["config"], bc=csp["bc"],
+        run = dict(seed=int(seed), key=manifest["stages"]["bc"]["key"], bc=csp["bc"],
                    bc_seconds=manifest["stages"]["bc"].get("seconds", float("nan")))
         if "chain" in csp:
             if not (d / "logs/csp_1.csv").is_file():
                 continue
             run.update(generation=csp["chain"][0], log=read_log(d / "logs/csp_1.csv"),
-                       seconds=manifest["stages"]["csp_1"]["seconds"])
+                       seconds=manifest["stages"]["csp_1"]["seconds"], key=manifest["stages"]["csp_1"]["key"])
         arms.setdefault(arm, []).append(run)
     if not arms:
         raise FileNotFoundError(f"{root} holds no finished ablation run (<arm>_s<seed>/ from csp.py --until "
@@ -416,15 +416,17 @@ def read_ablation(root: Path) -> dict[str, list[dict]]:
     return arms
 
 
-def varying_flags(arms: dict[str, list[dict]]) -> list[str]:
-    """The config fields whose values differ between the runs (seeds and shared inputs aside)."""
-    configs = [r["config"] for runs in arms.values() for r in runs]
-    return [k for k in configs[0] if k not in ("ppo_seed", "seed_policy")
-            and len({repr(c.get(k)) for c in configs}) > 1]
-
-
-def flags_of(run: dict, varying: list[str]) -> str:
-    return ", ".join(f"{k}={run['config'].get(k)}" for k in varying) or "-"
+def arm_flags(arms: dict[str, list[dict]]) -> dict[str, str]:
+    """Per arm, the settings its stage was trained with (the manifest's stage key) that differ
+    from the arm named default, or, without one, from the other arms (seeds aside)."""
+    keys = {arm: runs[0]["key"] for arm, runs in arms.items()}
+    names = [k for k in dict.fromkeys(k for key in keys.values() for k in key) if k not in ("ppo_seed", "seed_policy")]
+    if "default" in keys:
+        base = keys["default"]
+        return {arm: ", ".join(f"{k}={key.get(k)}" for k in names if key.get(k) != base.get(k)) or "-"
+                for arm, key in keys.items()}
+    varying = [k for k in names if len({repr(key.get(k)) for key in keys.values()}) > 1]
+    return {arm: ", ".join(f"{k}={key.get(k)}" for k in varying) or "-" for arm, key in keys.items()}
 
 
 def mean_sd(values: list[float], digits: int = 1, scale: float = 100.0) -> str:
@@ -439,16 +441,16 @@ def last_mean(values: np.ndarray, n: int = 10) -> float:
 
 
 def ablation_table(arms: dict[str, list[dict]]) -> str:
-    """One row per arm: the flags that tell it apart, csp_1's score against csp_0 per seed and
+    """One row per arm: the settings that tell it apart from the default arm, csp_1's score against csp_0 per seed and
     its mean +- sd over seeds, where it started (BC against csp_0), its score against FloBot,
     the training score and critic quality of its last 10 iterations, and its speed."""
-    varying = varying_flags(arms)
+    flags = arm_flags(arms)
     rows = []
     for arm, runs in arms.items():
         runs = sorted(runs, key=lambda r: r["seed"])
         g = [r["generation"] for r in runs]
         flo = [x["vs_flobot"]["score"] for x in g if "vs_flobot" in x]
-        rows.append([arm, flags_of(runs[0], varying), len(runs),
+        rows.append([arm, flags[arm], len(runs),
                      " / ".join(f"{100 * x['vs_predecessor']['score']:.1f}" for x in g),
                      mean_sd([x["vs_predecessor"]["score"] for x in g]),
                      mean_sd([x["start_vs_predecessor"]["score"] for x in g]),
@@ -486,14 +488,14 @@ def warm_start_ablation_table(arms: dict[str, list[dict]]) -> str:
     """One row per warm-start arm (mean over its seeds): demonstrations, accuracy on held-out
     samples, on unseen FloBot-vs-FloBot and FloBot-vs-random games, score against FloBot, and the
     stage's wall time (demonstrations, cloning and DAgger)."""
-    varying, rows = varying_flags(arms), []
+    flags, rows = arm_flags(arms), []
     for arm, runs in arms.items():
         bc = [r["bc"] for r in runs]
 
         def mean(get, digits=1, scale=100.0):
             values = [get(b) for b in bc if get(b) is not None]
             return mean_sd(values, digits, scale) if len(values) == len(bc) else "-"
-        rows.append([arm, flags_of(runs[0], varying), len(runs), f"{np.mean([b['samples'] for b in bc]):,.0f}",
+        rows.append([arm, flags[arm], len(runs), f"{np.mean([b['samples'] for b in bc]):,.0f}",
                      mean(lambda b: b["val_accuracy"]),
                      mean(lambda b: b.get("imitation", {}).get("accuracy")),
                      mean(lambda b: b.get("imitation", {}).get("move_accuracy")),

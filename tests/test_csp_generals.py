@@ -273,7 +273,7 @@ def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_gen
     assert plots.main(["ablation", str(tmp_path)]) == 0
     table = (tmp_path / "tables.md").read_text()
     assert "### Warm-start levers" in table and "| clone | - | 1 |" in table
-    assert "| default | anneal_lr=True, kl_coef=0.0, shaping=1.0 | 2 |" in table
+    assert "| default | - | 2 |" in table
     assert "| shaped | anneal_lr=False, kl_coef=0.1, shaping=0.5 | 1 |" in table
     assert (tmp_path / "curves.png").stat().st_size > 0
     bad = tmp_path / "bad_s0"
