@@ -313,7 +313,7 @@ def plot_learning_curves(path: Path, run: Run, subs: list[str]) -> None:
         axes[1].plot(data["samples"], smooth(data["mean_return"]), label=f"csp_{i}")
     axes[0].set_ylabel("score in training games, % (wins + draws/2)")
     axes[0].axhline(50, color="grey", linewidth=0.8, linestyle=":")
-    axes[1].set_ylabel("mean game return (+1 win, -1 loss, -0.005/tick)")
+    axes[1].set_ylabel("mean game result in training (+1 win, -1 loss, 0 draw)")
     save_sample_axes(fig, axes, path, "Counter Self-Play generations on 12x12 generals (moving average over 5 "
                                       "iterations)")
 
