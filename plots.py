@@ -475,7 +475,7 @@ def plot_ablation(path: Path, arms: dict[str, list[dict]]) -> None:
         x = runs[0]["log"]["samples"][:n]
         for ax, key, scale in ((axes[0], "win_rate", 100), (axes[1], "explained_var", 1)):
             ys = np.array([scale * smooth(r["log"][key][:n]) for r in runs])
-            line, = ax.plot(x, ys.mean(axis=0), label=f"{arm} ({len(runs)} seeds)")
+            line, = ax.plot(x, ys.mean(axis=0), label=f"{arm} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
             ax.fill_between(x, ys.min(axis=0), ys.max(axis=0), color=line.get_color(), alpha=0.15)
     axes[0].set_ylabel("csp_1's score in training games vs csp_0, %")
     axes[0].axhline(50, color="grey", linewidth=0.8, linestyle=":")
