@@ -305,15 +305,19 @@ RULES = ("classic", "v15")  # move order: parity alternation (replay versions 5-
 
 
 @numba.njit(cache=True)
-def _target(a, W, H):
-    """(start, end) of a non-pass action, end = -1 off the board."""
+def _legal_now(e, kind, owner, army, p, a, W, H):
+    """(start, end) of player p's non-pass action a, with end = -1 unless it is a legal move on
+    the board as it is now (on the board, not onto a mountain, from p's tile holding 2 or more)."""
     start = a // 8
     direction = (a // 2) % 4
     r = start // W + DIRECTION_ROW[direction]
     c = start % W + DIRECTION_COL[direction]
     if r < 0 or r >= H or c < 0 or c >= W:
         return start, -1
-    return start, r * W + c
+    end = r * W + c
+    if kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
+        return start, -1
+    return start, end
 
 
 @numba.njit(cache=True)
@@ -410,36 +414,26 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
     terminated[e], truncated[e], winner[e] = False, False, -1
     if not active[e]:
         return
-    if rules == 0:
-        # Parity priority: index order on even ticks; each move is checked on the board as the
-        # players before it in the tick left it.
-        for k in range(P):
-            p = k if t % 2 == 0 else P - 1 - k
-            a = actions[e, p]
-            if a == pass_index:
-                continue
-            start, end = _target(a, W, H)
-            if end < 0 or kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2:
-                illegal[e, p] = 1
-                continue
+    # Players in parity order (index order on even ticks). Classic rules check and carry out each
+    # move on the board as the players before it in the tick left it; the move resolver checks
+    # them all on the start-of-tick board, then orders and executes them, and a move whose start
+    # tile was taken, or weakened below 2, by an earlier move of the tick does nothing.
+    moves = np.empty((P, 5), dtype=np.int64)
+    n = 0
+    for k in range(P):
+        p = k if t % 2 == 0 else P - 1 - k
+        a = actions[e, p]
+        if a == pass_index:
+            continue
+        start, end = _legal_now(e, kind, owner, army, p, a, W, H)
+        if end < 0:
+            illegal[e, p] = 1
+        elif rules == 0:
             _carry_out(e, kind, owner, army, general, reward, p, start, end, a % 2 == 1, N)
-    else:
-        # The move resolver: select on the start-of-tick board, order, then execute; a move whose
-        # start tile was taken, or weakened below 2, by an earlier move of the tick does nothing.
-        moves = np.empty((P, 5), dtype=np.int64)
-        n = 0
-        for k in range(P):
-            p = k if t % 2 == 0 else P - 1 - k
-            a = actions[e, p]
-            if a == pass_index:
-                continue
-            start, end = _target(a, W, H)
-            if (end < 0 or kind[e, end] == MOUNTAIN or owner[e, start] != p or army[e, start] < 2
-                    or general[e, p] < 0):
-                illegal[e, p] = 1
-                continue
+        else:
             moves[n, 0], moves[n, 1], moves[n, 2], moves[n, 3], moves[n, 4] = p, start, end, a % 2, k
             n += 1
+    if rules != 0:
         for i in _resolved_order(e, kind, owner, army, general, moves, n):
             p, start, end = moves[i, 0], moves[i, 1], moves[i, 2]
             if owner[e, start] != p or army[e, start] < 2:

@@ -622,6 +622,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
         b_obs, b_mask = buf_obs.flatten(0, 1), buf_mask.flatten(0, 1)
         b_actions, b_logp = buf_actions.flatten(), buf_logp.flatten()
         b_adv, b_returns, b_values = advantages.flatten(), returns.flatten(), buf_values.flatten()
+        b_ref_logp = None if buf_ref_logp is None else buf_ref_logp.flatten(0, 1)
         clip_fracs, stats = [], {}
         for epoch in range(cfg.update_epochs):
             order = torch.randperm(batch_size, device=device)
@@ -651,8 +652,8 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                 ent = entropy(log_probs).mean()
                 loss = pg_loss - cfg.ent_coef * ent + cfg.vf_coef * v_loss
                 warming_up = iteration <= cfg.critic_warmup
-                if buf_ref_logp is not None:
-                    kl_ref = kl_divergence(log_probs, buf_ref_logp.flatten(0, 1)[mb]).mean()
+                if b_ref_logp is not None:
+                    kl_ref = kl_divergence(log_probs, b_ref_logp[mb]).mean()
                     loss = loss + cfg.kl_coef * kl_ref
 
                 optimizer.zero_grad()
@@ -665,7 +666,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                 optimizer.step()
                 stats = dict(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=ent.item(),
                              approx_kl=approx_kl.item(),
-                             kl_reference=kl_ref.item() if buf_ref_logp is not None else float("nan"))
+                             kl_reference=kl_ref.item() if b_ref_logp is not None else float("nan"))
             if cfg.target_kl is not None and stats["approx_kl"] > cfg.target_kl:
                 break
 
