@@ -1,0 +1,236 @@
+"""The bot-API client and the local server: diff patching against the rules' worked examples, the
+views rebuilt from the API against the engine's planes, full games through the real protocol on
+the loopback address, bad servers, and the terminal game."""
+import asyncio
+import io
+
+import numpy as np
+import pytest
+
+import bot
+import evaluate
+import flobot
+import generals_env
+
+pytest.importorskip("socketio")
+pytest.importorskip("aiohttp")
+
+
+# --------------------------------------------------------------------------- the arrays
+
+
+def test_patch_follows_the_worked_examples_of_the_rules():
+    assert bot.patch([0, 0], [1, 1, 3]) == [0, 3]
+    assert bot.patch([0, 0], [0, 1, 2, 1]) == [2, 0]
+    assert bot.patch([], [0, 3, 7, 8, 9]) == [7, 8, 9]
+    assert bot.patch([1, 2, 3], [2]) == [1, 2]   # what is not copied is dropped
+
+
+def test_make_diff_round_trips_and_is_compact():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        old = rng.integers(-3, 4, size=rng.integers(0, 30)).tolist()
+        new = old[:] if rng.random() < 0.3 else rng.integers(-3, 4, size=rng.integers(0, 30)).tolist()
+        for i in rng.choice(len(new), size=min(len(new), 3), replace=False) if new else []:
+            new[i] = int(rng.integers(-3, 4))
+        diff = bot.make_diff(old, new)
+        assert bot.patch(old, diff) == new
+    assert bot.make_diff([5, 6, 7], [5, 6, 7]) == [3]
+    assert bot.make_diff([5, 6, 7], [5, 0, 7]) == [1, 1, 0, 1]
+
+
+@pytest.mark.parametrize("old, diff, words", [
+    ([0, 0], [3], "keeps 3"), ([0, 0], [0, 2, 1], "carries 1"), ([0], "oops", "flat list"),
+    ([0], [0, 1, [2]], "flat list"), ([0, 0], [-1], "keeps -1")])
+def test_patch_refuses_a_malformed_diff_by_name(old, diff, words):
+    with pytest.raises(bot.ProtocolError, match=words):
+        bot.patch(old, diff)
+
+
+def update_payload(env, player, last_map=(), last_cities=()):
+    view = env.api_view(0, player)
+    return view, dict(turn=view["turn"], map_diff=bot.make_diff(list(last_map), bot.encode_map(view)),
+                      cities_diff=bot.make_diff(list(last_cities), view["cities"]), generals=view["generals"],
+                      scores=view["scores"], attackIndex=0)
+
+
+def test_client_game_rebuilds_the_engines_view_and_names_what_is_wrong():
+    env = generals_env.GeneralsEnv(1, seed=3, autoreset=False)
+    env.reset()
+    view, payload = update_payload(env, 0)
+    game = bot.ClientGame(0, 2)
+    assert game.update(payload) == view
+    bad = [(dict(payload, turn=0), "after turn 0"),
+           (dict(payload, turn=1, map_diff=[0, 3, 12, 12, 5]), "needs 290 entries"),
+           (dict(payload, turn=1, generals=[1]), "generals must list"),
+           (dict(payload, turn=1, scores=[{"total": 1}]), "scores must hold"),
+           ({k: v for k, v in payload.items() if k != "map_diff"} | dict(turn=1), "lacks map_diff")]
+    for data, words in bad:
+        with pytest.raises(bot.ProtocolError, match=words):
+            game.update(data)
+    lookout = list(game.map)
+    lookout[2 + 144] = -5
+    with pytest.raises(bot.ProtocolError, match="lookout"):
+        bot.ClientGame(0, 2).update(dict(payload, map_diff=[0, len(lookout), *lookout]))
+
+
+# --------------------------------------------------------------------------- views -> planes
+
+
+@pytest.mark.parametrize("memory", [False, True])
+def test_view_env_gives_the_engines_planes_from_the_api_views(memory):
+    """Random and FloBot games: each tick, the player's planes rebuilt from its bot-API view (and
+    its executed moves) equal the engine's, plane by plane and tile by tile; the action mask is the
+    engine's except for moves into fogged obstacles, which the view cannot tell from mountains."""
+    env = generals_env.GeneralsEnv(4, seed=11, autoreset=False, max_ticks=250, memory=memory)
+    obs, info = env.reset()
+    views = [bot.ViewEnv(env.height, env.width, 2, p, memory) for _ in range(4) for p in (0, 1)]
+    movers = [flobot.FloBotAgent(4, 0), flobot.RandomAgent(4, 1, seed=2)]
+    executed = [None] * 8
+    checked = 0
+    while info["active"].any():
+        for e in np.flatnonzero(info["active"]):
+            for p in (0, 1):
+                rebuilt, rebuilt_info = views[2 * e + p].load(env.api_view(e, p), executed[2 * e + p])
+                np.testing.assert_array_equal(rebuilt[0, p], obs[e, p])
+                mask, true_mask = rebuilt_info["action_mask"][0, p], info["action_mask"][e, p]
+                assert not (mask & ~true_mask).any()
+                for a in np.flatnonzero(true_mask & ~mask):
+                    end = bot.move_of(a, env.height, env.width)[1]
+                    assert not env.visible(e, p).reshape(-1)[end] and env.kind[e].reshape(-1)[end] == generals_env.CITY
+                checked += 1
+        actions = np.full((4, 2), env.pass_action, dtype=np.int64)
+        for agent in movers:
+            agent.place(agent.act(env, obs, info["action_mask"], info["active"]), actions)
+        was_active = info["active"]
+        obs, _, _, _, info = env.step(actions)
+        for e in range(4):
+            for p in (0, 1):
+                moved = was_active[e] and actions[e, p] != env.pass_action and info["illegal"][e, p] == 0
+                executed[2 * e + p] = int(actions[e, p]) if moved else None
+    assert checked > 500
+
+
+def test_move_and_action_encodings_agree():
+    for action in range(generals_env.n_actions(5, 7) - 1):
+        move = bot.move_of(action, 5, 7)
+        row, col, direction, half = generals_env.decode_action(action, 5, 7)
+        rr, cc = row + generals_env.DIRECTION_ROW[direction], col + generals_env.DIRECTION_COL[direction]
+        if 0 <= rr < 5 and 0 <= cc < 7:
+            assert bot.action_of(*move, 5, 7) == action
+    assert bot.move_of(generals_env.pass_action(5, 7), 5, 7) is None
+    assert bot.action_of(0, 8, False, 5, 7) is None       # not a neighbour
+    assert bot.action_of(6, 7, False, 5, 7) is None       # the end of one row is not next to the next row's start
+    assert bot.action_of("0", 1, False, 5, 7) is None
+
+
+# --------------------------------------------------------------------------- through the protocol
+
+
+def play_clients(configs):
+    clients = [bot.BotClient(cfg, log=lambda _: None) for cfg in configs]
+
+    async def together():
+        return await asyncio.gather(*(c.run() for c in clients), return_exceptions=True)
+    return clients, asyncio.run(together())
+
+
+def test_two_clients_play_a_full_game_and_see_the_engines_views():
+    with bot.LocalServer(tick_seconds=0.005, max_ticks=300, record=True) as server:
+        cfgs = [bot.BotConfig(agent, server=server.url, user_id=f"user{i}", game_id="room", max_game_seconds=60)
+                for i, agent in enumerate(("flobot", "random"))]
+        clients, results = play_clients(cfgs)
+        (game,) = server.results
+    assert [len(r) for r in results] == [1, 1]
+    outcomes = sorted(r[0]["result"] for r in results)
+    if game["winner"] < 0:
+        assert outcomes == ["draw", "draw"] and game["turns"] == 300
+    else:
+        assert outcomes == ["lost", "won"] and results[game["winner"]][0]["result"] == "won"
+        assert results[1 - game["winner"]][0]["killer"] == game["winner"]
+    for p, client in enumerate(clients):
+        sent = server.views[("room", p)]
+        assert len(sent) > 20 and client.views == sent   # the patched map is the engine's view every tick
+
+
+def test_the_1v1_queue_pairs_two_bots():
+    with bot.LocalServer(tick_seconds=0.002, max_ticks=60) as server:
+        cfgs = [bot.BotConfig("random", server=server.url, user_id=f"u{i}", queue="1v1", max_game_seconds=60)
+                for i in range(2)]
+        _, results = play_clients(cfgs)
+        assert [r[0]["result"] for r in results] == ["draw", "draw"] and server.results[0]["turns"] == 60
+
+
+def test_a_malformed_update_is_a_clear_error_and_the_client_leaves():
+    def corrupt(game_id, player, payload):
+        return dict(payload, map_diff=[10 ** 6]) if player == 0 and payload["turn"] == 3 else payload
+    with bot.LocalServer(tick_seconds=0.005, max_ticks=200, tamper=corrupt) as server:
+        cfgs = [bot.BotConfig("random", server=server.url, user_id=f"u{i}", game_id="g", max_game_seconds=30)
+                for i in range(2)]
+        _, (bad, good) = play_clients(cfgs)
+        assert isinstance(bad, bot.ProtocolError) and "turn 3" in str(bad) and "keeps 1000000" in str(bad)
+        assert good[0]["result"] == "won" and server.results[0]["winner"] == 1   # the other player is left alone
+
+
+def test_a_dropped_connection_is_a_clear_error():
+    def drop(game_id, player, payload):
+        return None if player == 1 and payload["turn"] == 5 else payload
+    with bot.LocalServer(tick_seconds=0.005, max_ticks=200, tamper=drop) as server:
+        cfgs = [bot.BotConfig("idle", server=server.url, user_id=f"u{i}", game_id="g", max_game_seconds=30)
+                for i in range(2)]
+        _, (good, dropped) = play_clients(cfgs)
+        assert isinstance(dropped, ConnectionError) and "lost the connection" in str(dropped)
+        assert good[0]["result"] == "won"
+
+
+def test_waits_are_bounded_and_bad_settings_are_named():
+    with bot.LocalServer(tick_seconds=0.005) as server:   # nobody else joins: the game never starts
+        cfg = bot.BotConfig("random", server=server.url, user_id="u", game_id="alone", start_seconds=0.5)
+        _, (error,) = play_clients([cfg])
+        assert isinstance(error, TimeoutError) and "game_start" in str(error)
+    cfg = bot.BotConfig("random", server="http://127.0.0.1:9", user_id="u", game_id="g", connect_attempts=1)
+    _, (error,) = play_clients([cfg])
+    assert isinstance(error, ConnectionError) and "could not connect" in str(error)
+    with pytest.raises(ValueError, match="GENERALS_USER_ID"):
+        bot.BotConfig("random", user_id="", game_id="g").check()
+    with pytest.raises(ValueError, match="GENERALS_GAME_ID"):
+        bot.BotConfig("random", user_id="u", game_id="").check()
+    with pytest.raises(ValueError, match="unknown agent"):
+        bot.BotClient(bot.BotConfig("nobody", user_id="u", game_id="g"))
+
+
+# --------------------------------------------------------------------------- the terminal game
+
+
+def scripted(lines):
+    it = iter(lines)
+    return lambda: next(it)
+
+
+def test_a_person_plays_in_the_terminal():
+    env = evaluate.maps(1, 4, 0, 400)
+    env.reset()
+    general = int(np.flatnonzero(env.kind[0].reshape(-1) == generals_env.GENERAL)[0])
+    seat = int(env.owner[0].reshape(-1)[general])
+    row, col = divmod(general, env.width)
+    kind = env.kind[0]
+    direction = next(name for name, (dr, dc) in (("down", (1, 0)), ("up", (-1, 0)), ("left", (0, -1)),
+                                                 ("right", (0, 1)))
+                     if 0 <= row + dr < env.height and 0 <= col + dc < env.width
+                     and kind[row + dr, col + dc] != generals_env.MOUNTAIN)
+    tile = f"{chr(ord('a') + col)}{row + 1}"
+    out = []
+    lines = ["zz", f"{tile} sideways", "", "", f"{tile} {direction}", f"{tile} {direction} half"] + [""] * 100
+    result = bot.play_terminal("idle", seat=seat, seed=4, max_ticks=30, read=scripted(lines), write=out.append)
+    text = "\n".join(out)
+    assert "cannot read 'zz'" in text and "unknown direction 'sideways'" in text
+    assert result["typed"] == 2 and result["carried_out"] == 1   # the half move had a 1-army general left
+    assert result["winner"] == -1 and "a draw at the tick cap" in text and "you: army" in text
+
+
+def test_resigning_ends_the_terminal_game():
+    out = []
+    result = bot.play_terminal("flobot", seat=1, seed=0, read=scripted(["", "q"]), write=out.append)
+    assert result["winner"] == 0 and result["ticks"] == 1 and out[-1] == "you resigned"
+    with pytest.raises(ValueError, match="seat"):
+        bot.play_terminal("idle", seat=2, read=scripted([]))
