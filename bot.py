@@ -285,7 +285,7 @@ class BotClient:
                 if attempt + 1 == self.cfg.connect_attempts:
                     raise ConnectionError(f"could not connect to {self.cfg.server} "
                                           f"({self.cfg.connect_attempts} attempts): {e}") from None
-                await asyncio.sleep(2.0 * 2 ** attempt)  # the server bans clients that reconnect too often
+                await asyncio.sleep(10.0 * 2 ** attempt)  # the server bans clients that reconnect too often
 
     async def _next(self, deadline: float, waiting_for: str):
         remaining = deadline - time.monotonic()
@@ -339,6 +339,8 @@ class BotClient:
             name, args = await self._next(deadline, "game_start")
             if name == "game_start":
                 break
+            if name == "error_set_username" and args and args[0]:
+                self.log(f"set_username refused: {args[0]}")
         start = args[0]
         player, n_players = start["playerIndex"], len(start["usernames"])
         game, self.views = ClientGame(player, n_players), {}
@@ -715,6 +717,7 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--username", default="", help="set the bot's name once (bot names start with '[Bot] ')")
     o.add_argument("--games", type=int, default=1, help="games to play in a row (default: 1)")
     o.add_argument("--max-game-seconds", type=float, default=3600.0, help="leave a game after this long")
+    o.add_argument("--connect-attempts", type=int, default=3, help="connection attempts, 10 s then 20 s apart")
     s = commands.add_parser("serve", help="a local bot-API server on the project's engine")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=5000)
@@ -735,7 +738,8 @@ def main(argv: list[str] | None = None) -> int:
             ppo.check_device(args.device)
             cfg = BotConfig(args.agent, server=args.server, user_id=args.user_id, game_id=args.game_id,
                             queue=args.queue, username=args.username, games=args.games,
-                            max_game_seconds=args.max_game_seconds, device=args.device, seed=args.seed)
+                            max_game_seconds=args.max_game_seconds, connect_attempts=args.connect_attempts,
+                            device=args.device, seed=args.seed)
             client = BotClient(cfg)
             if cfg.queue == "private" and cfg.server == DEFAULT_SERVER:
                 print(f"joining game {cfg.game_id}: watch it at http://bot.generals.io/games/{cfg.game_id}")
