@@ -256,8 +256,8 @@ class BotConfig:
 
 class BotClient:
     """Plays ``cfg.games`` games of ``cfg.agent`` on a bot-API server. ``run()`` returns one dict per
-    game (result: won, lost or draw; turns; killer) and ``views`` keeps the views of the last game
-    (turn -> api_view dict) for checks. Every wait is bounded: connecting (``connect_attempts``
+    game (result: won, lost or draw; turns; killer); ``player`` and ``views`` are the seat and the
+    views (turn -> api_view dict) of the last game, for checks. Every wait is bounded: connecting (``connect_attempts``
     with a back-off), the start of a game and the game itself; on any error the client leaves the
     game, disconnects and raises it (ProtocolError, ConnectionError or TimeoutError)."""
 
@@ -268,6 +268,7 @@ class BotClient:
         self.cfg, self.log = cfg, log
         self.make_agent = evaluate.agent_factory(cfg.agent, cfg.device, cfg.seed, cfg.precision)
         self.views: dict[int, dict] = {}
+        self.player = None   # the seat of the last game
         self.sio = self.events = None
 
     def _queue_event(self, name):
@@ -343,6 +344,7 @@ class BotClient:
                 self.log(f"set_username refused: {args[0]}")
         start = args[0]
         player, n_players = start["playerIndex"], len(start["usernames"])
+        self.player = player
         game, self.views = ClientGame(player, n_players), {}
         env = agent = None
         sent, handled, executed, index = None, -1, None, 0

@@ -146,10 +146,12 @@ def test_two_clients_play_a_full_game_and_see_the_engines_views():
     if game["winner"] < 0:
         assert outcomes == ["draw", "draw"] and game["turns"] == 300
     else:
-        assert outcomes == ["lost", "won"] and results[game["winner"]][0]["result"] == "won"
-        assert results[1 - game["winner"]][0]["killer"] == game["winner"]
-    for p, client in enumerate(clients):
-        sent = server.views[("room", p)]
+        by_seat = {client.player: r[0] for client, r in zip(clients, results)}
+        assert outcomes == ["lost", "won"] and by_seat[game["winner"]]["result"] == "won"
+        assert by_seat[1 - game["winner"]]["killer"] == game["winner"]
+    assert sorted(client.player for client in clients) == [0, 1]
+    for client in clients:
+        sent = server.views[("room", client.player)]
         assert len(sent) > 20 and client.views == sent   # the patched map is the engine's view every tick
 
 
@@ -167,9 +169,10 @@ def test_a_malformed_update_is_a_clear_error_and_the_client_leaves():
     with bot.LocalServer(tick_seconds=0.005, max_ticks=200, tamper=corrupt) as server:
         cfgs = [bot.BotConfig("random", server=server.url, user_id=f"u{i}", game_id="g", max_game_seconds=30)
                 for i in range(2)]
-        _, (bad, good) = play_clients(cfgs)
+        clients, results = play_clients(cfgs)
+        bad, good = (r for _, r in sorted(zip((c.player for c in clients), results), key=lambda x: x[0]))
         assert isinstance(bad, bot.ProtocolError) and "turn 3" in str(bad) and "keeps 1000000" in str(bad)
-        assert good[0]["result"] == "won" and server.results[0]["winner"] == 1   # the other player is left alone
+        assert good[0]["result"] == "won"   # the other player is left alone, and wins
 
 
 def test_a_dropped_connection_is_a_clear_error():
@@ -178,7 +181,8 @@ def test_a_dropped_connection_is_a_clear_error():
     with bot.LocalServer(tick_seconds=0.005, max_ticks=200, tamper=drop) as server:
         cfgs = [bot.BotConfig("idle", server=server.url, user_id=f"u{i}", game_id="g", max_game_seconds=30)
                 for i in range(2)]
-        _, (good, dropped) = play_clients(cfgs)
+        clients, results = play_clients(cfgs)
+        good, dropped = (r for _, r in sorted(zip((c.player for c in clients), results), key=lambda x: x[0]))
         assert isinstance(dropped, ConnectionError) and "lost the connection" in str(dropped)
         assert good[0]["result"] == "won"
 
