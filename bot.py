@@ -199,6 +199,23 @@ class ViewEnv(generals_env.GeneralsEnv):
         return obs, info
 
 
+def classic_game_start(start) -> tuple[int, int]:
+    """(player index, number of players) of a ``game_start`` payload, or ProtocolError if it is not
+    a classic game (modern servers announce swamps, lights and modifiers there)."""
+    if not isinstance(start, dict) or not isinstance(start.get("playerIndex"), int) \
+            or not isinstance(start.get("usernames"), list):
+        raise ProtocolError("game_start must carry playerIndex and usernames")
+    player, n_players = start["playerIndex"], len(start["usernames"])
+    if not 2 <= n_players <= generals_env.MAX_PLAYERS or not 0 <= player < n_players:
+        raise ProtocolError(f"game_start: player {player} of {n_players} players")
+    options = start.get("options") if isinstance(start.get("options"), dict) else {}
+    modern = [name for name in ("swamps", "lights") if start.get(name)]
+    modern += [f"modifiers {options['modifiers']}"] if options.get("modifiers") else []
+    if modern:
+        raise ProtocolError(f"game_start announces {', '.join(map(str, modern))}: this client plays the classic game")
+    return player, n_players
+
+
 def move_of(action: int, height: int, width: int) -> tuple[int, int, bool] | None:
     """(start tile, end tile, is50) of an engine action index, or None for the pass."""
     move = generals_env.decode_action(action, height, width)
@@ -343,7 +360,7 @@ class BotClient:
             if name == "error_set_username" and args and args[0]:
                 self.log(f"set_username refused: {args[0]}")
         start = args[0]
-        player, n_players = start["playerIndex"], len(start["usernames"])
+        player, n_players = classic_game_start(start)
         self.player = player
         game, self.views = ClientGame(player, n_players), {}
         env = agent = None

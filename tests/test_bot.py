@@ -74,6 +74,15 @@ def test_client_game_rebuilds_the_engines_view_and_names_what_is_wrong():
         bot.ClientGame(0, 2).update(dict(payload, map_diff=[0, len(lookout), *lookout]))
 
 
+def test_game_start_must_be_a_classic_game():
+    assert bot.classic_game_start(dict(playerIndex=1, usernames=["a", "b"], swamps=[], options={})) == (1, 2)
+    for start, words in ((dict(playerIndex=0, usernames=["a", "b"], swamps=[5]), "swamps"),
+                         (dict(playerIndex=0, usernames=["a", "b"], options=dict(modifiers=[1])), "modifiers"),
+                         (dict(playerIndex=2, usernames=["a", "b"]), "player 2 of 2"), ([], "playerIndex")):
+        with pytest.raises(bot.ProtocolError, match=words):
+            bot.classic_game_start(start)
+
+
 # --------------------------------------------------------------------------- views -> planes
 
 
