@@ -111,8 +111,9 @@ def record_games(cfg: GeneralsConfig, env, players: list, recorded: np.ndarray, 
     """Play env's games (autoreset off) to their end and keep one sample per tick and recorded seat
     ((n, 2) bool): the seat's observation (M, C, H, W) int16, action mask (M, A), label (M,) (the
     action the seat executed, or ``labeler(env, obs, info, actions, active)`` -> (n, 2)'s), tick
-    (M,), game (M,) (first_game + slot), and the seat's discounted return from that tick on (M,)
-    float32 (the paper's reward, ``cfg.gamma``: the value targets)."""
+    (M,), game (M,) (first_game + slot), seat (M,), and the seat's discounted return from that
+    tick on (M,) float32 (the paper's reward, ``cfg.gamma``: the value targets). The samples of one
+    game and seat come in time order."""
     parts = {k: [] for k in ("obs", "mask", "actions", "tick", "game", "seat")}
 
     def record(env, obs, info, actions, active):
@@ -126,7 +127,7 @@ def record_games(cfg: GeneralsConfig, env, players: list, recorded: np.ndarray, 
 
     out = evaluate.play(env, players, cfg.step_penalty, on_step=record)
     samples = {k: np.concatenate(v) for k, v in parts.items()}
-    games, seats = samples.pop("game"), samples.pop("seat")
+    games, seats = samples.pop("game"), samples["seat"]
     last_reward = np.where(out["terminated"][games], np.where(out["winner"][games] == seats, 1.0, -1.0),
                            -cfg.step_penalty)
     samples["returns"] = discounted_returns(out["ticks"][games] - samples["tick"], last_reward, cfg.step_penalty,
@@ -187,15 +188,19 @@ def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int,
 
 # What each stage's result depends on (beyond the files it reads, which the manifest checks by digest).
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
-BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "bc_epochs", "bc_lr", "bc_value_coef",
+BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "core", "bc_epochs", "bc_lr", "bc_value_coef",
                            "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
+# Fields added after runs were made: left out of a key at their default, so those runs stay up to date.
+LATER_FIELDS = {"core": "none"}
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef",
                           "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping", "ppo_seed")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
 def stage_key(cfg: GeneralsConfig, fields: tuple, **extra) -> dict:
-    return {**{name: getattr(cfg, name) for name in fields}, **extra}
+    key = {name: getattr(cfg, name) for name in fields
+           if name not in LATER_FIELDS or getattr(cfg, name) != LATER_FIELDS[name]}
+    return {**key, **extra}
 
 
 def build_bc(run: Run) -> dict:
@@ -208,12 +213,13 @@ def build_bc(run: Run) -> dict:
     pass_share = float((data["actions"] == generals_env.pass_action(*data["obs"].shape[2:])).float().mean())
     torch.manual_seed(cfg.seed)
     net = ppo.ConvPolicy(data["obs"].shape[1], channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head,
-                         trunk=cfg.trunk)
+                         trunk=cfg.trunk, core=cfg.core)
 
     def fit(epochs: int, desc: str) -> dict:
         # held out: whole games when early stopping (consecutive states look alike), else samples
         return ppo.imitate(net, data["obs"], data["mask"], data["actions"],
                            groups=data["game"] if cfg.bc_patience else None,
+                           sequences=data["game"] * 2 + data["seat"],
                            value_targets=data["returns"] if cfg.bc_value_coef else None, vf_coef=cfg.bc_value_coef,
                            epochs=epochs, lr=cfg.bc_lr, patience=cfg.bc_patience or None, seed=cfg.seed,
                            device=cfg.device, precision=cfg.precision, desc=desc, progress=cfg.progress)

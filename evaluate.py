@@ -99,6 +99,9 @@ class GeneralsConfig(StageFlags):
                                  "blocks with dilated convs and a global pooling bias; unet: a small U-Net "
                                  "(12 -> 6 -> 3 and back, with skips); the last two see the whole board",
                         "training", choices=list(ppo.TRUNKS))
+    core: str = option("none", "none: the network decides from the planes alone; gru: it also carries a "
+                               "memory through the game (a GRU over its pooled features, tick by tick)",
+                       "training", choices=list(ppo.CORES))
     n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training", minimum=1)
     n_head: int = option(2, "conv layers of each head", "training", minimum=0)
     demo_games: int = option(1800, "FloBot vs FloBot demonstration games (both seats recorded)", "training",
@@ -737,8 +740,11 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         scored = flobot_seats[games_now]  # (g, seats scored)
         o = torch.as_tensor(obs[games_now[:, None], scored].reshape(-1, *obs.shape[2:]), device=device)
         m = torch.as_tensor(info["action_mask"][games_now[:, None], scored].reshape(len(o), -1), device=device)
+        rows = torch.as_tensor((games_now[:, None] * 2 + scored).reshape(-1), device=device)  # a recurrent net's
         with ppo.autocast(precision, device):
-            logits = net(o)[0]
+            logits, _, after = ppo.policy_step(net, o, None if net_memory is None else net_memory[rows])
+        if after is not None:
+            net_memory[rows] = after.float()
         predicted = ppo.masked_log_probs(logits, m).argmax(-1).cpu().numpy()
         executed = actions[games_now[:, None], scored].reshape(-1)
         moved = executed != env.pass_action
@@ -755,6 +761,8 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         else:
             flobot_seats = ((first + np.arange(n)) % 2)[:, None]
             players = [flobot.FloBotAgent(n, flobot_seats), flobot.RandomAgent(n, 1 - flobot_seats, seed=seed + first)]
+        # memory of each (game, seat) it follows; the games of a batch do not restart
+        net_memory = torch.zeros(n * 2, ppo.memory_size(net), device=device) if ppo.memory_size(net) else None
         play(maps(n, seed, first, max_ticks, memory=memory), players, on_step=score)
     return dict(accuracy=counts["correct"] / counts["samples"], samples=counts["samples"],
                 move_accuracy=counts["correct_moves"] / max(counts["moves"], 1), moves=counts["moves"])
@@ -807,13 +815,14 @@ def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_tick
 @torch.no_grad()
 def tsne_inputs(sub_policies: Sequence[str], probes: np.ndarray, n_points: int) -> np.ndarray:
     """(n_sub_policies, n_points, D) float32: each sub-policy's action distributions on each of
-    ``n_points`` groups of probe states, flattened (the points of the t-SNE figure)."""
+    ``n_points`` groups of probe states, flattened (the points of the t-SNE figure). A recurrent
+    sub-policy sees each probe state with a fresh memory, as if the game began there."""
     groups = np.array_split(np.arange(len(probes)), n_points)
     size = min(len(g) for g in groups)  # equal lengths: t-SNE needs one dimension for all points
     points = []
     for f in sub_policies:
         net = ppo.load_checkpoint(f, "ConvPolicy")[0].eval()
-        probs = torch.softmax(net(torch.as_tensor(probes))[0], dim=-1).numpy()
+        probs = torch.softmax(ppo.policy_step(net, torch.as_tensor(probes))[0], dim=-1).numpy()
         points.append([probs[g[:size]].reshape(-1) for g in groups])
     return np.asarray(points, dtype=np.float32)
 

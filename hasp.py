@@ -94,11 +94,13 @@ class HASPEnv:
         self.env, self.bank = env, bank
         self.n_envs, self.n_players, self.n_options = env.n_envs, env.n_players, len(bank.nets)
         self.last = None
+        self.memories = bank.new_memories(self.n_envs * self.n_players)  # recurrent sub-policies', per (game, seat)
 
     def _meta_info(self, info: dict) -> dict:
         return {**info, "action_mask": np.ones((self.n_envs, self.n_players, self.n_options), dtype=bool)}
 
     def reset(self, seed=None):
+        self.memories = self.bank.new_memories(self.n_envs * self.n_players)
         self.last = self.env.reset(seed=seed)
         return self.last[0], self._meta_info(self.last[1])
 
@@ -108,10 +110,13 @@ class HASPEnv:
             raise ValueError(f"HASP actions must be sub-policy indices 0..{self.n_options - 1} of shape "
                              f"{(self.n_envs, self.n_players)}")
         obs, info = self.last
-        flat = self.bank.act(obs.reshape(-1, *obs.shape[2:]),
-                             info["action_mask"].reshape(self.n_envs * self.n_players, -1), choices.reshape(-1))
+        rows = self.n_envs * self.n_players
+        flat = self.bank.act(obs.reshape(-1, *obs.shape[2:]), info["action_mask"].reshape(rows, -1),
+                             choices.reshape(-1), self.memories, np.arange(rows))
         obs, reward, terminated, truncated, info = self.env.step(flat.reshape(self.n_envs, self.n_players))
         self.last = (obs, info)
+        for memory in self.memories:  # the env starts the next game of those that ended
+            ppo.forget(memory, np.repeat(terminated | truncated, self.n_players))
         return obs, reward, terminated, truncated, self._meta_info(info)
 
 

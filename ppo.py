@@ -135,6 +135,7 @@ class UNetTrunk(nn.Module):
 
 
 TRUNKS = ("plain", "board", "unet")
+CORES = ("none", "gru")
 
 
 @register_network
@@ -150,21 +151,32 @@ class ConvPolicy(nn.Module):
     so every cell's features depend on the whole board; ``trunk="unet"`` makes them a
     ``UNetTrunk`` with ``n_shared - 1`` levels down and up (at least one).
 
+    ``core="gru"`` adds a memory that runs through the game: a GRU cell over the board's pooled
+    shared features, tick after tick, whose state (``channels`` numbers, zero at a game's start)
+    is added as a per-channel bias to the shared features before both heads. It carries what
+    the planes do not show (a plan in progress, what was seen long ago); such a network plays
+    through ``step`` and ``sequence`` (or the module-level ``policy_step``), not ``forward``.
+
     forward(obs (B, C >= in_channels, H, W), int16 planes; the first in_channels are read) ->
         logits (B, H*W*8 + 1) with index ((row*W + col)*4 + direction)*2 + half and the
         last index = pass; value (B,).
     """
 
     def __init__(self, in_channels: int, channels: int = 32, n_shared: int = 3, n_head: int = 1,
-                 trunk: str = "plain"):
+                 trunk: str = "plain", core: str = "none"):
         super().__init__()
-        if n_shared < 1 or n_head < 0 or trunk not in TRUNKS or (trunk == "unet" and n_shared < 2):
-            raise ValueError(f"ConvPolicy needs n_shared >= 1 (unet: 2), n_head >= 0 and trunk one of "
-                             f"{', '.join(TRUNKS)}, "
-                             f"got {n_shared}, {n_head}, {trunk!r}")
+        if (n_shared < 1 or n_head < 0 or trunk not in TRUNKS or (trunk == "unet" and n_shared < 2)
+                or core not in CORES):
+            raise ValueError(f"ConvPolicy needs n_shared >= 1 (unet: 2), n_head >= 0, trunk one of "
+                             f"{', '.join(TRUNKS)} and core one of {', '.join(CORES)}, "
+                             f"got {n_shared}, {n_head}, {trunk!r}, {core!r}")
         self.kwargs = dict(in_channels=in_channels, channels=channels, n_shared=n_shared, n_head=n_head)
-        if trunk != "plain":  # checkpoints of plain networks keep the kwargs they always had
+        # checkpoints of plain feedforward networks keep the kwargs they always had
+        if trunk != "plain":
             self.kwargs["trunk"] = trunk
+        if core != "none":
+            self.kwargs["core"] = core
+        self.memory_size = channels if core == "gru" else 0
 
         def convs(n: int, first_in: int) -> list[nn.Module]:
             layers = []
@@ -190,13 +202,53 @@ class ConvPolicy(nn.Module):
         # game's last tick gets a large positive advantage, wins and losses alike.
         self.value_head = nn.Sequential(layer_init(nn.Linear(2 * channels, channels)), nn.ReLU(),
                                         layer_init(nn.Linear(channels, 1), std=0.0))
+        if core == "gru":
+            self.core = nn.GRUCell(2 * channels, channels)
+            # starts at zero: a fresh recurrent network computes what its feedforward twin does
+            self.memory_bias = layer_init(nn.Linear(channels, channels), std=0.0)
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) planes -> (B, channels, H, W) shared features."""
         # planes past in_channels are ignored: a network trained on the classic planes plays in an
         # env that also produces the memory planes (generals_env.MEMORY_PLANES come after them)
         x = obs[:, :self.kwargs["in_channels"]].float()
         x = torch.log1p(x.clamp(min=0))  # army counts reach thousands, flags are 0/1
-        h = self.shared(x)
+        return self.shared(x)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.memory_size:
+            raise ValueError("a ConvPolicy with core='gru' plays with its memory: call step() or sequence() "
+                             "(or ppo.policy_step), not forward()")
+        return self.heads(self.features(obs))
+
+    def step(self, obs: torch.Tensor, memory: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One tick of a recurrent network: obs (B, C, H, W), memory (B, memory_size) before it
+        (None: every game at its start) -> logits (B, A), value (B,), memory after it."""
+        memory = torch.zeros(len(obs), self.memory_size, device=obs.device) if memory is None else memory
+        starts = torch.zeros((1, len(obs)), dtype=torch.bool, device=obs.device)
+        logits, value, memory = self.sequence(obs[None], memory, starts)
+        return logits[0], value[0], memory
+
+    def sequence(self, obs: torch.Tensor, memory: torch.Tensor, starts: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """T consecutive ticks of B games: obs (T, B, C, H, W), memory (B, memory_size) before the
+        first, starts (T, B) bool (a new game begins at that tick: its memory restarts at zero)
+        -> logits (T, B, A), value (T, B), memory after the last tick (B, memory_size). The
+        convolutions run on all T*B boards at once; only the GRU cell steps through the ticks."""
+        T, B = obs.shape[:2]
+        h = self.features(obs.flatten(0, 1))
+        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1).float().view(T, B, -1)
+        memories = []
+        for t in range(T):
+            memory = self.core(pooled[t], torch.where(starts[t, :, None], 0.0, memory.float()))
+            memories.append(memory)
+        h = h + self.memory_bias(torch.stack(memories).flatten(0, 1)).to(h.dtype)[:, :, None, None]
+        logits, value = self.heads(h)
+        return logits.view(T, B, -1), value.view(T, B), memory
+
+    def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, channels, H, W) shared features -> logits (B, A), value (B,)."""
         p = self.policy_trunk(h)
         move = self.move_logits(p).permute(0, 2, 3, 1).flatten(1)  # (B, H*W*8), channel fastest
         pass_ = self.pass_logit(p.mean(dim=(2, 3)))
@@ -229,6 +281,27 @@ class MetaPolicy(nn.Module):
         h = self.trunk(torch.log1p(obs[:, :self.kwargs["in_channels"]].float().clamp(min=0)))
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
         return self.policy(pooled).float(), self.value(pooled).squeeze(-1).float()
+
+
+def memory_size(net: nn.Module) -> int:
+    """How many numbers a recurrent network carries from tick to tick per game (0: feedforward)."""
+    return getattr(net, "memory_size", 0)
+
+
+def policy_step(net: nn.Module, obs: torch.Tensor, memory: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """One tick of any policy network: obs (B, ...) and, for a recurrent one, its memory (B, M)
+    before the tick (None: fresh games) -> logits (B, A), value (B,), memory after the tick
+    (None for a feedforward network)."""
+    if not memory_size(net):
+        return (*net(obs), None)
+    return net.step(obs, memory)
+
+
+def forget(memory: torch.Tensor | None, rows) -> None:
+    """Zero the memory rows of games that ended (a bool mask or indices), in place."""
+    if memory is not None:
+        memory[rows if isinstance(rows, slice) else torch.as_tensor(rows, device=memory.device)] = 0.0
 
 
 # --------------------------------------------------------------------------- masked categorical
@@ -358,22 +431,36 @@ class Agent:
 
 class PolicyAgent(Agent):
     """A network playing one seat per game, sampling from its masked policy (argmax when ``greedy``).
-    The network is used as it is, not copied: pass a copy if it will be trained on."""
+    The network is used as it is, not copied: pass a copy if it will be trained on. A recurrent
+    network's memory of each game (``memory``, (n_envs, M)) is kept here and forgotten when
+    the game ends."""
 
     def __init__(self, net: nn.Module, n_envs: int, seats, device: str | torch.device = "cpu",
                  greedy: bool = False, precision: str = "fp32"):
         super().__init__(n_envs, seats)
         self.net, self.device, self.greedy, self.precision = net.to(device).eval(), device, greedy, precision
+        size = memory_size(net)
+        self.memory = torch.zeros(self.n_envs, size, device=device) if size else None
 
     @torch.no_grad()
     def act(self, env, obs, action_mask, active=None) -> np.ndarray:
         games, o, m, out = self._one_seat(obs, action_mask, active)
         if len(games):
+            rows = torch.as_tensor(games, device=self.device)
             with autocast(self.precision, self.device):
-                logits = self.net(torch.as_tensor(o, device=self.device))[0]
+                logits, _, memory = policy_step(self.net, torch.as_tensor(o, device=self.device),
+                                                None if self.memory is None else self.memory[rows])
+            if memory is not None:
+                self.memory[rows] = memory.float()
             log_probs = masked_log_probs(logits, torch.as_tensor(m, device=self.device))
             out[games, 0] = (log_probs.argmax(-1) if self.greedy else sample_actions(log_probs)).cpu().numpy()
         return out
+
+    def games_ended(self, ended: np.ndarray) -> None:
+        forget(self.memory, ended)
+
+    def reset(self, env_indices=None) -> None:
+        forget(self.memory, slice(None) if env_indices is None else env_indices)
 
 
 class PoolAgent(Agent):
@@ -405,24 +492,44 @@ class PoolAgent(Agent):
 
 
 class SubPolicyBank:
-    """HASP's frozen sub-policies. act() runs each sub-policy only on the samples that chose it,
-    so a HASP tick costs one sub-policy forward pass per sample, not one per sub-policy."""
+    """HASP's frozen sub-policies. act() runs each feedforward sub-policy only on the samples that
+    chose it, so a HASP tick costs one sub-policy forward pass per sample, not one per
+    sub-policy. A recurrent sub-policy runs on every sample, chosen or not, so that its memory
+    follows the whole game; the memories belong to the caller (``new_memories``), one table per
+    game and seat, so one bank serves any number of players."""
 
     def __init__(self, nets: Sequence[nn.Module], device: str | torch.device = "cpu", precision: str = "fp32"):
         self.nets = [net.to(device).eval().requires_grad_(False) for net in nets]
         self.device, self.precision = device, precision
 
+    def new_memories(self, n_rows: int) -> list[torch.Tensor | None]:
+        """Fresh memories for n_rows (game, seat) rows: one (n_rows, M) table per recurrent sub-policy."""
+        return [torch.zeros(n_rows, memory_size(net), device=self.device) if memory_size(net) else None
+                for net in self.nets]
+
     @torch.no_grad()
-    def act(self, obs: np.ndarray, action_mask: np.ndarray, choice: np.ndarray) -> np.ndarray:
-        """obs (B, *obs_shape), action_mask (B, A), choice (B,) sub-policy index -> actions (B,)."""
+    def act(self, obs: np.ndarray, action_mask: np.ndarray, choice: np.ndarray,
+            memories: list[torch.Tensor | None] | None = None, rows: np.ndarray | None = None) -> np.ndarray:
+        """obs (B, *obs_shape), action_mask (B, A), choice (B,) sub-policy index -> actions (B,).
+        With recurrent sub-policies, ``memories`` (from new_memories) and ``rows`` (B,) (which of
+        their rows these samples are) are updated in place."""
         actions = np.empty(len(choice), dtype=np.int64)
         for k, net in enumerate(self.nets):
-            rows = np.flatnonzero(choice == k)
-            if len(rows):
+            chosen = np.flatnonzero(choice == k)
+            if memory_size(net):
+                if memories is None or rows is None:
+                    raise ValueError("SubPolicyBank.act needs memories and rows for a recurrent sub-policy")
+                slots = torch.as_tensor(rows, device=self.device)
                 with autocast(self.precision, self.device):
-                    logits = net(torch.as_tensor(obs[rows], device=self.device))[0]
-                mask = torch.as_tensor(action_mask[rows], device=self.device)
-                actions[rows] = sample_actions(masked_log_probs(logits, mask)).cpu().numpy()
+                    logits, _, memory = net.step(torch.as_tensor(obs, device=self.device), memories[k][slots])
+                memories[k][slots] = memory.float()
+                logits = logits[torch.as_tensor(chosen, device=self.device)]
+            elif len(chosen):
+                with autocast(self.precision, self.device):
+                    logits = net(torch.as_tensor(obs[chosen], device=self.device))[0]
+            if len(chosen):
+                mask = torch.as_tensor(action_mask[chosen], device=self.device)
+                actions[chosen] = sample_actions(masked_log_probs(logits, mask)).cpu().numpy()
         return actions
 
 
@@ -440,6 +547,7 @@ class HASPAgent(Agent):
         self.rng = np.random.default_rng(seed)
         self.choices = np.zeros(len(bank.nets), dtype=np.int64)
         self.last_choice = np.full(self.n_envs, -1, dtype=np.int64)
+        self.memories = bank.new_memories(self.n_envs)  # recurrent sub-policies' memory of each game
 
     @torch.no_grad()
     def act(self, env, obs, action_mask, active=None) -> np.ndarray:
@@ -453,8 +561,15 @@ class HASPAgent(Agent):
                 choice = sample_actions(torch.log_softmax(logits, dim=-1)).cpu().numpy()
             self.choices += np.bincount(choice, minlength=len(self.bank.nets))
             self.last_choice[games] = choice
-            out[games, 0] = self.bank.act(o, m, choice)
+            out[games, 0] = self.bank.act(o, m, choice, self.memories, games)
         return out
+
+    def games_ended(self, ended: np.ndarray) -> None:
+        for memory in self.memories:
+            forget(memory, ended)
+
+    def reset(self, env_indices=None) -> None:
+        self.games_ended(slice(None) if env_indices is None else env_indices)
 
 
 # --------------------------------------------------------------------------- PPO
@@ -535,6 +650,9 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     policy's critic starts knowing nothing, and advantages it has not fitted are noise that
     would move the policy away from the clone).
     ``log_path``: CSV of the metrics, rewritten atomically every iteration.
+    A recurrent ``net`` (ConvPolicy(core="gru")) carries its memory through the rollout; the
+    update replays each minibatch's games over the whole rollout from the memory they had at
+    its start (minibatches are sets of games, not of ticks).
     """
     opponents, seats = list(opponents), list(learner_seats)
     opponent_seats = sorted(int(s) for agent in opponents for s in agent.seat_array[0])
@@ -557,8 +675,10 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     n_envs, k = env.n_envs, len(seats)
     N = n_envs * k  # learner samples per step: env-major, seat-minor
     batch_size = cfg.n_steps * N
-    if batch_size < cfg.n_minibatches:
-        raise ValueError(f"rollout of {batch_size} samples cannot fill {cfg.n_minibatches} minibatches")
+    recurrent = memory_size(net) > 0
+    if (N if recurrent else batch_size) < cfg.n_minibatches:
+        raise ValueError(f"rollout of {N if recurrent else batch_size} {'games' if recurrent else 'samples'} "
+                         f"cannot fill {cfg.n_minibatches} minibatches")
     minibatch_size = batch_size // cfg.n_minibatches
 
     obs_np, info = env.reset(seed=cfg.seed)
@@ -568,6 +688,11 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     buf_actions = torch.zeros((cfg.n_steps, N), dtype=torch.long, device=device)
     buf_logp, buf_rewards, buf_values, buf_ended = (torch.zeros((cfg.n_steps, N), device=device) for _ in range(4))
     buf_ref_logp = torch.zeros((cfg.n_steps, N, n_actions), device=device) if cfg.kl_coef else None
+    # recurrent networks: each learner seat's memory, and which ticks start a new game
+    memory = torch.zeros(N, memory_size(net), device=device) if recurrent else None
+    ref_memory = torch.zeros(N, memory_size(reference), device=device) if memory_size(reference) else None
+    buf_starts = torch.zeros((cfg.n_steps, N), dtype=torch.bool, device=device)
+    starts = torch.ones(N, dtype=torch.bool, device=device)
 
     game_return = np.zeros((n_envs, k))  # running true return of each learner seat's current game
     history, progress_bar = [], tqdm(range(1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
@@ -578,17 +703,20 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
         finished_returns, finished_scores = [], []
 
         # ---- rollout: one batched forward pass for all learner seats, one per opponent
+        rollout_memory = None if memory is None else memory.clone()  # the update replays from here
         for t in range(cfg.n_steps):
             obs = torch.as_tensor(obs_np, device=device)
             mask = torch.as_tensor(info["action_mask"], device=device)
             buf_obs[t] = obs[:, seats].reshape(N, *obs_shape)
             buf_mask[t] = mask[:, seats].reshape(N, n_actions)
+            buf_starts[t] = starts
             with torch.no_grad(), autocast(cfg.precision, device):
-                logits, value = net(buf_obs[t])
+                logits, value, memory = policy_step(net, buf_obs[t], memory)
                 log_probs = masked_log_probs(logits, buf_mask[t])
                 action = sample_actions(log_probs)
                 if buf_ref_logp is not None:
-                    buf_ref_logp[t] = masked_log_probs(reference(buf_obs[t])[0], buf_mask[t])
+                    ref_logits, _, ref_memory = policy_step(reference, buf_obs[t], ref_memory)
+                    buf_ref_logp[t] = masked_log_probs(ref_logits, buf_mask[t])
             buf_actions[t], buf_values[t] = action, value
             buf_logp[t] = log_probs.gather(1, action[:, None]).squeeze(1)
 
@@ -602,6 +730,9 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
             train_reward = reward if reward_fn is None else reward_fn(env, reward, terminated, truncated, info)
             buf_rewards[t] = torch.as_tensor(np.asarray(train_reward)[:, seats].reshape(N), device=device)
             buf_ended[t] = torch.as_tensor(np.repeat(ended, k), device=device)
+            starts = buf_ended[t].bool()
+            memory, ref_memory = (None if m is None else torch.where(starts[:, None], 0.0, m.float())
+                                  for m in (memory, ref_memory))
             for agent in opponents:
                 agent.games_ended(ended)
 
@@ -615,21 +746,32 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
         # ---- advantages
         with torch.no_grad(), autocast(cfg.precision, device):
             next_obs = torch.as_tensor(obs_np, device=device)[:, seats].reshape(N, *obs_shape)
-            next_value = net(next_obs)[1]
+            next_value = policy_step(net, next_obs, memory)[1]
         advantages, returns = gae(buf_rewards, buf_values, buf_ended, next_value, cfg.gamma, cfg.gae_lambda)
 
-        # ---- update: several epochs of shuffled minibatches of the flattened rollout
+        # ---- update: several epochs of shuffled minibatches of the flattened rollout (index t*N + i)
         b_obs, b_mask = buf_obs.flatten(0, 1), buf_mask.flatten(0, 1)
         b_actions, b_logp = buf_actions.flatten(), buf_logp.flatten()
         b_adv, b_returns, b_values = advantages.flatten(), returns.flatten(), buf_values.flatten()
         b_ref_logp = None if buf_ref_logp is None else buf_ref_logp.flatten(0, 1)
         clip_fracs, stats = [], {}
         for epoch in range(cfg.update_epochs):
-            order = torch.randperm(batch_size, device=device)
-            for start_i in range(0, minibatch_size * cfg.n_minibatches, minibatch_size):
-                mb = order[start_i:start_i + minibatch_size]
+            if recurrent:  # whole columns (a learner seat's ticks in order), replayed through the memory
+                columns = torch.randperm(N, device=device).chunk(cfg.n_minibatches)
+                minibatches = [(torch.arange(cfg.n_steps, device=device)[:, None] * N + cols).flatten()
+                               for cols in columns]
+            else:
+                order = torch.randperm(batch_size, device=device)
+                minibatches = [order[i:i + minibatch_size]
+                               for i in range(0, minibatch_size * cfg.n_minibatches, minibatch_size)]
+            for j, mb in enumerate(minibatches):
                 with autocast(cfg.precision, device):
-                    logits, new_value = net(b_obs[mb])
+                    if recurrent:
+                        cols = columns[j]
+                        logits, new_value, _ = net.sequence(buf_obs[:, cols], rollout_memory[cols], buf_starts[:, cols])
+                        logits, new_value = logits.flatten(0, 1), new_value.flatten()
+                    else:
+                        logits, new_value = net(b_obs[mb])
                 log_probs = masked_log_probs(logits, b_mask[mb])
                 new_logp = log_probs.gather(1, b_actions[mb, None]).squeeze(1)
                 log_ratio = new_logp - b_logp[mb]
@@ -690,12 +832,42 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
 # --------------------------------------------------------------------------- behavioural cloning
 
 
+def game_streams(sequences: torch.Tensor, idx: torch.Tensor, lanes: int, window: int,
+                 generator: torch.Generator | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Lay the games of samples ``idx`` out for a recurrent network, as truncated backpropagation
+    through time does for text: the games (``sequences`` ids, samples of one game in time order),
+    shuffled by ``generator`` when given, are concatenated into ``lanes`` streams of about equal
+    length, which are cut into windows of ``window`` ticks. Returns per window (index (W, lanes)
+    long sample indices, -1 past a stream's end; starts (W, lanes) bool, a game's first tick);
+    a memory carried from window to window sees every game whole, from its start."""
+    ids = sequences[idx]
+    order = torch.argsort(ids, stable=True)  # each game contiguous, its ticks kept in time order
+    idx, ids = idx[order], ids[order]
+    games = list(torch.split(idx, torch.unique_consecutive(ids, return_counts=True)[1].tolist()))
+    if generator is not None:
+        games = [games[i] for i in torch.randperm(len(games), generator=generator)]
+    streams, lengths = [[] for _ in range(lanes)], [0] * lanes
+    for game in games:
+        lane = lengths.index(min(lengths))
+        streams[lane].append(game)
+        lengths[lane] += len(game)
+    T = max(lengths)
+    index = torch.full((T, lanes), -1, dtype=torch.long)
+    starts = torch.zeros((T, lanes), dtype=torch.bool)
+    for lane, stream in enumerate(streams):
+        t = 0
+        for game in stream:
+            index[t:t + len(game), lane], starts[t, lane] = game, True
+            t += len(game)
+    return list(zip(index.split(window), starts.split(window)))
+
+
 def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, actions: torch.Tensor, *,
             value_targets: torch.Tensor | None = None, vf_coef: float = 0.5,
             epochs: int = 10, batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.1,
-            groups: torch.Tensor | None = None, patience: int | None = None,
-            seed: int = 0, device: str = "cpu", precision: str = "fp32", desc: str = "imitate",
-            progress: bool = True) -> dict:
+            groups: torch.Tensor | None = None, sequences: torch.Tensor | None = None, window: int = 32,
+            patience: int | None = None, seed: int = 0, device: str = "cpu", precision: str = "fp32",
+            desc: str = "imitate", progress: bool = True) -> dict:
     """Behavioural cloning: minimise cross-entropy of the masked policy on expert actions.
 
     obs (M, *obs_shape), action_mask (M, A) bool, actions (M,) long (each legal under its mask).
@@ -706,6 +878,10 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     each sample, whose consecutive states look alike) that fraction of the groups. With
     ``patience``, the held-out loss is measured after every epoch, training stops once it has not
     improved for ``patience`` epochs, and the best epoch's weights are kept (early stopping).
+    A recurrent ``net`` needs ``sequences`` (M,): the id of the game (as one seat saw it) each
+    sample belongs to, its samples in time order; it learns on ``game_streams`` of
+    batch_size // window games side by side, ``window`` ticks at a time, its memory carried
+    through every game (the held-out games too). Held-out groups are then whole sequences.
     Returns dict(train_loss, val_loss, val_accuracy, val_value_mse, epochs, best_epoch), the
     held-out figures of the weights returned (NaN when nothing is held out).
     """
@@ -715,9 +891,14 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
                          f"{len(obs)}, {len(action_mask)}, {M}")
     if value_targets is not None and value_targets.shape != (M,):
         raise ValueError(f"imitate: value_targets must have shape ({M},), got {tuple(value_targets.shape)}")
+    recurrent = memory_size(net) > 0
+    if recurrent and (sequences is None or sequences.shape != (M,)):
+        raise ValueError(f"imitate: a recurrent network needs sequences of shape ({M},) (the game of each "
+                         f"sample, in time order), got {None if sequences is None else tuple(sequences.shape)}")
     if not action_mask.gather(1, actions.long()[:, None]).all():
         raise ValueError("imitate: some expert actions are illegal under their action mask")
     generator = torch.Generator().manual_seed(seed)
+    groups = sequences if groups is None and recurrent else groups
     if groups is None:
         order = torch.randperm(M, generator=generator)
         n_val = int(M * val_fraction)
@@ -732,36 +913,57 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     torch.manual_seed(seed)
     net.to(device).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+    lanes = max(1, batch_size // window)
 
-    def losses(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Summed cross-entropy, correct predictions and summed squared value error over idx."""
-        o, m, a = obs[idx].to(device), action_mask[idx].to(device), actions[idx].to(device).long()
+    def batches(idx: torch.Tensor, shuffle: bool):
+        """Yields (sample indices (n,), a function of the memory giving (logits (n, A), value (n,),
+        memory)): shuffled minibatches of samples, or for a recurrent net its windows in order."""
+        if not recurrent:
+            for mb in (idx[torch.randperm(len(idx), generator=generator)] if shuffle else idx).split(batch_size):
+                yield mb, lambda memory, mb=mb: (*net(obs[mb].to(device)), None)
+            return
+        for index, starts in game_streams(sequences, idx, lanes, window, generator if shuffle else None):
+            valid = index >= 0
+            def forward(memory, index=index, starts=starts, valid=valid):
+                o = obs[index.clamp(min=0)].to(device)
+                memory = torch.zeros(lanes, net.memory_size, device=device) if memory is None else memory
+                logits, value, memory = net.sequence(o, memory, starts.to(device))
+                return logits[valid.to(device)], value[valid.to(device)], memory
+            yield index[valid], forward
+
+    def losses(mb: torch.Tensor, forward, memory):
+        """Summed cross-entropy, correct predictions, summed squared value error over mb, memory after."""
+        m, a = action_mask[mb].to(device), actions[mb].to(device).long()
         with autocast(precision, device):
-            logits, value = net(o)
+            logits, value, memory = forward(memory)
         log_probs = masked_log_probs(logits, m)
         value_se = (torch.zeros((), device=device) if value_targets is None
-                    else ((value - value_targets[idx].to(device)) ** 2).sum())
-        return F.nll_loss(log_probs, a, reduction="sum"), (log_probs.argmax(-1) == a).sum(), value_se
+                    else ((value - value_targets[mb].to(device)) ** 2).sum())
+        return F.nll_loss(log_probs, a, reduction="sum"), (log_probs.argmax(-1) == a).sum(), value_se, memory
 
     def held_out() -> dict:
         nan = float("nan")
         if not n_val:
             return dict(val_loss=nan, val_accuracy=nan, val_value_mse=nan)
         net.eval()
+        sums, memory = [], None
         with torch.no_grad():
-            sums = [losses(mb) for mb in val_idx.split(batch_size)]
+            for mb, forward in batches(val_idx, shuffle=False):
+                *s, memory = losses(mb, forward, memory)
+                sums.append(s)
         net.train()
         return dict(val_loss=sum(s[0].item() for s in sums) / n_val, val_accuracy=sum(s[1].item() for s in sums) / n_val,
                     val_value_mse=nan if value_targets is None else sum(s[2].item() for s in sums) / n_val)
 
     train_loss, best, epoch = float("nan"), None, 0
     for epoch in tqdm(range(1, epochs + 1), desc=desc, disable=not progress, leave=False):
-        total = 0.0
-        for mb in train_idx[torch.randperm(len(train_idx), generator=generator)].split(batch_size):
-            loss, _, value_se = losses(mb)
+        total, memory = 0.0, None
+        for mb, forward in batches(train_idx, shuffle=True):
+            loss, _, value_se, memory = losses(mb, forward, memory)
             optimizer.zero_grad()
-            ((loss + vf_coef * value_se) / len(mb)).backward()
+            ((loss + vf_coef * value_se) / max(len(mb), 1)).backward()
             optimizer.step()
+            memory = None if memory is None else memory.detach()  # truncated backpropagation through time
             total += loss.item()
         train_loss = total / max(len(train_idx), 1)
         if patience is not None and n_val:
