@@ -26,6 +26,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, TextIO
 
@@ -226,21 +227,6 @@ def move_of(action: int, height: int, width: int) -> tuple[int, int, bool] | Non
     return row * width + col, int(end), half
 
 
-def action_of(start, end, is50, height: int, width: int) -> int | None:
-    """The engine action index of a bot-API move, or None if the tiles are not neighbours on the board."""
-    if not all(isinstance(x, int) and not isinstance(x, bool) for x in (start, end)):
-        return None
-    n = height * width
-    if not (0 <= start < n and 0 <= end < n):
-        return None
-    for direction in range(4):
-        row = start // width + generals_env.DIRECTION_ROW[direction]
-        col = start % width + generals_env.DIRECTION_COL[direction]
-        if 0 <= row < height and 0 <= col < width and row * width + col == end:
-            return generals_env.encode_action(start // width, start % width, direction, bool(is50), width)
-    return None
-
-
 # =========================================================================== the client
 
 
@@ -403,7 +389,7 @@ class BotClient:
 class _Player:
     sid: str
     name: str
-    queue: list = field(default_factory=list)  # (start, end, is50, attack index)
+    queue: deque = field(default_factory=deque)  # (start, end, is50, attack index)
     sent: int = 0      # the attack index of the latest queued move (the client's, or a count)
     handled: int = 0   # the attack index of the latest move taken off the queue (game_update's attackIndex)
     alive: bool = True
@@ -566,13 +552,11 @@ class LocalServer:
 
     def _next_action(self, env, p: int, player: _Player) -> int:
         """Pop the player's queued moves until one is valid on the board (rules section 4.4)."""
-        owner, kind, army = env.owner[0].reshape(-1), env.kind[0].reshape(-1), env.army[0].reshape(-1)
-        while player.queue:
-            start, end, is50, player.handled = player.queue.pop(0)
-            action = action_of(start, end, is50, env.height, env.width)
-            if action is not None and owner[start] == p and army[start] >= 2 and kind[end] != generals_env.MOUNTAIN:
-                return action
-        return env.pass_action
+        action, move = generals_env.pop_valid_move(player.queue, p, env.owner[0].reshape(-1), env.kind[0].reshape(-1),
+                                                   env.army[0].reshape(-1), env.height, env.width)
+        if move is not None:
+            player.handled = move[3]
+        return env.pass_action if action is None else action
 
     async def _send_updates(self, game_id, env, players) -> None:
         for p, player in enumerate(players):

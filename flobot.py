@@ -774,7 +774,6 @@ class FloBotAgent(ScriptedAgent):
     def act(self, env, obs=None, action_mask=None, active=None):
         import generals_env as ge
         H, W = int(env.height), int(env.width)
-        size = H * W
         perf = time.perf_counter
         pass_a = ge.pass_action(H, W)
         out = np.full((self.n_envs, self.k), pass_a, dtype=np.int64)
@@ -810,25 +809,9 @@ class FloBotAgent(ScriptedAgent):
                     owner = env.owner[e].reshape(-1)
                     kind = env.kind[e].reshape(-1)
                     army = env.army[e].reshape(-1)
-                while q:
-                    s, d = q.popleft()
-                    if s is None or d is None or not (0 <= s < size) or not (0 <= d < size):
-                        continue
-                    if owner[s] != p or army[s] < 2 or kind[d] == ge.MOUNTAIN:
-                        continue
-                    diff = d - s
-                    if diff == -W:
-                        direction = ge.UP
-                    elif diff == W:
-                        direction = ge.DOWN
-                    elif diff == 1 and s % W != W - 1:
-                        direction = ge.RIGHT
-                    elif diff == -1 and s % W != 0:
-                        direction = ge.LEFT
-                    else:
-                        continue
-                    out[e, j] = ge.encode_action(s // W, s % W, direction, 0, W)
-                    break
+                action = ge.pop_valid_move(q, p, owner, kind, army, H, W)[0]
+                if action is not None:
+                    out[e, j] = action
         self.last_actions = out.copy()
         return out
 

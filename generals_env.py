@@ -113,6 +113,39 @@ def n_actions(height: int, width: int) -> int:
     return height * width * 8 + 1
 
 
+def tile_move_action(start, end, half, height: int, width: int) -> int | None:
+    """The action index of a move between tiles ``start`` and ``end`` (index row*width + col, as
+    in the bot API), or None if they are not integers naming orthogonal neighbours on the board."""
+    if not all(isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_)) for x in (start, end)):
+        return None
+    start, end, n = int(start), int(end), height * width
+    if not (0 <= start < n and 0 <= end < n):
+        return None
+    row, col = divmod(start, width)
+    for direction in range(4):
+        r, c = row + int(DIRECTION_ROW[direction]), col + int(DIRECTION_COL[direction])
+        if 0 <= r < height and 0 <= c < width and r * width + c == end:
+            return encode_action(row, col, direction, bool(half), width)
+    return None
+
+
+def pop_valid_move(queue, player: int, owner: np.ndarray, kind: np.ndarray, army: np.ndarray,
+                   height: int, width: int):
+    """The server's move queue (rules section 4.4): pop moves (start, end[, half, ...]) off the
+    front of ``queue`` (a deque) until one is valid on the board, i.e. from the player's own tile
+    with army >= 2 to an orthogonal neighbour on the board that is not a mountain; owner, kind
+    and army are one game's (H*W,) planes. Returns (its action index, or None when the queue ran
+    out; the last move popped, or None when the queue was empty)."""
+    move = None
+    while queue:
+        move = queue.popleft()
+        start, end = move[0], move[1]
+        action = tile_move_action(start, end, len(move) > 2 and move[2], height, width)
+        if action is not None and owner[start] == player and army[start] >= 2 and kind[end] != MOUNTAIN:
+            return action, move
+    return None, move
+
+
 def decode_action(action: int, height: int, width: int):
     """(row, col, direction, half) of an action index, or None for pass."""
     action = int(action)

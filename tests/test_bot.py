@@ -126,11 +126,11 @@ def test_move_and_action_encodings_agree():
         row, col, direction, half = generals_env.decode_action(action, 5, 7)
         rr, cc = row + generals_env.DIRECTION_ROW[direction], col + generals_env.DIRECTION_COL[direction]
         if 0 <= rr < 5 and 0 <= cc < 7:
-            assert bot.action_of(*move, 5, 7) == action
+            assert generals_env.tile_move_action(*move, 5, 7) == action
     assert bot.move_of(generals_env.pass_action(5, 7), 5, 7) is None
-    assert bot.action_of(0, 8, False, 5, 7) is None       # not a neighbour
-    assert bot.action_of(6, 7, False, 5, 7) is None       # the end of one row is not next to the next row's start
-    assert bot.action_of("0", 1, False, 5, 7) is None
+    assert generals_env.tile_move_action(0, 8, False, 5, 7) is None       # not a neighbour
+    assert generals_env.tile_move_action(6, 7, False, 5, 7) is None       # the end of one row is not next to the next row's start
+    assert generals_env.tile_move_action("0", 1, False, 5, 7) is None
 
 
 # --------------------------------------------------------------------------- through the protocol

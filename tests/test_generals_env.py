@@ -897,3 +897,23 @@ def test_replay_errors_name_the_problem(tmp_path):
     replay.version, replay.general_trades = 16, [(0, 1, 40)]
     with pytest.raises(ValueError, match="general trades"):
         ge.play_replay(replay)
+
+
+def test_pop_valid_move_skips_what_the_server_would_skip():
+    """Rules 4.4 on a 3x4 board: moves are popped until one is valid; the rest stay queued."""
+    from collections import deque
+    H, W = 3, 4
+    owner = np.full(H * W, -1)
+    army = np.zeros(H * W, dtype=np.int64)
+    kind = np.zeros(H * W, dtype=np.int64)
+    owner[[0, 3, 4, 5]] = 0
+    army[[0, 3, 4, 5]] = [5, 5, 1, 5]
+    kind[1] = ge.MOUNTAIN
+    queue = deque([(6, 7), (4, 8), (0, 1), (3, 4), (0, 5), (None, 1), (5, 9, True, 7), (0, 4)])
+    # not its tile; army 1; into a mountain; across the row's end; diagonal; not a tile; then valid
+    action, move = ge.pop_valid_move(queue, 0, owner, kind, army, H, W)
+    assert move == (5, 9, True, 7) and action == ge.encode_action(1, 1, ge.DOWN, True, W)
+    assert list(queue) == [(0, 4)]
+    assert ge.pop_valid_move(queue, 1, owner, kind, army, H, W) == (None, (0, 4)) and not queue
+    assert ge.pop_valid_move(deque(), 0, owner, kind, army, H, W) == (None, None)
+    assert ge.tile_move_action(np.int64(0), np.int64(4), False, H, W) == ge.encode_action(0, 0, ge.DOWN, False, W)
