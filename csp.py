@@ -189,9 +189,9 @@ def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int,
 # What each stage's result depends on (beyond the files it reads, which the manifest checks by digest).
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "core", "bc_epochs", "bc_lr", "bc_value_coef",
-                           "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
+                           "bc_window", "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
 # Fields added after runs were made: left out of a key at their default, so those runs stay up to date.
-LATER_FIELDS = {"core": "none"}
+LATER_FIELDS = {"core": "none", "bc_window": 32}
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef",
                           "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping", "ppo_seed")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
@@ -219,7 +219,7 @@ def build_bc(run: Run) -> dict:
         # held out: whole games when early stopping (consecutive states look alike), else samples
         return ppo.imitate(net, data["obs"], data["mask"], data["actions"],
                            groups=data["game"] if cfg.bc_patience else None,
-                           sequences=data["game"] * 2 + data["seat"],
+                           sequences=data["game"] * 2 + data["seat"], window=cfg.bc_window,
                            value_targets=data["returns"] if cfg.bc_value_coef else None, vf_coef=cfg.bc_value_coef,
                            epochs=epochs, lr=cfg.bc_lr, patience=cfg.bc_patience or None, seed=cfg.seed,
                            device=cfg.device, precision=cfg.precision, desc=desc, progress=cfg.progress)

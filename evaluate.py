@@ -110,6 +110,9 @@ class GeneralsConfig(StageFlags):
                                     "training", minimum=0)
     bc_epochs: int = option(13, "behavioural cloning epochs (at most, with --bc-patience)", "training", minimum=1)
     bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0)
+    bc_window: int = option(32, "with --core gru: ticks per stretch of game in a cloning minibatch (batch 256 = "
+                                "256/window games side by side); the memory runs through whole games", "training",
+                            minimum=1)
     bc_patience: int = option(2, "stop cloning once the loss on held-out games has not improved for this many "
                                  "epochs, keeping the best (0: run every --bc-epochs)", "training", minimum=0)
     dagger_rounds: int = option(0, "DAgger rounds after cloning: the clone plays FloBot, a shadow FloBot labels "

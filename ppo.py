@@ -1144,6 +1144,8 @@ class BenchConfig:
     precision: str = field(default="both", metadata={"help": "fp32, bf16, or both in turn",
                                                       "choices": [*PRECISIONS, "both"]})
     memory: bool = field(default=False, metadata={"help": "observations with the memory planes (31 instead of 18)"})
+    core: str = field(default="none", metadata={"help": "ConvPolicy's core: none, or gru (a memory through the game)",
+                                                "choices": list(CORES)})
 
 
 def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
@@ -1166,7 +1168,7 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     device = torch.device(cfg.device)
     env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed, memory=cfg.memory)
     torch.manual_seed(cfg.seed)
-    net = ConvPolicy(env.n_channels, channels=cfg.channels).to(device)
+    net = ConvPolicy(env.n_channels, channels=cfg.channels, core=cfg.core).to(device)
     ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
     samples = cfg.n_steps * cfg.n_envs * 2
     minibatch = samples // ppo_cfg.n_minibatches
@@ -1181,15 +1183,25 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-4)
 
     def network_only():
+        memory = None
         with torch.no_grad():
             for _ in range(cfg.n_steps):
                 with autocast(precision, device):
-                    logits = net(step_obs)[0]
+                    logits, _, memory = policy_step(net, step_obs, memory)
                 sample_actions(masked_log_probs(logits, step_mask))
         for _ in range(ppo_cfg.update_epochs * ppo_cfg.n_minibatches):
             with autocast(precision, device):
-                logits, value = net(mb_obs)
-            loss = masked_log_probs(logits, mb_mask).mean() + value.mean()
+                if memory_size(net):  # the same boards replayed as (ticks, games), as the update does
+                    games = len(mb_obs) // cfg.n_steps
+                    logits, value, _ = net.sequence(mb_obs[:games * cfg.n_steps].view(cfg.n_steps, games, *obs.shape[2:]),
+                                                    torch.zeros(games, memory_size(net), device=device),
+                                                    torch.zeros(cfg.n_steps, games, dtype=torch.bool, device=device))
+                    logits, value = logits.flatten(0, 1), value.flatten()
+                    mask = mb_mask[:games * cfg.n_steps]
+                else:
+                    logits, value = net(mb_obs)
+                    mask = mb_mask
+            loss = masked_log_probs(logits, mask).mean() + value.mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -1221,7 +1233,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     for precision in dict.fromkeys(chosen):
         result = bench(cfg, precision)
-        print(f"{precision}, {'memory' if cfg.memory else 'classic'} planes: end to end "
+        print(f"{precision}, {'memory' if cfg.memory else 'classic'} planes, core {cfg.core}: end to end "
               f"{result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound "
               f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
               f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "
