@@ -190,8 +190,6 @@ def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int,
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "core", "bc_epochs", "bc_lr", "bc_value_coef",
                            "bc_window", "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
-# Fields added after runs were made: left out of a key at their default, so those runs stay up to date.
-LATER_FIELDS = {"core": "none", "bc_window": 32}
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef",
                           "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping", "ppo_seed")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
@@ -199,7 +197,7 @@ SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 def stage_key(cfg: GeneralsConfig, fields: tuple, **extra) -> dict:
     key = {name: getattr(cfg, name) for name in fields
-           if name not in LATER_FIELDS or getattr(cfg, name) != LATER_FIELDS[name]}
+           if name not in evaluate.LATER_FIELDS or getattr(cfg, name) != evaluate.LATER_FIELDS[name]}
     return {**key, **extra}
 
 

@@ -82,6 +82,11 @@ class RPSConfig(StageFlags):
     QUICK = dict(n_subpolicies=3, selfplay_seeds=1, iterations=3, n_envs=16)
 
 
+# Stage-key fields added after runs were made: a key leaves them out at these defaults, so those
+# runs stay up to date (csp.stage_key), and a key without them had them at these values.
+LATER_FIELDS = {"core": "none", "bc_window": 32}
+
+
 @dataclass
 class GeneralsConfig(StageFlags):
     """Every flag of the generals stages (csp.py, hasp.py, plots.py --game generals)."""

@@ -419,7 +419,7 @@ def read_ablation(root: Path) -> dict[str, list[dict]]:
 def arm_flags(arms: dict[str, list[dict]]) -> dict[str, str]:
     """Per arm, the settings its stage was trained with (the manifest's stage key) that differ
     from the arm named default, or, without one, from the other arms (seeds aside)."""
-    keys = {arm: runs[0]["key"] for arm, runs in arms.items()}
+    keys = {arm: {**evaluate.LATER_FIELDS, **runs[0]["key"]} for arm, runs in arms.items()}
     names = [k for k in dict.fromkeys(k for key in keys.values() for k in key) if k not in ("ppo_seed", "seed_policy")]
     if "default" in keys:
         base = keys["default"]
