@@ -64,7 +64,7 @@ class StageFlags:
 class RPSConfig(StageFlags):
     """Every flag of the iterated-RPS stages (csp.py, hasp.py, plots.py --game rps)."""
     run_dir: str = option("runs/rps", "run directory: checkpoints, logs, manifest, results", "run")
-    threads: int = option(1, "torch CPU threads (1 is fastest for these tiny nets)", "run", minimum=1)
+    threads: int = option(1, "CPU threads of torch and the simulator (1 is fastest for these tiny nets)", "run", minimum=1)
     seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training")
     n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
@@ -91,7 +91,7 @@ LATER_FIELDS = {"core": "none", "bc_window": 32}
 class GeneralsConfig(StageFlags):
     """Every flag of the generals stages (csp.py, hasp.py, plots.py --game generals)."""
     run_dir: str = option("runs/generals", "run directory: checkpoints, logs, manifest, results", "run")
-    threads: int = option(2, "torch CPU threads", "run", minimum=1)
+    threads: int = option(2, "CPU threads of torch and of the simulator's batched kernels", "run", minimum=1)
     seed: int = option(0, "seeds maps, demonstrations, networks and evaluation", "game")
     max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
     step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
@@ -289,6 +289,7 @@ class Run:
         if hasattr(cfg, "precision"):  # what will run: auto, or bf16 where the device has no bf16 units
             cfg.precision = ppo.resolve_precision(cfg.precision, cfg.device)
         torch.set_num_threads(cfg.threads)
+        generals_env.set_threads(cfg.threads)  # the simulator's kernels too: --threads bounds the whole command
         return cls(cfg, game)
 
     # ---- stages

@@ -95,6 +95,15 @@ _INT16_MAX = 32767
 PARALLEL_MIN_ENVS = 64
 
 
+def set_threads(n: int) -> int:
+    """Use at most ``n`` numba threads for the batched kernels (capped at what numba started
+    with, NUMBA_NUM_THREADS); returns the number in use."""
+    if n < 1:
+        raise ValueError(f"threads must be at least 1, got {n}")
+    numba.set_num_threads(min(int(n), numba.config.NUMBA_NUM_THREADS))
+    return numba.get_num_threads()
+
+
 # ----------------------------------------------------------------------------------------------
 # Action encoding
 # ----------------------------------------------------------------------------------------------

@@ -4,12 +4,14 @@ import json
 import os
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 import torch
 
 import csp
 import evaluate
+import generals_env
 import hasp
 import plots
 import ppo
@@ -21,9 +23,18 @@ TINY = ["--n-subpolicies", "3", "--selfplay-seeds", "2", "--iterations", "3", "-
 
 @pytest.fixture(autouse=True)
 def restore_threads():
-    threads = torch.get_num_threads()
+    threads, kernel_threads = torch.get_num_threads(), numba.get_num_threads()
     yield
     torch.set_num_threads(threads)
+    numba.set_num_threads(kernel_threads)
+
+
+def test_threads_bounds_torch_and_the_simulators_kernels(tmp_path):
+    Run.open(GeneralsConfig, "generals", {"run_dir": str(tmp_path), "threads": 1})
+    assert torch.get_num_threads() == 1 and numba.get_num_threads() == 1
+    assert generals_env.set_threads(numba.config.NUMBA_NUM_THREADS + 3) == numba.config.NUMBA_NUM_THREADS
+    with pytest.raises(ValueError, match="at least 1"):
+        generals_env.set_threads(0)
 
 
 def test_rps_pipeline_end_to_end(tmp_path):
