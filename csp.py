@@ -112,9 +112,10 @@ def record_games(cfg: GeneralsConfig, env, players: list, recorded: np.ndarray, 
     ((n, 2) bool): the seat's observation (M, C, H, W) int16, action mask (M, A), label (M,) (the
     action the seat executed, or ``labeler(env, obs, info, actions, active)`` -> (n, 2)'s), tick
     (M,), game (M,) (first_game + slot), seat (M,), and the seat's discounted return from that
-    tick on (M,) float32 (the paper's reward, ``cfg.gamma``: the value targets). The samples of one
+    tick on (M,) float32 (the paper's reward, ``cfg.gamma``), and the seat's potential Phi there
+    (M,) float32 (``evaluate.potential``; with the return, the value targets). The samples of one
     game and seat come in time order."""
-    parts = {k: [] for k in ("obs", "mask", "actions", "tick", "game", "seat")}
+    parts = {k: [] for k in ("obs", "mask", "actions", "tick", "game", "seat", "potential")}
 
     def record(env, obs, info, actions, active):
         games, seats = np.nonzero(active[:, None] & recorded)
@@ -124,6 +125,7 @@ def record_games(cfg: GeneralsConfig, env, players: list, recorded: np.ndarray, 
         parts["tick"].append(env.tick[games].copy())
         parts["game"].append(games)
         parts["seat"].append(seats)
+        parts["potential"].append(evaluate.potential(env)[games, seats].astype(np.float32))
 
     out = evaluate.play(env, players, cfg.step_penalty, on_step=record)
     samples = {k: np.concatenate(v) for k, v in parts.items()}
@@ -201,6 +203,19 @@ def stage_key(cfg: GeneralsConfig, fields: tuple, **extra) -> dict:
     return {**key, **extra}
 
 
+def value_targets(data: dict, cfg: GeneralsConfig) -> torch.Tensor:
+    """What PPO's critic will estimate, from the demonstrations (M,): the discounted return of the
+    reward PPO trains on. Potential-based shaping adds ``shaping * (gamma Phi(s') - Phi(s))`` per
+    tick with Phi = 0 at a game's end (and at its symmetric start), so from tick t on it sums to
+    ``-shaping * Phi(s_t)``: the shaped return is the paper's return minus ``shaping * Phi(s_t)``."""
+    return data["returns"] - cfg.shaping * data["potential"]
+
+
+def bc_key(cfg: GeneralsConfig) -> dict:
+    """The warm start's stage key; the value targets depend on --shaping only when the value head is fitted."""
+    return stage_key(cfg, BC_FIELDS, **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
+
+
 def build_bc(run: Run) -> dict:
     """The imitation warm start: behavioural cloning of FloBot into a fresh ConvPolicy (with
     --bc-patience, early stopping on held-out games), then --dagger-rounds rounds of DAgger, each
@@ -218,7 +233,8 @@ def build_bc(run: Run) -> dict:
         return ppo.imitate(net, data["obs"], data["mask"], data["actions"],
                            groups=data["game"] if cfg.bc_patience else None,
                            sequences=data["game"] * 2 + data["seat"], window=cfg.bc_window,
-                           value_targets=data["returns"] if cfg.bc_value_coef else None, vf_coef=cfg.bc_value_coef,
+                           value_targets=value_targets(data, cfg) if cfg.bc_value_coef else None,
+                           vf_coef=cfg.bc_value_coef,
                            epochs=epochs, lr=cfg.bc_lr, patience=cfg.bc_patience or None, seed=cfg.seed,
                            device=cfg.device, precision=cfg.precision, desc=desc, progress=cfg.progress)
     metrics = fit(cfg.bc_epochs, "behavioural cloning")
@@ -285,7 +301,7 @@ def load(run: Run, name: str) -> nn.Module:
 
 def warm_start(run: Run) -> dict:
     """Algorithm 1, line 1 (first half): the FloBot imitator every later policy starts from."""
-    record = run.stage("bc", stage_key(run.cfg, BC_FIELDS), [], lambda: build_bc(run))
+    record = run.stage("bc", bc_key(run.cfg), [], lambda: build_bc(run))
     print(f"bc: held-out action accuracy {record['metrics']['val_accuracy']:.1%} on "
           f"{record['demonstration_samples']} FloBot samples ({record['pass_share']:.0%} of its actions are passes)")
     cfg = run.cfg

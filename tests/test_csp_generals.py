@@ -123,6 +123,38 @@ def test_demonstration_value_targets_are_the_games_returns():
         assert np.allclose(r[:-1], -0.005 + 0.99 * r[1:], atol=1e-5)
 
 
+def test_shaped_value_targets_are_the_discounted_sum_of_the_reward_ppo_trains_on():
+    # The warm start's critic targets must be what PPO's critic estimates under --shaping:
+    # replay the same FloBot games step by step through GeneralsReward and discount its rewards.
+    cfg = GeneralsConfig(gamma=0.99, shaping=0.7, max_ticks=150, progress=False)
+    seat = (np.arange(3) % 2)[:, None]
+    make = lambda: ge.GeneralsEnv(3, max_ticks=150, autoreset=False, seed=11, memory=True)  # noqa: E731
+    players = lambda: [flobot.FloBotAgent(3, seat), flobot.FloBotAgent(3, 1 - seat)]  # noqa: E731
+    demos = csp.record_games(cfg, make(), players(), np.ones((3, 2), dtype=bool), 0)
+    targets = csp.value_targets({k: torch.from_numpy(np.asarray(v)) for k, v in demos.items()}, cfg).numpy()
+    env, agents, reward_fn = make(), players(), evaluate.GeneralsReward(0.005, shaping=0.7, gamma=0.99)
+    obs, info = env.reset()
+    rewards = []  # (n_envs, 2) per tick, zero once a game has ended
+    while info["active"].any():
+        active, actions = info["active"], np.full((3, 2), env.pass_action, dtype=np.int64)
+        for agent in agents:
+            agent.place(agent.act(env, obs, info["action_mask"], active), actions)
+        obs, reward, terminated, truncated, info = env.step(actions)
+        rewards.append(np.where(active[:, None], reward_fn(env, reward, terminated, truncated, info), 0.0))
+        for agent in agents:
+            agent.games_ended((terminated | truncated) & active)
+    rewards = np.array(rewards)
+    checked = 0
+    for game in range(3):
+        for player in (0, 1):
+            mine = (demos["game"] == game) & (demos["seat"] == player)
+            for k, tick in zip(np.flatnonzero(mine)[::25], demos["tick"][mine][::25]):
+                expected = sum(0.99 ** i * r for i, r in enumerate(rewards[tick:, game, player]))
+                assert targets[k] == pytest.approx(expected, abs=1e-4)
+                checked += 1
+    assert checked > 6 and np.abs(demos["potential"]).max() > 0.1   # the shaping term is really there
+
+
 @pytest.mark.parametrize("observation", ["classic", "memory"])
 def test_demonstrations_are_flobots_seats_with_their_observations(observation):
     cfg = GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False, observation=observation)
