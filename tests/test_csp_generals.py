@@ -155,6 +155,13 @@ def test_shaped_value_targets_are_the_discounted_sum_of_the_reward_ppo_trains_on
     assert checked > 6 and np.abs(demos["potential"]).max() > 0.1   # the shaping term is really there
 
 
+def test_the_warm_starts_key_depends_on_shaping_only_when_its_value_head_is_fitted():
+    base = GeneralsConfig(progress=False)
+    assert csp.bc_key(base) == csp.bc_key(csp.dataclasses.replace(base, shaping=0.3))
+    fitted = csp.dataclasses.replace(base, bc_value_coef=0.5)
+    assert csp.bc_key(fitted) != csp.bc_key(csp.dataclasses.replace(fitted, shaping=0.3))
+
+
 @pytest.mark.parametrize("observation", ["classic", "memory"])
 def test_demonstrations_are_flobots_seats_with_their_observations(observation):
     cfg = GeneralsConfig(demo_games=2, demo_random_games=2, max_ticks=80, progress=False, observation=observation)
