@@ -363,8 +363,20 @@ def _legal_now(e, kind, owner, army, p, a, W, H):
     return start, end
 
 
+CAPTURE, TRADE = 0, 1   # the kinds of event a tick reports in info["events"]
+
+
 @numba.njit(cache=True)
-def _carry_out(e, kind, owner, army, general, reward, p, start, end, half, N):
+def _record(events, e, what, a, b):
+    """Append (what, a, b) to game e's events of this tick (rows in the order they happened)."""
+    for r in range(events.shape[1]):
+        if events[e, r, 0] < 0:
+            events[e, r, 0], events[e, r, 1], events[e, r, 2] = what, a, b
+            return
+
+
+@numba.njit(cache=True)
+def _carry_out(e, kind, owner, army, general, reward, events, p, start, end, half, N):
     """Player p's valid move from start to end: the armies leave, then fight or join (rules 4-5, 7)."""
     a_start = army[e, start]
     sent = a_start // 2 if half else a_start - 1
@@ -381,12 +393,71 @@ def _carry_out(e, kind, owner, army, general, reward, p, start, end, half, N):
             kind[e, end] = CITY
             general[e, victim] = -1
             reward[e, victim] = -1.0
+            _record(events, e, CAPTURE, p, victim)
             for i in range(N):
                 if owner[e, i] == victim:
                     owner[e, i] = p
                     army[e, i] = (army[e, i] + 1) // 2
     else:
         army[e, end] -= sent   # a tie leaves the defender owning the tile with 0
+
+
+@numba.njit(cache=True)
+def _sent_and_reserve(army, e, start, half):
+    """(armies that leave start, armies that stay) for a full or half move."""
+    reserve = (army[e, start] + 1) // 2 if half else 1
+    return army[e, start] - reserve, reserve
+
+
+@numba.njit(cache=True)
+def _trade_partner(e, owner, army, general, moves, order, used, slot, n):
+    """The move resolver from version 16 (rules 6.3): the index of the later, unused move that
+    trades generals with move order[slot] (each onto the other's general, both still valid, each
+    sending more than the general it meets keeps), or -1."""
+    i = order[slot]
+    p, start, end = moves[i, 0], moves[i, 1], moves[i, 2]
+    b = owner[e, end]
+    if b < 0 or b == p or general[e, b] != end:
+        return -1
+    for later in range(slot + 1, n):
+        j = order[later]
+        if used[j] or moves[j, 0] != b or moves[j, 2] != general[e, p]:
+            continue
+        if owner[e, moves[j, 1]] != b or army[e, moves[j, 1]] < 2:
+            continue
+        sent_i, reserve_i = _sent_and_reserve(army, e, start, moves[i, 3] == 1)
+        sent_j, reserve_j = _sent_and_reserve(army, e, moves[j, 1], moves[j, 3] == 1)
+        held_by_b = reserve_j if moves[j, 1] == end else army[e, end]
+        held_by_p = reserve_i if start == moves[j, 2] else army[e, moves[j, 2]]
+        if sent_i > held_by_b and sent_j > held_by_p:
+            return j
+    return -1
+
+
+@numba.njit(cache=True)
+def _trade_generals(e, owner, army, general, events, move_a, move_b, N):
+    """Players a and b trade generals (rules 6.3): every other tile of each goes to the other,
+    halved rounding up (the two source tiles first left with their reserve); each general goes to
+    the other player with the attack's surplus and becomes that player's general. Nobody dies."""
+    a, start_a, half_a = move_a[0], move_a[1], move_a[3] == 1
+    b, start_b, half_b = move_b[0], move_b[1], move_b[3] == 1
+    general_a, general_b = general[e, a], general[e, b]
+    sent_a, reserve_a = _sent_and_reserve(army, e, start_a, half_a)
+    sent_b, reserve_b = _sent_and_reserve(army, e, start_b, half_b)
+    held_b = reserve_b if start_b == general_b else army[e, general_b]
+    held_a = reserve_a if start_a == general_a else army[e, general_a]
+    if start_a != general_a:
+        army[e, start_a] = reserve_a
+    if start_b != general_b:
+        army[e, start_b] = reserve_b
+    for i in range(N):
+        if i != general_a and i != general_b and (owner[e, i] == a or owner[e, i] == b):
+            owner[e, i] = b if owner[e, i] == a else a
+            army[e, i] = (army[e, i] + 1) // 2
+    owner[e, general_a], army[e, general_a] = b, max(0, sent_b - held_a)
+    owner[e, general_b], army[e, general_b] = a, max(0, sent_a - held_b)
+    general[e, a], general[e, b] = general_b, general_a
+    _record(events, e, TRADE, a, b)
 
 
 @numba.njit(cache=True)
@@ -445,7 +516,7 @@ def _resolved_order(e, kind, owner, army, general, moves, n):
 
 @numba.njit(cache=True)
 def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-               city_regen, rules, reward, terminated, truncated, winner, illegal):
+               city_regen, rules, reward, terminated, truncated, winner, illegal, events):
     """One tick of game e (see _step_kernel_parallel)."""
     P = actions.shape[1]
     N = H * W
@@ -454,6 +525,7 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
     for p in range(P):
         reward[e, p] = 0.0
         illegal[e, p] = 0
+        events[e, p, 0], events[e, p, 1], events[e, p, 2] = -1, -1, -1
     terminated[e], truncated[e], winner[e] = False, False, -1
     if not active[e]:
         return
@@ -472,17 +544,27 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
         if end < 0:
             illegal[e, p] = 1
         elif rules == 0:
-            _carry_out(e, kind, owner, army, general, reward, p, start, end, a % 2 == 1, N)
+            _carry_out(e, kind, owner, army, general, reward, events, p, start, end, a % 2 == 1, N)
         else:
             moves[n, 0], moves[n, 1], moves[n, 2], moves[n, 3], moves[n, 4] = p, start, end, a % 2, k
             n += 1
     if rules != 0:
-        for i in _resolved_order(e, kind, owner, army, general, moves, n):
+        order = _resolved_order(e, kind, owner, army, general, moves, n)
+        used = np.zeros(n, dtype=np.bool_)   # the second move of a general trade
+        for slot in range(n):
+            i = order[slot]
+            if used[i]:
+                continue
             p, start, end = moves[i, 0], moves[i, 1], moves[i, 2]
             if owner[e, start] != p or army[e, start] < 2:
                 illegal[e, p] = 1
                 continue
-            _carry_out(e, kind, owner, army, general, reward, p, start, end, moves[i, 3] == 1, N)
+            j = _trade_partner(e, owner, army, general, moves, order, used, slot, n)
+            if j >= 0:
+                used[j] = True
+                _trade_generals(e, owner, army, general, events, moves[i], moves[j], N)
+            else:
+                _carry_out(e, kind, owner, army, general, reward, events, p, start, end, moves[i, 3] == 1, N)
     t += 1
     tick[e] = t
     recruit = t % RECRUIT_RATE == 0
@@ -510,25 +592,27 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
 
 @numba.njit(cache=True, parallel=True)
 def _step_kernel_parallel(kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                          city_regen, rules, reward, terminated, truncated, winner, illegal):
+                          city_regen, rules, reward, terminated, truncated, winner, illegal, events):
     """Advance every game by one tick in place. Arrays are flat per game: kind/owner/army (n, N),
     general (n, P) tile index or -1, actions (n, P), active (n,) bool (games that already ended
     without autoreset are frozen and report nothing). Outputs: reward (n, P) float32, terminated,
     truncated (n,) bool, winner (n,) int64, illegal (n, P) int32 (1 = a non-pass action that was
-    not carried out). city_regen: the legacy rule of replay version 5 (neutral cities under 40
-    armies gain +1 on recruit ticks). rules: the index in RULES of the move order."""
+    not carried out), events (n, P, 3) int64 (rows (CAPTURE, captor, victim) or (TRADE, a, b) in
+    the order they happened, then -1 rows; each event uses up at least one move, so P rows always
+    suffice). city_regen: the legacy rule of replay version 5 (neutral cities under 40 armies gain
+    +1 on recruit ticks). rules: the index in RULES of the move order."""
     for e in numba.prange(actions.shape[0]):
         _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                   city_regen, rules, reward, terminated, truncated, winner, illegal)
+                   city_regen, rules, reward, terminated, truncated, winner, illegal, events)
 
 
 @numba.njit(cache=True)
 def _step_kernel_serial(kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                        city_regen, rules, reward, terminated, truncated, winner, illegal):
+                        city_regen, rules, reward, terminated, truncated, winner, illegal, events):
     """_step_kernel_parallel on one thread, for small batches (threads cost more than they save)."""
     for e in range(actions.shape[0]):
         _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_ticks,
-                   city_regen, rules, reward, terminated, truncated, winner, illegal)
+                   city_regen, rules, reward, terminated, truncated, winner, illegal, events)
 
 
 @numba.njit(cache=True)
@@ -735,17 +819,20 @@ class GeneralsEnv:
         rules: the order of a tick's moves. "classic" (the paper's, replay versions 5-14):
             players move in index order on even ticks and in reverse on odd ticks, each move
             checked on the board as the earlier ones left it. "v15" (the current server's move
-            resolver, versions 15 and up, without version 16's general trades): every move is
-            checked on the board at the start of the tick, then moves onto one's own tiles go
-            first, then moves not onto a general, then larger source armies; a move that attacks
-            another move's source tile goes before it.
+            resolver, replay versions 15 and up): every move is checked on the board at the start
+            of the tick, then moves onto one's own tiles go first, then moves not onto a general,
+            then larger source armies; a move that attacks another move's source tile goes before
+            it; two players who would each capture the other's general in the tick trade
+            generals instead (each takes the other's land, halved, and the game goes on).
 
     step() returns obs (n_envs, n_players, N_CHANNELS, H, W) int16, reward (n_envs, n_players)
     float32 (+1 winner, -1 loser at the tick it dies, 0 otherwise), terminated and truncated
     (n_envs,) bool, and info with "action_mask" (n_envs, n_players, n_actions) bool, "winner"
     (n_envs,) int (-1 if none), "illegal" (n_envs, n_players) int32 (a non-pass action that was
     not carried out: not your tile, under 2 armies, into a mountain, off the board, or a source
-    lost earlier in the tick) and "episode_ticks" (n_envs,) (length of a game that ended, else 0).
+    lost earlier in the tick), "events" (n_envs, n_players, 3) int64 (the tick's general captures
+    (CAPTURE, captor, victim) and trades (TRADE, a, b), in the order they happened, then rows of -1)
+    and "episode_ticks" (n_envs,) (length of a game that ended, else 0).
     """
 
     def __init__(self, n_envs: int = 1, height: int | None = None, width: int | None = None,
@@ -921,10 +1008,11 @@ class GeneralsEnv:
         truncated = np.empty(n, dtype=np.bool_)
         winner = np.empty(n, dtype=np.int64)
         illegal = np.empty((n, P), dtype=np.int32)
+        events = np.empty((n, P, 3), dtype=np.int64)
         step_kernel = _step_kernel_parallel if self.n_envs >= PARALLEL_MIN_ENVS else _step_kernel_serial
         step_kernel(self._kind, self._owner, self._army, self.tick, self._general, actions,
                     self._active, self.height, self.width, self.max_ticks, self.city_regen,
-                    RULES.index(self.rules), reward, terminated, truncated, winner, illegal)
+                    RULES.index(self.rules), reward, terminated, truncated, winner, illegal, events)
         if self.memory:
             self._remember_moves(actions, illegal)
         done = terminated | truncated
@@ -936,7 +1024,7 @@ class GeneralsEnv:
                 self._active &= ~done
                 self._needs_reset = not self._active.any()
         obs, info = self._observe()
-        info.update(winner=winner, illegal=illegal, episode_ticks=episode_ticks,
+        info.update(winner=winner, illegal=illegal, events=events, episode_ticks=episode_ticks,
                     active=self._active.copy())
         return obs, reward, terminated, truncated, info
 
@@ -968,6 +1056,7 @@ class GeneralsEnv:
         info = {"action_mask": mask}
         if empty_info:
             info.update(winner=np.full(n, -1), illegal=np.zeros((n, P), dtype=np.int32),
+                        events=np.full((n, P, 3), -1, dtype=np.int64),
                         episode_ticks=np.zeros(n, dtype=np.int32), active=self._active.copy())
         return obs.reshape(n, P, self.n_channels, self.height, self.width), info
 
@@ -1136,7 +1225,7 @@ def save_gif(frames, path: str, fps: float = 8.0):
 
 @dataclasses.dataclass
 class Replay:
-    """A real game: the start position and every executed move (rules: replay versions 5-14)."""
+    """A real game: the start position and every executed move (replay versions 5-16)."""
     version: int
     id: str
     width: int
@@ -1275,7 +1364,7 @@ def load_replay(path) -> Replay:
         raise ValueError(f"{path}: not a readable {kind} ({error})") from None
 
 
-def play_replay(replay: Replay) -> dict:
+def play_replay(replay: Replay, land_at=()) -> dict:
     """Replay a game in the engine, checking every recorded move against the rules.
 
     Each tick runs in the order of the server's replay core: the tick's AFK entries, then its
@@ -1287,20 +1376,18 @@ def play_replay(replay: Replay) -> dict:
 
     Returns dict(final_tick, winner (-1 if none), kills [(killer, victim, tick)],
     land [tiles per player], army [army per player] (both after the last tick),
-    quits [(player, tick)] (the AFK entries that applied), general_trades [] (none before
-    version 16), executed (moves carried out), not_executed [(player, start, end, tick, why)]
+    quits [(player, tick)] (the AFK entries that applied), general_trades [(a, b, tick)] (rules
+    6.3; the file records them from version 16), executed (moves carried out), not_executed [(player, start, end, tick, why)]
     with why one of "invalid" (not a legal move on the board it was checked on), "source lost"
     (a legal move at the start of the tick whose source tile an earlier move of the tick took),
     "source weakened" (the same, its source left with under 2 armies), "player gone" (its player
     had quit or lost), "never reached" (a second move of one player in one tick) and "after the
-    end" (recorded past the game's end)).
+    end" (recorded past the game's end)), and land_at {tick: [tiles per player]} once the turn
+    counter reaches each tick in ``land_at``.
     """
     if not 5 <= replay.version <= 16:
         raise ValueError(f"{replay.name}: version {replay.version} uses rules this "
                          f"simulator does not implement (it covers versions 5-16)")
-    if replay.general_trades:
-        raise ValueError(f"{replay.name}: has {len(replay.general_trades)} general trades (version 16), "
-                         f"which this simulator does not implement")
     if replay.modifiers:
         names = [MODIFIER_NAMES[m] if 0 <= m < len(MODIFIER_NAMES) else f"modifier {m}" for m in replay.modifiers]
         raise ValueError(f"{replay.name}: plays with the modifiers {', '.join(names)}, which this "
@@ -1330,7 +1417,7 @@ def play_replay(replay: Replay) -> dict:
         moves_by_tick.setdefault(tick, []).append((player, start, end, half))
     afks = sorted(replay.afks, key=lambda a: a[1])
     quit_count = [0] * P
-    kills, quits, not_executed, executed = [], [], [], 0
+    kills, trades, quits, not_executed, executed, land_by_tick = [], [], [], [], 0, {}
     last_tick = max([m[4] for m in replay.moves] + [a[1] for a in afks] + [0])
     tick, next_afk = 0, 0
 
@@ -1363,8 +1450,7 @@ def play_replay(replay: Replay) -> dict:
                 actions[0, player] = encode_action(start // W, start % W, direction, half, W)
                 tried[player] = (start, end, bool(env._owner[0, start] == player and env._army[0, start] >= 2
                                                   and env._kind[0, end] != MOUNTAIN))
-        generals_before = env.generals[0].copy()
-        _, reward, _, _, info = env.step(actions)
+        _, _, _, _, info = env.step(actions)
         for player, (start, end, valid_at_start) in tried.items():
             if not info["illegal"][0, player]:
                 executed += 1
@@ -1373,9 +1459,12 @@ def play_replay(replay: Replay) -> dict:
             else:
                 lost = env._owner[0, start] != player
                 not_executed.append((player, start, end, tick, "source lost" if lost else "source weakened"))
-        for victim in np.flatnonzero(reward[0] < 0):
-            kills.append((int(env._owner[0, generals_before[victim]]), int(victim), tick))
+        for what, a, b in info["events"][0]:
+            if what >= 0:
+                (kills if what == CAPTURE else trades).append((int(a), int(b), tick))
         tick += 1
+        if tick in land_at:
+            land_by_tick[tick] = [int((env._owner[0] == p).sum()) for p in range(P)]
         if len(living()) <= 1:
             break
     not_executed += [(player, start, end, t, "after the end") for t in sorted(moves_by_tick) if t >= tick
@@ -1384,7 +1473,8 @@ def play_replay(replay: Replay) -> dict:
     return dict(final_tick=tick, winner=alive[0] if len(alive) == 1 else -1, kills=kills,
                 land=[int((env._owner[0] == p).sum()) for p in range(P)],
                 army=[int(env._army[0][env._owner[0] == p].sum()) for p in range(P)],
-                quits=quits, general_trades=[], executed=executed, not_executed=not_executed)
+                quits=quits, general_trades=trades, executed=executed, not_executed=not_executed,
+                land_at=land_by_tick)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1560,18 +1650,23 @@ def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0, memories=(False, True), ru
 
 
 def describe_replay(replay: Replay, result: dict) -> str:
-    """play_replay's result in a few lines: who played, the final tick, the winner, kills, land and army."""
+    """play_replay's result in a few lines: who played, the final tick, the winner, kills, trades, land and army."""
     names = replay.usernames
     name = lambda p: f"{names[p]} (player {p})" if 0 <= p < len(names) else f"player {p}"  # noqa: E731
     lines = [f"{replay.name}: version {replay.version}, {replay.width}x{replay.height}, "
              f"{len(names)} players: {', '.join(names)}",
              f"final tick {result['final_tick']}, winner: {name(result['winner']) if result['winner'] >= 0 else 'none'}"]
-    lines += [f"tick {tick}: {name(killer)} captured the general of {name(victim)}"
-              for killer, victim, tick in result["kills"]]
-    lines += [f"tick {tick}: {name(p)} left the game" for p, tick in result["quits"]]
+    events = ([(tick, f"{name(killer)} captured the general of {name(victim)}")
+               for killer, victim, tick in result["kills"]]
+              + [(tick, f"{name(a)} and {name(b)} traded generals") for a, b, tick in result["general_trades"]]
+              + [(tick, f"{name(p)} left the game") for p, tick in result["quits"]])
+    lines += [f"tick {tick}: {text}" for tick, text in sorted(events, key=lambda event: event[0])]
     lines += [f"{name(p)}: land {land}, army {army}" for p, (land, army) in enumerate(zip(result["land"],
                                                                                              result["army"]))]
     lines.append(f"moves executed {result['executed']}, not executed {len(result['not_executed'])}")
+    if result["general_trades"] != [tuple(trade) for trade in replay.general_trades]:
+        lines.append(f"the file records the general trades {replay.general_trades}, the simulation "
+                     f"{result['general_trades']}")
     return "\n".join(lines)
 
 

@@ -356,13 +356,106 @@ def test_move_resolver_orders_defence_first_and_general_attacks_last():
     assert resolver.army[0, 0].tolist() == [1, 0, 1, 0]
 
 
+def test_move_resolver_breaks_a_cycle_at_its_first_move_and_runs_every_other():
+    """Four moves around a 2x2 square (A right onto B, B down onto C, C left onto D, D up onto A)
+    all wait for one another: the resolver runs the first in sorted order (B's 9, a half move:
+    4 onto C's 8), then the first that waits for nothing: C (3 onto D's 3, a tie), then D, now
+    free, before A: D's tile holds 0 and does nothing; then A (4 onto B's 5). Sorted order alone
+    would run A before D."""
+    env = scenario(["A5 B9 A1G B1G", "D3 C8 C1G D1G"], tick=10, n_players=4, rules="v15")
+    _, _, _, _, info = step(env, move(env, 0, 0, RIGHT), move(env, 0, 1, DOWN, half=True),
+                            move(env, 1, 1, LEFT), move(env, 1, 0, UP))
+    assert env.owner[0, :, :2].tolist() == [[0, 1], [3, 2]]
+    assert env.army[0, :, :2].tolist() == [[1, 1], [0, 1]]
+    assert info["illegal"][0].tolist() == [0, 0, 0, 1]
+
+
+def events(info):
+    return info["events"][0][info["events"][0, :, 0] >= 0].tolist()
+
+
+def test_mutual_general_attacks_trade_generals_under_the_move_resolver():
+    """Tick 6. A's 9 attack B's general (1) while B's 9 attack A's (1): each would capture, so
+    they trade (rules 6.3). The two source tiles keep their 1; every other tile of each goes to
+    the other halved rounding up (the city too); each general goes to the other with 8 - 1."""
+    rows = ["A1G B9 B6", "A9 B1G .", "A5 . B3C"]
+    env = scenario(rows, tick=6, rules="v15")
+    _, reward, terminated, truncated, info = step(env, move(env, 1, 0, RIGHT), move(env, 0, 1, LEFT))
+    assert not terminated[0] and not truncated[0] and reward[0].tolist() == [0, 0]
+    assert events(info) == [[ge.TRADE, 0, 1]] and info["illegal"][0].tolist() == [0, 0]
+    assert env.owner[0].tolist() == [[1, 0, 0], [1, 0, NEUTRAL], [1, NEUTRAL, 0]]
+    assert env.army[0].tolist() == [[7, 1, 3], [1, 7, 0], [3, 0, 2]]
+    assert env.kind[0, 0, 0] == env.kind[0, 1, 1] == GENERAL and env.kind[0, 2, 2] == CITY
+    assert env.generals[0].tolist() == [4, 0]
+    # The game goes on: at the next recruit tick (8) both generals and the city grow for their new owners.
+    _, reward, terminated, _, info = step(env, PASS, PASS)
+    assert not terminated[0] and (env.army[0, 0, 0], env.army[0, 1, 1], env.army[0, 2, 2]) == (8, 8, 3)
+    # Under the classic order the first mover (A, tick 6) captures instead.
+    classic = scenario(rows, tick=6)
+    _, reward, terminated, _, info = step(classic, move(classic, 1, 0, RIGHT), move(classic, 0, 1, LEFT))
+    assert terminated[0] and reward[0].tolist() == [1, -1] and events(info) == [[ge.CAPTURE, 0, 1]]
+
+
+def test_trade_between_adjacent_generals_counts_the_reserve_as_defence():
+    """Both attack from their own general: A a full move (8 go, 1 stays), B a half move (4 go,
+    5 stay). Each general defends with what stays on it: 8 > 5 and 4 > 1, so they trade, and each
+    general goes over with the surplus, 3."""
+    env = scenario(["A9G B9G", "# #"], tick=4, rules="v15")
+    _, reward, _, _, info = step(env, move(env, 0, 0, RIGHT), move(env, 0, 1, LEFT, half=True))
+    assert events(info) == [[ge.TRADE, 0, 1]] and reward[0].tolist() == [0, 0]
+    assert env.owner[0, 0].tolist() == [1, 0] and env.army[0, 0].tolist() == [3, 3]
+    assert env.generals[0].tolist() == [1, 0]
+
+
+def test_no_trade_when_one_attack_falls_short():
+    """A's 2 cannot take B's general (5); B's 8 take A's (1). The larger army moves first, B
+    captures, and A's move then finds its tile B's."""
+    env = scenario(["A1G B9", "A3 B5G"], tick=6, rules="v15")
+    _, reward, terminated, _, info = step(env, move(env, 1, 0, RIGHT), move(env, 0, 1, LEFT))
+    assert terminated[0] and info["winner"][0] == 1 and reward[0].tolist() == [-1, 1]
+    assert events(info) == [[ge.CAPTURE, 1, 0]] and info["illegal"][0].tolist() == [1, 0]
+
+
+@pytest.mark.parametrize("rules", ge.RULES)
+def test_capture_chains_within_one_tick(rules):
+    """Tick 10 (even: players in index order under the classic order). A's 12 take B's general;
+    D's 9 take A's; C's 6 take D's. Each captured captor's land, with what it had just won, goes
+    on to its own captor, halved again. The move resolver orders them by army (12, 9, 6), the
+    classic order by player (A, C, D): C then captures D before D captures A, so A survives."""
+    env = scenario(["B1G A12 A1G D9", "C1G . C6 D1G"], tick=10, n_players=4, rules=rules)
+    _, reward, terminated, _, info = step(env, move(env, 0, 1, LEFT), PASS, move(env, 1, 2, RIGHT),
+                                          move(env, 0, 3, LEFT))
+    if rules == "v15":
+        assert events(info) == [[ge.CAPTURE, 0, 1], [ge.CAPTURE, 3, 0], [ge.CAPTURE, 2, 3]]
+        assert terminated[0] and info["winner"][0] == 2 and reward[0].tolist() == [-1, -1, 1, -1]
+        # B's general: A's city with 11, halved to D (6), halved to C (3); A's general: D's city
+        # with 7, halved to C (4).
+        assert env.owner[0, 0].tolist() == [2, 2, 2, 2] and env.army[0, 0].tolist() == [3, 1, 4, 1]
+    else:
+        assert events(info) == [[ge.CAPTURE, 0, 1], [ge.CAPTURE, 2, 3]]
+        assert not terminated[0] and reward[0].tolist() == [0, -1, 0, -1]
+        assert env.owner[0, 0].tolist() == [0, 0, 0, 2]
+
+
+def test_a_captured_player_s_later_move_does_nothing():
+    """The other order of a chain: D's 15 move first and take A's general; A's 12, which would
+    have taken B's, now stand on D's tile, so A's move does nothing and B lives."""
+    env = scenario(["B1G A12 A1G D15", "C1G . . ."], tick=10, n_players=4, rules="v15")
+    _, reward, terminated, _, info = step(env, move(env, 0, 1, LEFT), PASS, PASS, move(env, 0, 3, LEFT))
+    assert events(info) == [[ge.CAPTURE, 3, 0]] and info["illegal"][0].tolist() == [1, 0, 0, 0]
+    assert reward[0].tolist() == [-1, 0, 0, 0] and env.generals[0].tolist() == [-1, 0, 4, -1]
+    assert env.owner[0, 0].tolist() == [1, 3, 3, 3] and env.army[0, 0, 1] == 6
+
+
 # ---------------------------------------------------------------------------------------------
 # Reference stepper: one game, plain Python, written from the rules text
 # ---------------------------------------------------------------------------------------------
 
-def reference_step(kind, owner, army, tick, actions, max_ticks, rules="classic"):
-    """Returns new (kind, owner, army, tick), reward list, terminated, truncated, winner."""
+def reference_step(kind, owner, army, tick, actions, max_ticks, rules="classic", events=None):
+    """Returns new (kind, owner, army, tick), reward list, terminated, truncated, winner; appends
+    the tick's general captures ("capture", captor, victim) and trades ("trade", a, b) to events."""
     kind, owner, army = kind.copy(), owner.copy(), army.copy()
+    events = [] if events is None else events
     H, W = kind.shape
     P = len(actions)
     alive = [bool(((kind == GENERAL) & (owner == p)).any()) for p in range(P)]
@@ -403,8 +496,42 @@ def reference_step(kind, owner, army, tick, actions, max_ticks, rules="classic")
                             army[i, j] = (army[i, j] + 1) // 2
                 alive[victim] = False
                 reward[victim] = -1.0
+                events.append(("capture", p, int(victim)))
         else:
             army[rr, cc] -= sent
+
+    def general_of(q):
+        tiles = np.argwhere((kind == GENERAL) & (owner == q))
+        return tuple(tiles[0]) if len(tiles) else None
+
+    def sent_and_reserve(start, half):
+        reserve = -(-army[start] // 2) if half else 1
+        return army[start] - reserve, reserve
+
+    def trade(move_a, move_b):
+        """Rules 6.3: returns whether the two moves trade generals, and if so carries it out."""
+        (a, start_a, end_a, half_a, _), (b, start_b, end_b, half_b, _) = move_a, move_b
+        g_a, g_b = general_of(a), general_of(b)
+        if end_a != g_b or end_b != g_a or owner[start_b] != b or army[start_b] < 2:
+            return False
+        sent_a, reserve_a = sent_and_reserve(start_a, half_a)
+        sent_b, reserve_b = sent_and_reserve(start_b, half_b)
+        defends_b = reserve_b if start_b == g_b else army[g_b]
+        defends_a = reserve_a if start_a == g_a else army[g_a]
+        if not (sent_a > defends_b and sent_b > defends_a):
+            return False
+        for start, reserve in ((start_a, reserve_a), (start_b, reserve_b)):
+            if start not in (g_a, g_b):
+                army[start] = reserve
+        for i in range(H):
+            for j in range(W):
+                if (i, j) not in (g_a, g_b) and owner[i, j] in (a, b):
+                    owner[i, j] = b if owner[i, j] == a else a
+                    army[i, j] = (army[i, j] + 1) // 2
+        owner[g_a], army[g_a] = b, max(0, sent_b - defends_a)
+        owner[g_b], army[g_b] = a, max(0, sent_a - defends_b)
+        events.append(("trade", a, b))
+        return True
 
     if rules == "classic":
         for p in order:
@@ -425,9 +552,18 @@ def reference_step(kind, owner, army, tick, actions, max_ticks, rules="classic")
             pick = free[0] if free else remaining[0]
             execution.append(pick)
             remaining.remove(pick)
-        for p, start, end, half, _ in execution:
-            if owner[start] == p and army[start] >= 2:
-                carry_out(p, start, end, half)
+        used = set()   # the second move of a trade
+        for x, (p, start, end, half, _) in enumerate(execution):
+            if x in used or owner[start] != p or army[start] < 2:
+                continue
+            victim = owner[end]
+            if victim >= 0 and victim != p and end == general_of(victim):
+                partner = next((y for y in range(x + 1, len(execution))
+                                if y not in used and execution[y][0] == victim), None)
+                if partner is not None and trade(execution[x], execution[partner]):
+                    used.add(partner)
+                    continue
+            carry_out(p, start, end, half)
     tick += 1
     for i in range(H):
         for j in range(W):
@@ -504,38 +640,84 @@ def random_state(n_envs, side, n_players, rng):
     return kind.reshape(shape), owner.reshape(shape), army.reshape(shape), tick
 
 
+def random_actions(env, mask, rng, onto_generals=0.0):
+    """(n_envs, n_players) actions: mostly legal moves, some illegal ones and passes; with
+    probability onto_generals, a legal move onto another player's general where there is one."""
+    n_envs, n_players = mask.shape[:2]
+    general = np.zeros((n_envs, env.n_tiles), bool)
+    general[:] = (env._kind == GENERAL) & (env._owner >= 0)
+    actions = np.empty((n_envs, n_players), np.int64)
+    for e in range(n_envs):
+        for p in range(n_players):
+            legal = np.flatnonzero(mask[e, p, :-1])
+            if onto_generals and len(legal) and rng.random() < onto_generals:
+                start, direction = legal // 8, (legal // 2) % 4
+                end = ((start // env.width + ge.DIRECTION_ROW[direction]) * env.width
+                       + start % env.width + ge.DIRECTION_COL[direction])
+                attacks = legal[general[e, end] & (env._owner[e, end] != p)]
+                if len(attacks):
+                    actions[e, p] = rng.choice(attacks)
+                    continue
+            pool = legal if len(legal) and rng.random() < 0.9 else np.arange(env.n_actions)
+            actions[e, p] = rng.choice(pool) if rng.random() < 0.95 else env.pass_action
+    return actions
+
+
+def engine_events(info, e):
+    return [("capture" if what == ge.CAPTURE else "trade", a, b) for what, a, b in info["events"][e].tolist()
+            if what >= 0]
+
+
 @pytest.mark.parametrize("rules", ge.RULES)
 @pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7), (16, 9)])
 def test_fast_engine_matches_reference_on_random_trajectories(n_players, side, rules):
     """Thousands of random ticks (mostly legal moves, some illegal ones) from crowded random
     boards where captures, ties, city fights and general kills happen often; under both move
     orders."""
-    n_envs, n_ticks, max_ticks = 16, 60, 230
+    outcomes = compare_with_reference(n_players, side, rules, seed=n_players * 100 + side)
+    assert outcomes["kills"] > 0   # the comparison covered general captures
+    assert n_players > 2 or outcomes["terminated"] > 0
+
+
+@pytest.mark.parametrize("n_players, side", [(2, 4), (3, 5), (8, 7), (16, 9)])
+def test_trades_and_capture_chains_match_reference(n_players, side):
+    """The move resolver on boards where players mostly attack each other's generals: general
+    trades (rules 6.3) and, from 3 players, several captures in one tick, one captor captured later
+    in the tick."""
+    outcomes = compare_with_reference(n_players, side, "v15", seed=n_players * 7 + side, onto_generals=0.8,
+                                      n_ticks=90)
+    assert outcomes["trades"] > 0 and (n_players == 2 or outcomes["chains"] > 0), outcomes
+
+
+def compare_with_reference(n_players, side, rules, seed, onto_generals=0.0, n_ticks=60):
+    """Steps 16 random games with the engine and the reference stepper side by side, checking
+    every reward, ending, event, board and observation; returns counts of what happened."""
+    n_envs, max_ticks = 16, 230
     env = GeneralsEnv(n_envs, height=side, width=side, n_players=n_players,
                       max_ticks=max_ticks, seed=side * 10 + n_players, autoreset=True, rules=rules)
-    rng = np.random.default_rng(n_players * 100 + side)
-    outcomes = {"terminated": 0, "truncated": 0, "kills": 0}
+    rng = np.random.default_rng(seed)
+    outcomes = {"terminated": 0, "truncated": 0, "kills": 0, "trades": 0, "chains": 0}
     for t in range(n_ticks):
         if t % 20 == 0:
             obs, info = env.set_state(*random_state(n_envs, side, n_players, rng))
-        mask = info["action_mask"]
-        actions = np.empty((n_envs, n_players), np.int64)
-        for e in range(n_envs):
-            for p in range(n_players):
-                legal = np.flatnonzero(mask[e, p, :-1])
-                pool = legal if len(legal) and rng.random() < 0.9 else np.arange(env.n_actions)
-                actions[e, p] = rng.choice(pool) if rng.random() < 0.95 else env.pass_action
+        actions = random_actions(env, info["action_mask"], rng, onto_generals)
         before = env.get_state()
         obs, reward, terminated, truncated, info = env.step(actions)
         after = env.get_state()
         for e in range(n_envs):
+            ref_events = []
             kind, owner, army, tick, ref_reward, ref_term, ref_trunc, ref_winner = reference_step(
                 before["kind"][e], before["owner"][e], before["army"][e], int(before["tick"][e]),
-                actions[e].tolist(), max_ticks, rules)
+                actions[e].tolist(), max_ticks, rules, ref_events)
             assert reward[e].tolist() == ref_reward
             assert (terminated[e], truncated[e], info["winner"][e]) == (ref_term, ref_trunc,
                                                                         ref_winner)
+            assert engine_events(info, e) == ref_events
             outcomes["kills"] += ref_reward.count(-1.0)
+            outcomes["trades"] += sum(event[0] == "trade" for event in ref_events)
+            captors = [a for what, a, _ in ref_events if what == "capture"]
+            victims = [b for what, _, b in ref_events if what == "capture"]
+            outcomes["chains"] += any(victim in captors[:k] for k, victim in enumerate(victims))
             if ref_term or ref_trunc:
                 outcomes["terminated" if ref_term else "truncated"] += 1
                 assert after["tick"][e] == 0
@@ -548,8 +730,7 @@ def test_fast_engine_matches_reference_on_random_trajectories(n_players, side, r
                                                    n_players)
                 assert (obs[e, p] == ref_obs).all(), (e, p, t)
                 assert (info["action_mask"][e, p] == ref_mask).all()
-    assert outcomes["kills"] > 0   # the comparison covered general captures
-    assert n_players > 2 or outcomes["terminated"] > 0
+    return outcomes
 
 
 # ---------------------------------------------------------------------------------------------
@@ -867,6 +1048,8 @@ V15_OUTCOMES = {  # from that folder's README: executed moves, final tick, winne
                   [0, 0, 312, 0, 0, 0], [0, 0, 793, 0, 0, 0]),
     "wccUXL95D": (5414, 2076, 7, [(2, 0, 136), (2, 4, 177), (3, 5, 191), (3, 1, 200), (3, 6, 1350), (7, 3, 1886),
                                   (7, 2, 2075)], [0] * 7 + [638], [0] * 7 + [11666]),
+    "s8BsB7Tfg": (1215, 364, 2, [(4, 5, 120), (4, 0, 145), (2, 6, 153), (4, 3, 200), (4, 1, 338), (2, 4, 363)],
+                  [0, 0, 225, 0, 0, 0, 0], [0, 0, 708, 0, 0, 0, 0]),
 }
 
 
@@ -879,6 +1062,19 @@ def test_version_15_and_16_replays_play_back_under_the_move_resolver(name):
     assert (result["executed"], result["final_tick"], result["winner"], result["kills"], result["land"],
             result["army"]) == V15_OUTCOMES[name]
     assert len(replay.moves) - result["executed"] == len(result["not_executed"])
+    assert result["general_trades"] == replay.general_trades
+
+
+@pytest.mark.skipif(not V15_REPLAYS.is_dir(), reason="the version 15-16 developer replays are not present")
+def test_the_official_version_16_regression_replay_with_a_general_trade():
+    """s8BsB7Tfg: players 2 and 6 trade generals at tick 137 and both play on (2 kills 6 at 153);
+    player 3 quits at 197; the official test's tile counts at tick 50 (the counter the moves
+    are stamped with, after its 50th update)."""
+    replay = ge.load_replay(V15_REPLAYS / "s8BsB7Tfg.gior")
+    result = ge.play_replay(replay, land_at=(50,))
+    assert replay.general_trades == result["general_trades"] == [(2, 6, 137)]
+    assert result["quits"] == [(3, 197)] and result["not_executed"] == []
+    assert result["land_at"] == {50: [13, 20, 24, 15, 18, 19, 10]}
 
 
 def test_classic_replays_under_the_move_resolver_lose_moves():
@@ -928,9 +1124,6 @@ def test_replay_errors_name_the_problem(tmp_path):
     replay = ge.load_replay(REPLAYS / "5XKpkibKU.gioreplay")
     replay.version = 18
     with pytest.raises(ValueError, match="5XKpkibKU.gioreplay: version 18"):
-        ge.play_replay(replay)
-    replay.version, replay.general_trades = 16, [(0, 1, 40)]
-    with pytest.raises(ValueError, match="general trades"):
         ge.play_replay(replay)
 
 
