@@ -193,8 +193,9 @@ def shadow_labels(cfg: GeneralsConfig, make_player, n_games: int, seed: int,
 DEMO_FIELDS = ("seed", "max_ticks", "demo_games", "demo_random_games", "step_penalty", "gamma", "scale", "observation")
 BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "core", "bc_epochs", "bc_lr", "bc_value_coef",
                            "bc_window", "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
-PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "lr", "ent_coef", "achievement_coef",
-                          "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping", "ppo_seed")
+PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "n_minibatches", "lr", "ent_coef",
+                          "achievement_coef", "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping",
+                          "ppo_seed")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
@@ -275,7 +276,8 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     net = ppo.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
     iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.update_epochs, lr=cfg.lr, anneal_lr=cfg.anneal_lr,
+                            update_epochs=cfg.update_epochs, n_minibatches=cfg.n_minibatches, lr=cfg.lr,
+                            anneal_lr=cfg.anneal_lr,
                             ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
                             critic_warmup=cfg.critic_warmup, kl_coef=cfg.kl_coef,
                             precision=cfg.precision)

@@ -87,7 +87,7 @@ class RPSConfig(StageFlags):
 
 # Stage-key fields added after runs were made: a key leaves them out at these defaults, so those
 # runs stay up to date (csp.stage_key), and a key without them had them at these values.
-LATER_FIELDS = {"core": "none", "bc_window": 32}
+LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4}
 
 
 @dataclass
@@ -141,6 +141,9 @@ class GeneralsConfig(StageFlags):
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
     iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
     update_epochs: int = option(2, "PPO passes over each rollout (on a CPU, 2 run at 1.7x the samples/s of 4)",
+                                "training", minimum=1)
+    n_minibatches: int = option(4, "PPO minibatches per pass over a rollout (the learner benchmark: 1 pass x 8 "
+                                   "minibatches learns as much per sample as 2 x 4 at 1.5x the samples per CPU second)",
                                 "training", minimum=1)
     lr: float = option(3e-4, "PPO Adam learning rate", "training", above=0)
     anneal_lr: bool = option(True, "anneal PPO's learning rate linearly to 0 over each policy's iterations "
@@ -662,13 +665,14 @@ StepHook = Callable[[generals_env.GeneralsEnv, np.ndarray, dict, np.ndarray, np.
 
 
 def play(env: generals_env.GeneralsEnv, agents: Sequence[ppo.Agent], step_penalty: float = 0.005,
-         on_step: StepHook | None = None, on_ended: Callable[[int], None] | None = None) -> dict:
+         on_step: StepHook | None = None, on_ended: Callable[[int], None] | None = None,
+         recorder: generals_env.ReplayRecorder | None = None) -> dict:
     """Play every game of ``env`` (built with autoreset=False) to its end: the one game loop of
     every evaluation, demonstration and figure.
 
     ``agents`` together cover every seat. ``on_step(env, obs, info, actions, active)`` sees each
     tick before its actions (n_envs, n_players) are executed; ``on_ended(k)`` hears that k more games
-    ended (a progress bar). Returns per game: winner (n,)
+    ended (a progress bar); ``recorder`` keeps every game as a replay. Returns per game: winner (n,)
     (-1: a draw at the tick cap), ticks (n,), terminated (n,) bool (ended by a capture) and
     reward (n, n_players), the paper's reward summed over the game.
     """
@@ -683,7 +687,11 @@ def play(env: generals_env.GeneralsEnv, agents: Sequence[ppo.Agent], step_penalt
             agent.place(agent.act(env, obs, info["action_mask"], active), actions)
         if on_step is not None:
             on_step(env, obs, info, actions, active)
+        if recorder is not None:
+            recorder.before(env)
         obs, reward, terminated, truncated, info = env.step(actions)
+        if recorder is not None:
+            recorder.after(env, actions, info, active)
         reward_sum += np.where(active[:, None], np.where(terminated[:, None], reward, -step_penalty), 0.0)
         ended = (terminated | truncated) & active
         winner[ended], ticks[ended], terminated_at[ended] = info["winner"][ended], info["episode_ticks"][ended], \
@@ -728,18 +736,22 @@ def half_width(x: np.ndarray) -> float:
 
 def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_penalty: float = 0.005,
           device: str = "cpu", batch: int = 500, progress: bool = False, desc: str | None = None,
-          gif: str | Path | None = None, preset: str | None = None, precision: str = "fp32") -> dict:
+          gif: str | Path | None = None, preset: str | None = None, precision: str = "fp32",
+          replays: str | Path | None = None) -> dict:
     """The paper's evaluation: ``games`` games of agent spec A against B on the maps of ``seed``,
     A in seat 0 in even-numbered games (``preset``: real map sizes, e.g. ``1v1``). Returns A's
     side: games, wins, draws, losses, score = (wins + draws/2)/games with a 95% half-width, win
     rate with its 95% Wilson interval, mean reward (the paper's) with a 95% half-width, mean game
     length, and for a HASP A the share of ticks on which it picked each sub-policy. ``gif``: game
-    0 as an animated GIF, captioned."""
+    0 as an animated GIF, captioned. ``replays``: a folder that gets every game as a server replay,
+    ``<seed>_<game>.gioreplay``, with the agents' names as usernames."""
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
     generals_env.make_map_spec(preset, None, None, np.random.default_rng(0))  # an unknown preset fails here
     if gif is not None and not Path(gif).resolve().parent.is_dir():
         raise ValueError(f"--gif {gif}: folder {Path(gif).resolve().parent} does not exist")
+    if replays is not None and Path(replays).exists() and not Path(replays).is_dir():
+        raise ValueError(f"--replays {replays}: not a folder")
     make_a, make_b = agent_factory(a, device, seed, precision), agent_factory(b, device, seed, precision)
     torch.manual_seed(seed)
     rewards, scores, lengths, choices = np.zeros(games), np.zeros(games), np.zeros(games, dtype=np.int64), None
@@ -750,7 +762,10 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
         seat_a = (first + np.arange(n)) % 2
         agent_a, agent_b = make_a(n, seat_a[:, None]), make_b(n, (1 - seat_a)[:, None])
         frames = GifRecorder(env, a, b, agent_a) if gif is not None and first == 0 else None
-        out = play(env, [agent_a, agent_b], step_penalty, on_step=frames, on_ended=bar.update)
+        recorder = generals_env.ReplayRecorder() if replays is not None else None
+        out = play(env, [agent_a, agent_b], step_penalty, on_step=frames, on_ended=bar.update, recorder=recorder)
+        if recorder is not None:
+            save_replays(recorder, replays, seed, first, [agent_name(a), agent_name(b)], seat_a)
         rows = slice(first, first + n)
         rewards[rows], lengths[rows] = out["reward"][np.arange(n), seat_a], out["ticks"]
         scores[rows] = np.where(out["winner"] == seat_a, 1.0, np.where(out["winner"] < 0, 0.5, 0.0))
@@ -768,6 +783,22 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     return result
 
 
+def agent_name(spec: str) -> str:
+    """An agent spec as a player's name: a checkpoint's file stem, else the spec itself."""
+    return Path(spec).stem if spec.endswith(".pt") else spec
+
+
+def save_replays(recorder: generals_env.ReplayRecorder, folder, seed: int, first: int, names: list,
+                 seat_a: np.ndarray) -> None:
+    """Every game of a match batch as ``<seed>_<game>.gioreplay`` (A in seat 0 in even games)."""
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    for e, seat in enumerate(seat_a):
+        replay_id = f"{seed}_{first + e:04d}"
+        usernames = names if seat == 0 else names[::-1]
+        text = json.dumps(recorder.replay(e, usernames, replay_id)).encode()
+        ppo.atomic_write(Path(folder) / f"{replay_id}.gioreplay", lambda f: f.write(text))
+
+
 COLOUR_NAMES = ("red", "blue")  # generals_env.render_rgb's colours of seats 0 and 1
 
 
@@ -778,7 +809,7 @@ class GifRecorder:
 
     def __init__(self, env, a: str, b: str, agent_a: ppo.Agent, every: int = 2):
         self.env, self.agent_a, self.every, self.frames = env, agent_a, every, []
-        self.names = [Path(s).stem if s.endswith(".pt") else s for s in (a, b)]
+        self.names = [agent_name(a), agent_name(b)]
 
     def caption(self) -> str:
         acting = ""
@@ -985,6 +1016,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     m.add_argument("b", help="agent spec, as for A")
     m.add_argument("--gif", help="save game 0 as an animated GIF here")
     m.add_argument("--preset", help="map preset: 1v1 draws real 1v1 sizes and terrain (default: the paper's 12x12)")
+    m.add_argument("--replays", help="save every game here as a .gioreplay file (the server's replay format)")
     i = commands.add_parser("imitation", help="how often a checkpoint picks FloBot's action in FloBot's games")
     i.add_argument("checkpoint", help="a ConvPolicy checkpoint (.pt)")
     i.add_argument("--against", default="flobot", choices=IMITATION_OPPONENTS,
@@ -1011,7 +1043,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         precision = ppo.resolve_precision(getattr(args, "precision", "fp32"), args.device)
         if args.command == "match":
             result = match(args.a, args.b, args.games, args.seed, args.max_ticks, device=args.device,
-                           progress=not args.json, gif=args.gif, preset=args.preset, precision=precision)
+                           progress=not args.json, gif=args.gif, preset=args.preset, precision=precision,
+                           replays=args.replays)
             out = dict(a=args.a, b=args.b, **{k: result[k] for k in ("games", "wins", "draws", "losses", "score",
                                                                      "win_rate", "mean_reward")})
             text = f"{args.a} vs {args.b}: {describe(result)}"

@@ -1364,7 +1364,7 @@ def load_replay(path) -> Replay:
         raise ValueError(f"{path}: not a readable {kind} ({error})") from None
 
 
-def play_replay(replay: Replay, land_at=()) -> dict:
+def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dict:
     """Replay a game in the engine, checking every recorded move against the rules.
 
     Each tick runs in the order of the server's replay core: the tick's AFK entries, then its
@@ -1383,7 +1383,8 @@ def play_replay(replay: Replay, land_at=()) -> dict:
     "source weakened" (the same, its source left with under 2 armies), "player gone" (its player
     had quit or lost), "never reached" (a second move of one player in one tick) and "after the
     end" (recorded past the game's end)), and land_at {tick: [tiles per player]} once the turn
-    counter reaches each tick in ``land_at``.
+    counter reaches each tick in ``land_at``. ``max_ticks``: play on, without moves, until the turn
+    counter reaches it (a game the engine ended as a draw at its tick cap; files store no end).
     """
     if not 5 <= replay.version <= 16:
         raise ValueError(f"{replay.name}: version {replay.version} uses rules this "
@@ -1419,6 +1420,8 @@ def play_replay(replay: Replay, land_at=()) -> dict:
     quit_count = [0] * P
     kills, trades, quits, not_executed, executed, land_by_tick = [], [], [], [], 0, {}
     last_tick = max([m[4] for m in replay.moves] + [a[1] for a in afks] + [0])
+    if max_ticks is not None:
+        last_tick = max(last_tick, max_ticks - 1)
     tick, next_afk = 0, 0
 
     def living():
@@ -1475,6 +1478,61 @@ def play_replay(replay: Replay, land_at=()) -> dict:
                 army=[int(env._army[0][env._owner[0] == p].sum()) for p in range(P)],
                 quits=quits, general_trades=trades, executed=executed, not_executed=not_executed,
                 land_at=land_by_tick)
+
+
+REPLAY_VERSION = {"classic": 7, "v15": 16}  # the server version whose move order each rule set plays
+
+
+class ReplayRecorder:
+    """The games of a GeneralsEnv built with autoreset=False, as the server's replays: a .gioreplay
+    JSON object each (rules section 13.1; version 7 under the classic order, 16 under the move
+    resolver, with its general trades), which ``load_replay`` and ``play_replay`` read back.
+
+    Call ``before(env)`` before the first step and ``after(env, actions, info, active)`` after each
+    (``active``: the games still running before the step); ``replay(e, usernames, replay_id)``
+    then gives game e. Only executed moves are kept, each stamped with the tick whose update
+    carried it out, in the order the tick's players moved."""
+
+    def __init__(self):
+        self.start = None
+
+    def before(self, env: GeneralsEnv) -> None:
+        if env.autoreset:
+            raise ValueError("ReplayRecorder records games of a GeneralsEnv built with autoreset=False")
+        if self.start is None:
+            self.env = env
+            self.start = dict(kind=env._kind.copy(), army=env._army.copy(), generals=env._general.copy())
+            self.moves = [[] for _ in range(env.n_envs)]
+            self.trades = [[] for _ in range(env.n_envs)]
+
+    def after(self, env: GeneralsEnv, actions: np.ndarray, info: dict, active: np.ndarray) -> None:
+        moved = active[:, None] & (actions != env.pass_action) & (info["illegal"] == 0)
+        P = env.n_players
+        for e in np.flatnonzero(moved.any(axis=1)):
+            tick = int(env.tick[e]) - 1  # an ended game keeps its final tick: the same one
+            for k in range(P):
+                p = k if tick % 2 == 0 else P - 1 - k
+                if moved[e, p]:
+                    row, col, direction, half = decode_action(int(actions[e, p]), env.height, env.width)
+                    start = row * env.width + col
+                    end = start + int(DIRECTION_ROW[direction]) * env.width + int(DIRECTION_COL[direction])
+                    self.moves[e].append(dict(index=p, start=start, end=end, is50=bool(half), turn=tick))
+            for what, a, b in info["events"][e]:
+                if what == TRADE:
+                    self.trades[e].append([int(a), int(b), tick])
+
+    def replay(self, e: int, usernames, replay_id: str) -> dict:
+        env, kind, army = self.env, self.start["kind"][e], self.start["army"][e]
+        if len(usernames) != env.n_players:
+            raise ValueError(f"{len(usernames)} usernames for {env.n_players} players")
+        cities = np.flatnonzero(kind == CITY)
+        neutrals = np.flatnonzero((kind == PLAIN) & (army > 0))
+        return dict(version=REPLAY_VERSION[env.rules], id=replay_id, mapWidth=env.width, mapHeight=env.height,
+                    usernames=list(usernames), stars=[0] * env.n_players, cities=cities.tolist(),
+                    cityArmies=army[cities].tolist(), generals=self.start["generals"][e].tolist(),
+                    mountains=np.flatnonzero(kind == MOUNTAIN).tolist(), moves=self.moves[e], afks=[], teams=None,
+                    map_title=None, neutrals=neutrals.tolist(), neutralArmies=army[neutrals].tolist(),
+                    generalTrades=self.trades[e])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import evaluate
+import generals_env
 
 RUN = "runs/generals"
 
@@ -170,3 +171,24 @@ def test_each_script_helps_with_the_flags_it_reads(capsys):
     assert seed_policy.count("(default:") == 1
     assert plots.main(["--game", "generals", "--iterations", "5", "--help"]) == 0  # a hidden flag is still accepted
     capsys.readouterr()
+
+
+def test_match_saves_every_game_as_a_replay_that_plays_back_to_its_result(tmp_path, capsys):
+    folder = tmp_path / "replays"
+    assert evaluate.main(["match", "flobot", "random", "--games", "4", "--seed", "5", "--replays", str(folder),
+                          "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    files = sorted(folder.glob("*.gioreplay"))
+    assert [f.name for f in files] == [f"5_{g:04d}.gioreplay" for g in range(4)]
+    wins = 0
+    for g, file in enumerate(files):
+        replay = generals_env.load_replay(file)
+        seat_a = g % 2   # A plays seat 0 in even games
+        assert replay.usernames[seat_a] == "flobot" and replay.usernames[1 - seat_a] == "random"
+        result = generals_env.play_replay(replay, max_ticks=400)
+        assert result["not_executed"] == []
+        wins += result["winner"] == seat_a
+    assert wins == out["wins"] > 0
+    (tmp_path / "a_file").write_text("")
+    assert evaluate.main(["match", "flobot", "random", "--games", "2", "--replays", str(tmp_path / "a_file")]) == 1
+    assert "not a folder" in capsys.readouterr().err

@@ -1145,3 +1145,85 @@ def test_pop_valid_move_skips_what_the_server_would_skip():
     assert ge.pop_valid_move(queue, 1, owner, kind, army, H, W) == (None, (0, 4)) and not queue
     assert ge.pop_valid_move(deque(), 0, owner, kind, army, H, W) == (None, None)
     assert ge.tile_move_action(np.int64(0), np.int64(4), False, H, W) == ge.encode_action(0, 0, ge.DOWN, False, W)
+
+
+# ---------------------------------------------------------------------------------------------
+# Replays out: the engine's games as server replays, read back
+# ---------------------------------------------------------------------------------------------
+
+def small_starts(n_envs, side, n_players, rng):
+    """Start positions as a replay can state them (tick 0, each player only its general with 1),
+    on small boards where the generals stand close: mountains, and neutral cities of 5-15."""
+    N = side * side
+    kind = np.where(rng.random((n_envs, N)) < 0.1, MOUNTAIN, np.where(rng.random((n_envs, N)) < 0.08, CITY, PLAIN))
+    army = np.where(kind == CITY, rng.integers(5, 16, size=(n_envs, N)), 0).astype(np.int32)
+    owner = np.full((n_envs, N), NEUTRAL, np.int8)
+    for e in range(n_envs):
+        tiles = rng.choice(N, n_players, replace=False)
+        kind[e, tiles], owner[e, tiles], army[e, tiles] = GENERAL, np.arange(n_players), 1
+    shape = (n_envs, side, side)
+    return kind.astype(np.int8).reshape(shape), owner.reshape(shape), army.reshape(shape), np.zeros(n_envs, int)
+
+
+@pytest.mark.parametrize("rules", ge.RULES)
+@pytest.mark.parametrize("n_players, side", [(2, 4), (3, 5), (8, 7)])
+def test_recorded_games_replay_to_the_engine_s_own_result(tmp_path, rules, n_players, side):
+    """Seeded games of random movers that often attack generals, saved as .gioreplay files:
+    play_replay reads each back and reproduces the engine's final tick, winner, kills (in order,
+    with their captors), general trades, land and army per player; every recorded move is executed."""
+    n_envs, max_ticks = 12, 250
+    env = GeneralsEnv(n_envs, height=side, width=side, n_players=n_players, max_ticks=max_ticks,
+                      seed=n_players * 31 + side, autoreset=False, rules=rules)
+    rng, recorder = np.random.default_rng(side), ge.ReplayRecorder()
+    kills, trades = [[] for _ in range(n_envs)], [[] for _ in range(n_envs)]
+    obs, info = env.set_state(*small_starts(n_envs, side, n_players, rng))
+    while info["active"].any():
+        active, ticks = info["active"], env.tick.copy()
+        actions = random_actions(env, info["action_mask"], rng, onto_generals=0.5)
+        recorder.before(env)
+        obs, reward, terminated, truncated, info = env.step(actions)
+        recorder.after(env, actions, info, active)
+        for e in np.flatnonzero(active):
+            for what, a, b in info["events"][e].tolist():
+                if what >= 0:
+                    (kills if what == ge.CAPTURE else trades)[e].append((a, b, int(ticks[e])))
+    ended_by_capture = 0
+    for e in range(n_envs):
+        path = tmp_path / f"game{e}.gioreplay"
+        path.write_text(json.dumps(recorder.replay(e, [f"bot{p}" for p in range(n_players)], f"game{e}")))
+        replay = ge.load_replay(path)
+        assert replay.version == ge.REPLAY_VERSION[rules] and replay.usernames[1] == "bot1"
+        result = ge.play_replay(replay, max_ticks=max_ticks)
+        alive = np.flatnonzero(env.generals[e] >= 0)
+        assert result["final_tick"] == env.tick[e]
+        assert result["winner"] == (alive[0] if len(alive) == 1 else -1)
+        assert result["kills"] == kills[e] and result["general_trades"] == trades[e]
+        assert result["land"] == [int((env._owner[e] == p).sum()) for p in range(n_players)]
+        assert result["army"] == [int(env._army[e][env._owner[e] == p].sum()) for p in range(n_players)]
+        assert result["not_executed"] == [] and result["executed"] == len(replay.moves)
+        ended_by_capture += len(alive) == 1
+    assert sum(map(len, kills)) > 0 and (n_players > 3 or ended_by_capture > 0)
+
+
+def test_a_recorded_general_trade_replays():
+    """Two adjacent generals under the move resolver: at tick 4 each holds 3 and attacks the
+    other's, so they trade (2 > 1 both ways); the replay file records the trade, and play_replay
+    finds it again and plays on to the same board."""
+    rows = ["A1G B1G", "# #"]
+    env = scenario(rows, rules="v15")
+    recorder = ge.ReplayRecorder()
+    for tick in range(8):
+        actions = [PASS, PASS] if tick != 4 else [move(env, 0, 0, RIGHT), move(env, 0, 1, LEFT)]
+        active = env._active.copy()
+        recorder.before(env)
+        actions = np.array([[env.pass_action if a is None else a for a in actions]])
+        _, _, _, _, info = env.step(actions)
+        recorder.after(env, actions, info, active)
+        assert (events(info) == [[ge.TRADE, 0, 1]]) == (tick == 4)
+    data = recorder.replay(0, ["a", "b"], "trade")
+    assert data["version"] == 16 and data["generalTrades"] == [[0, 1, 4]]
+    result = ge.play_replay(ge.Replay(16, "trade", 2, 2, ["a", "b"], [], [], data["generals"], data["mountains"],
+                                      [(m["index"], m["start"], m["end"], m["is50"], m["turn"]) for m in data["moves"]],
+                                      []), max_ticks=8)
+    assert result["general_trades"] == [(0, 1, 4)] and result["kills"] == [] and result["final_tick"] == 8
+    assert result["land"] == [1, 1] and result["army"] == env.army[0, 0, ::-1].tolist()
