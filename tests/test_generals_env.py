@@ -913,6 +913,60 @@ def test_gymnasium_env_checker():
     assert truncated or terminated
 
 
+def test_gymnasium_make_by_id_and_the_checker_is_clean(tmp_path):
+    """In a fresh interpreter: gymnasium first, then the id names this module; check_env with its
+    render check, every warning an error."""
+    import subprocess
+    import sys
+    script = ("import warnings; warnings.simplefilter('error')\n"
+              "import gymnasium\n"
+              "from gymnasium.utils.env_checker import check_env\n"
+              "env = gymnasium.make('generals_env:Generals-v0', height=6, width=6, max_ticks=50, "
+              "render_mode='rgb_array')\n"
+              "check_env(env.unwrapped)\n"
+              "print(env.spec.id, env.reset(seed=1)[0].shape, env.render().shape)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                          cwd=Path(ge.__file__).parent)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split()[:4] == ["Generals-v0", "(18,", "6,", "6)"]
+
+
+@pytest.mark.parametrize("n_players, rules", [(2, "classic"), (3, "v15")])
+def test_pettingzoo_parallel_api(n_players, rules):
+    from pettingzoo.test import parallel_api_test
+    env = ge.GeneralsParallelEnv(n_players=n_players, height=7, width=7, max_ticks=300, rules=rules,
+                                 render_mode="rgb_array")
+    parallel_api_test(env, num_cycles=400)
+    observations, infos = env.reset(seed=4)
+    assert env.agents == [f"player_{p}" for p in range(n_players)]
+    assert env.render().ndim == 3 and env.state().shape == (3, 7, 7)
+    for agent, observation in observations.items():
+        assert env.observation_space(agent).contains(observation)
+        assert observation["action_mask"][-1] == 1   # the pass
+    # The masks are the engine's: a masked-out move is refused, a legal one is carried out.
+    for _ in range(2):   # every general grows to 2 by tick 2
+        observations, _, _, _, _ = env.step({})
+    mask = observations["player_0"]["action_mask"][:-1]
+    _, _, _, _, infos = env.step({"player_0": int(np.flatnonzero(mask == 0)[0])})
+    assert infos["player_0"]["illegal"] is True
+    _, _, _, _, infos = env.step({"player_0": int(np.flatnonzero(mask)[0])})
+    assert infos["player_0"]["illegal"] is False
+    with pytest.raises(ValueError, match="'player_9' is not playing"):
+        env.step({"player_9": 0})
+
+
+def test_pettingzoo_players_leave_when_their_general_falls():
+    """Three players; A takes B's general: B gets -1 and is terminated, the others play on."""
+    env = ge.GeneralsParallelEnv(n_players=3, height=2, width=3, max_ticks=100)
+    env.reset(seed=0)
+    kind, owner, army = board(["A1G A9 B1G", "C1G . ."])
+    env.env.set_state(kind[None], owner[None], army[None], np.array([2]))
+    _, rewards, terminations, truncations, _ = env.step({"player_0": encode_action(0, 1, RIGHT, False, 3)})
+    assert rewards == {"player_0": 0.0, "player_1": -1.0, "player_2": 0.0}
+    assert terminations == {"player_0": False, "player_1": True, "player_2": False}
+    assert env.agents == ["player_0", "player_2"]
+
+
 def test_gymnasium_env_with_memory_planes_and_action_masks():
     from gymnasium.utils.env_checker import check_env
     env = ge.GeneralsGymEnv(height=6, width=6, max_ticks=50, memory=True)
