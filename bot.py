@@ -28,6 +28,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, TextIO
 
 import numpy as np
@@ -384,6 +385,35 @@ class BotClient:
 
 # =========================================================================== the local server
 
+PAGE = Path(__file__).resolve().parent / "generals.html"   # the browser page the local server shows at /
+
+
+def replay_timeline(name: str, data: bytes) -> dict:
+    """What the page's replay viewer shows of a replay (``data``, the bytes of file ``name``, .gior
+    or .gioreplay), played in the engine: the board at tick 0 (kind, owner, army (H*W,) lists) and,
+    for each later tick, the tiles the update changed as a flat list [tile, kind, owner, army, ...];
+    plus who played and play_replay's result. Raises ValueError naming what is wrong."""
+    replay = generals_env.load_replay(name, data)
+    boards, diffs = [], []
+
+    def on_tick(tick, env):
+        board = np.stack([env.kind[0].ravel(), env.owner[0].ravel(), env.army[0].ravel()]).astype(np.int64)
+        if boards:
+            changed = np.flatnonzero((board != boards[-1]).any(axis=0))
+            diffs.append(np.column_stack([changed, board[:, changed].T]).ravel().tolist())
+            boards[-1] = board
+        else:
+            boards.append(board)
+            start.extend(board.tolist())
+    start = []
+    result = generals_env.play_replay(replay, on_tick=on_tick)
+    return dict(name=Path(name).name, version=replay.version, width=replay.width, height=replay.height,
+                usernames=replay.usernames, kind=start[0], owner=start[1], army=start[2], diffs=diffs,
+                result=dict(final_tick=result["final_tick"], winner=result["winner"], kills=result["kills"],
+                            general_trades=result["general_trades"], quits=result["quits"], land=result["land"],
+                            army=result["army"], executed=result["executed"],
+                            not_executed=len(result["not_executed"])))
+
 
 @dataclass
 class _Player:
@@ -462,12 +492,14 @@ class LocalServer:
         import socketio
         from aiohttp import web
         self.sio = socketio.AsyncServer(async_mode="aiohttp", cors_allowed_origins="*")
-        app = web.Application()
+        app = web.Application(client_max_size=64 * 2 ** 20)   # replays sent to /replay
+        app.router.add_get("/", self._page)
+        app.router.add_post("/replay", self._replay)
         self.sio.attach(app)
         handlers = {"set_username": self._set_username, "join_private": self._join_private,
                     "set_force_start": self._set_force_start, "join_1v1": self._join_1v1, "attack": self._attack,
                     "clear_moves": self._clear_moves, "surrender": self._quit, "leave_game": self._quit,
-                    "disconnect": self._disconnect}
+                    "disconnect": self._disconnect, "add_agent": self._add_agent}
         for name, handler in handlers.items():
             self.sio.on(name, handler)
         self._runner = web.AppRunner(app)
@@ -485,6 +517,44 @@ class LocalServer:
         for task in others:
             task.cancel()
         await asyncio.gather(*others, return_exceptions=True)
+
+    # -- the browser page ---------------------------------------------------------------------
+    async def _page(self, request):
+        from aiohttp import web
+        return web.FileResponse(PAGE)
+
+    async def _replay(self, request):
+        """POST a replay file's bytes (?name=FILE, whose extension gives the format): its timeline as JSON."""
+        from aiohttp import web
+        name, data = request.query.get("name", "replay.gioreplay"), await request.read()
+        try:
+            timeline = await asyncio.get_running_loop().run_in_executor(None, replay_timeline, name, data)
+        except ValueError as error:
+            return web.json_response(dict(error=str(error)), status=400)
+        return web.json_response(timeline)
+
+    async def _add_agent(self, sid, game_id=None, spec=None, *rest):
+        """An addition of this server: an agent (any evaluate.py spec) joins room ``game_id`` as one
+        more bot-API client and force-starts, so that a person in the page can play against it."""
+        room = self.rooms.get(game_id) if isinstance(game_id, str) else None
+        if room is None or room["running"] or not isinstance(spec, str) or not spec:
+            await self.sio.emit("gio_error", "add_agent needs (the id of a room you are in, before it starts, "
+                                             "an agent spec)", to=sid)
+            return
+        cfg = BotConfig(spec, server=self.url, user_id=f"{evaluate.agent_name(spec)} (agent)", game_id=game_id,
+                        seed=self.seed, start_seconds=60.0)
+        try:
+            client = await asyncio.get_running_loop().run_in_executor(None, BotClient, cfg, self.log)
+        except (FileNotFoundError, ppo.CheckpointError, ValueError) as error:
+            await self.sio.emit("gio_error", f"agent {spec}: {error}", to=sid)
+            return
+
+        def play():
+            try:
+                asyncio.run(client.run())
+            except (ConnectionError, TimeoutError, ProtocolError) as error:
+                self.log(f"agent {spec} in room {game_id} stopped: {error}")
+        threading.Thread(target=play, daemon=True).start()
 
     # -- lobby ----------------------------------------------------------------------------------
     async def _set_username(self, sid, *args):
@@ -608,12 +678,11 @@ class LocalServer:
                 break
             actions = np.array([[self._next_action(env, p, player) if player.alive else env.pass_action
                                  for p, player in enumerate(players)]], dtype=np.int64)
-            generals_before = env.get_state()["generals"][0]
             _, reward, terminated, truncated, info = env.step(actions)
-            for p in np.flatnonzero(reward[0] < 0):
-                killer = int(env.owner[0].reshape(-1)[generals_before[p]])
-                await self.sio.emit("game_lost", dict(killer=killer), to=players[p].sid)
-                players[p].alive = False
+            for what, killer, victim in info["events"][0]:   # in the order they happened, each with its captor
+                if what == generals_env.CAPTURE:
+                    await self.sio.emit("game_lost", dict(killer=int(killer)), to=players[victim].sid)
+                    players[victim].alive = False
             if terminated[0] or truncated[0]:
                 winner = int(info["winner"][0])
                 break

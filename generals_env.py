@@ -32,6 +32,7 @@ import json
 import os
 import sys
 import time
+from typing import Callable
 
 import numba
 import numpy as np
@@ -1321,14 +1322,18 @@ def decode_gior(data: bytes) -> list:
     return slots
 
 
-def load_replay(path) -> Replay:
+def load_replay(path, data: bytes | None = None) -> Replay:
     """Read a replay: .gior (the server's lz-string compressed array) or .gioreplay (JSON, with
-    moves as objects or as arrays). Errors name the file and the problem."""
+    moves as objects or as arrays), from the file ``path`` or, given ``data``, from those bytes
+    (``path`` then only names it and gives the format by its extension). Errors name the file
+    and the problem."""
     path = str(path)
     try:
-        if path.endswith(".gior"):
+        if data is None:
             with open(path, "rb") as f:
-                slots = decode_gior(f.read())
+                data = f.read()
+        if path.endswith(".gior"):
+            slots = decode_gior(data)
             keys = ("version", "id", "mapWidth", "mapHeight", "usernames", "stars", "cities", "cityArmies",
                     "generals", "mountains", "moves", "afks", "teams", "map_title", "neutrals", "neutralArmies")
             data = {key: slots[i] for i, key in enumerate(keys) if i < len(slots)}
@@ -1336,8 +1341,7 @@ def load_replay(path) -> Replay:
             data["features"] = {name: slots[i] for i, name in FEATURE_SLOTS.items() if len(slots) > i and slots[i]}
             data["generalTrades"] = slots[27] if len(slots) > 27 and slots[27] else []
         else:
-            with open(path, encoding="utf-8") as f:
-                data = json.load(f)
+            data = json.loads(data.decode("utf-8"))
         moves = [(m["index"], m["start"], m["end"], int(m["is50"]), m["turn"])
                  if isinstance(m, dict) else tuple(int(x) for x in m[:5]) for m in data["moves"]]
         afks = [(a["index"], a["turn"]) if isinstance(a, dict) else (int(a[0]), int(a[1]))
@@ -1364,7 +1368,8 @@ def load_replay(path) -> Replay:
         raise ValueError(f"{path}: not a readable {kind} ({error})") from None
 
 
-def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dict:
+def play_replay(replay: Replay, on_tick: Callable[[int, GeneralsEnv], None] | None = None,
+                max_ticks: int | None = None) -> dict:
     """Replay a game in the engine, checking every recorded move against the rules.
 
     Each tick runs in the order of the server's replay core: the tick's AFK entries, then its
@@ -1382,9 +1387,11 @@ def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dic
     (a legal move at the start of the tick whose source tile an earlier move of the tick took),
     "source weakened" (the same, its source left with under 2 armies), "player gone" (its player
     had quit or lost), "never reached" (a second move of one player in one tick) and "after the
-    end" (recorded past the game's end)), and land_at {tick: [tiles per player]} once the turn
-    counter reaches each tick in ``land_at``. ``max_ticks``: play on, without moves, until the turn
-    counter reaches it (a game the engine ended as a draw at its tick cap; files store no end).
+    end" (recorded past the game's end)). ``on_tick(tick, env)`` sees the board at the start
+    (tick 0) and after each update, ``tick`` the turn counter it reached (the one-game GeneralsEnv
+    is read-only to it).
+    ``max_ticks``: play on, without moves, until the turn counter reaches it (a game the engine
+    ended as a draw at its tick cap; files store no end).
     """
     if not 5 <= replay.version <= 16:
         raise ValueError(f"{replay.name}: version {replay.version} uses rules this "
@@ -1418,7 +1425,7 @@ def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dic
         moves_by_tick.setdefault(tick, []).append((player, start, end, half))
     afks = sorted(replay.afks, key=lambda a: a[1])
     quit_count = [0] * P
-    kills, trades, quits, not_executed, executed, land_by_tick = [], [], [], [], 0, {}
+    kills, trades, quits, not_executed, executed = [], [], [], [], 0
     last_tick = max([m[4] for m in replay.moves] + [a[1] for a in afks] + [0])
     if max_ticks is not None:
         last_tick = max(last_tick, max_ticks - 1)
@@ -1426,6 +1433,9 @@ def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dic
 
     def living():
         return [p for p in range(P) if quit_count[p] == 0 and env.generals[0, p] >= 0]
+
+    if on_tick is not None:
+        on_tick(0, env)
 
     while tick <= last_tick:
         while next_afk < len(afks) and afks[next_afk][1] <= tick:
@@ -1466,8 +1476,8 @@ def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dic
             if what >= 0:
                 (kills if what == CAPTURE else trades).append((int(a), int(b), tick))
         tick += 1
-        if tick in land_at:
-            land_by_tick[tick] = [int((env._owner[0] == p).sum()) for p in range(P)]
+        if on_tick is not None:
+            on_tick(tick, env)
         if len(living()) <= 1:
             break
     not_executed += [(player, start, end, t, "after the end") for t in sorted(moves_by_tick) if t >= tick
@@ -1476,8 +1486,7 @@ def play_replay(replay: Replay, land_at=(), max_ticks: int | None = None) -> dic
     return dict(final_tick=tick, winner=alive[0] if len(alive) == 1 else -1, kills=kills,
                 land=[int((env._owner[0] == p).sum()) for p in range(P)],
                 army=[int(env._army[0][env._owner[0] == p].sum()) for p in range(P)],
-                quits=quits, general_trades=trades, executed=executed, not_executed=not_executed,
-                land_at=land_by_tick)
+                quits=quits, general_trades=trades, executed=executed, not_executed=not_executed)
 
 
 REPLAY_VERSION = {"classic": 7, "v15": 16}  # the server version whose move order each rule set plays

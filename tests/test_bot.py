@@ -319,3 +319,31 @@ def test_the_terminal_board_says_who_is_who_and_keeps_its_cells_apart():
     assert all(len(row) == 6 * env.width for row in rows)
     general = [row[c * 6:(c + 1) * 6] for row in rows for c in range(env.width) if "G" in row[c * 6:(c + 1) * 6]]
     assert len(general) == 2 and all(cell.endswith("G ") for cell in general)  # "G" never runs into the next cell
+
+
+def test_the_page_draws_players_in_the_engine_s_colours():
+    """generals.html keeps its own copy of render_rgb's colours (a static page): the same list."""
+    import re
+    page = bot.PAGE.read_text()
+    listed = re.search(r"const COLOURS = \[(.*?)\];", page, re.S).group(1)
+    assert re.findall(r'"(#[0-9a-f]{6})"', listed) == generals_env._PLAYER_COLOURS
+
+
+def test_the_server_shows_the_page_and_plays_posted_replays(tmp_path):
+    import json as json_module
+    import urllib.error
+    import urllib.request
+    replay = Path(__file__).resolve().parent / "data" / "replays" / "5XKpkibKU.gioreplay"
+    with bot.LocalServer() as server:
+        page = urllib.request.urlopen(server.url + "/").read().decode()
+        assert "<title>generals.io: watch and play</title>" in page
+        request = urllib.request.Request(server.url + "/replay?name=5XKpkibKU.gioreplay", data=replay.read_bytes())
+        timeline = json_module.loads(urllib.request.urlopen(request).read())
+        result = generals_env.play_replay(generals_env.load_replay(replay))
+        assert len(timeline["diffs"]) == timeline["result"]["final_tick"] == result["final_tick"]
+        assert timeline["result"]["land"] == result["land"] and timeline["result"]["army"] == result["army"]
+        assert timeline["usernames"] == generals_env.load_replay(replay).usernames
+        bad = urllib.request.Request(server.url + "/replay?name=x.gior", data=b"not lz-string")
+        with pytest.raises(urllib.error.HTTPError) as error:
+            urllib.request.urlopen(bad)
+        assert error.value.code == 400 and "x.gior" in json_module.loads(error.value.read())["error"]

@@ -1125,10 +1125,12 @@ def test_the_official_version_16_regression_replay_with_a_general_trade():
     player 3 quits at 197; the official test's tile counts at tick 50 (the counter the moves
     are stamped with, after its 50th update)."""
     replay = ge.load_replay(V15_REPLAYS / "s8BsB7Tfg.gior")
-    result = ge.play_replay(replay, land_at=(50,))
+    land_at = {}
+    result = ge.play_replay(replay, on_tick=lambda tick, env: land_at.setdefault(
+        tick, [int((env.owner[0] == p).sum()) for p in range(7)]))
     assert replay.general_trades == result["general_trades"] == [(2, 6, 137)]
     assert result["quits"] == [(3, 197)] and result["not_executed"] == []
-    assert result["land_at"] == {50: [13, 20, 24, 15, 18, 19, 10]}
+    assert land_at[50] == [13, 20, 24, 15, 18, 19, 10] and len(land_at) == result["final_tick"] + 1
 
 
 def test_classic_replays_under_the_move_resolver_lose_moves():
