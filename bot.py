@@ -1,8 +1,9 @@
 """generals.io's bot API: a bot client that plays any agent of evaluate.py, a local server that
-speaks the same protocol over the project's engine, and a terminal game against an agent.
+speaks the same protocol over the project's engine and shows a page (``generals.html``) to watch
+replays and play against an agent in the browser, and a terminal game against an agent.
 
     python bot.py online AGENT (--game-id ID | --queue 1v1) [--server URL] [--games N]
-    python bot.py serve [--port 5000] [--tick-seconds 0.5] [--seed S]
+    python bot.py serve [--port 5000] [--tick-seconds 0.5] [--seed S]     # then open http://127.0.0.1:5000/
     python bot.py play AGENT [--seat 0] [--seed S] [--max-ticks T]
 
 AGENT is any agent spec of ``evaluate.py`` (``flobot``, ``random``, a checkpoint, a HASP
@@ -17,6 +18,9 @@ agent reads the planes it was trained on, and answers each tick with at most one
 (``join_private`` + ``set_force_start``) and a 1v1 queue, one tick every ``tick_seconds``, each
 player's queued moves popped until one is valid (rules section 4.4), and a game still running at
 ``max_ticks`` ended as a draw (``game_lost`` with ``draw: true``, an addition of this server).
+Two more additions serve the page: ``POST /replay`` plays a replay file in the engine and returns
+every tick's board (``replay_timeline``), and the event ``add_agent(room, spec)`` brings an agent
+into a room as one more bot-API client.
 """
 from __future__ import annotations
 
@@ -502,7 +506,7 @@ class LocalServer:
                     "disconnect": self._disconnect, "add_agent": self._add_agent}
         for name, handler in handlers.items():
             self.sio.on(name, handler)
-        self._runner = web.AppRunner(app)
+        self._runner = web.AppRunner(app, shutdown_timeout=2.0)   # open pages and bots do not hold a stop up
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port)
         await site.start()
@@ -805,7 +809,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="leave a game after this long (default: 3600)")
     o.add_argument("--connect-attempts", type=int, default=3,
                    help="connection attempts, 10 s then 20 s apart (default: 3)")
-    s = commands.add_parser("serve", help="a local bot-API server on the project's engine")
+    s = commands.add_parser("serve", help="a local bot-API server on the project's engine, with a page at / to "
+                                          "watch replays and play against an agent")
     s.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1, this machine only)")
     s.add_argument("--port", type=int, default=5000, help="port to listen on, 0-65535 (default: 5000)")
     s.add_argument("--tick-seconds", type=float, default=0.5, help="seconds per tick (default: 0.5, the real game's)")
@@ -838,7 +843,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 with LocalServer(args.host, args.port, args.tick_seconds, args.max_ticks, args.seed, args.preset,
                                  log=log) as srv:
-                    log(f"serving the bot API on {srv.url} (Ctrl-C or kill {os.getpid()} stops it)")
+                    log(f"serving the bot API on {srv.url}, the page at {srv.url}/ (Ctrl-C or kill "
+                        f"{os.getpid()} stops it)")
                     while True:
                         time.sleep(3600)
             except KeyboardInterrupt:

@@ -36,7 +36,7 @@ V16_REPLAY = Path(__file__).resolve().parents[2] / "shared" / "replays" / "v15pl
 @pytest.fixture(scope="module")
 def browser():
     options = Options()
-    for argument in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1100,900"):
+    for argument in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1100,1120"):
         options.add_argument(argument)
     options.binary_location = CHROMIUM
     driver = webdriver.Chrome(service=Service(DRIVER), options=options)
