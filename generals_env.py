@@ -1,4 +1,5 @@
-"""generals.io simulator: classic rules (2017-2019 server, replay versions 5-14), batched and fast.
+"""generals.io simulator: classic rules (2017-2019 server, replay versions 5-14), batched and fast,
+and the current server's move resolver (``rules="v15"``: versions 15-16, general trades included).
 
 The rules follow the classic game exactly (see the README): ticks, one move per player per tick,
 growth after the moves (generals and owned cities +1 on even ticks, every owned tile +1 every 50
@@ -21,8 +22,13 @@ State layout (all players' ids 0..n_players-1, up to 16): `kind` (n_envs, H, W) 
 {PLAIN, MOUNTAIN, CITY, GENERAL}; `owner` int8, NEUTRAL = -1; `army` int32; `tick` (n_envs,)
 int32. A GENERAL tile is always owned by its player; a captured general becomes a CITY.
 
+Replays: ``load_replay`` reads the server's .gior and .gioreplay files, ``play_replay`` plays one
+in the engine checking every move, ``ReplayRecorder`` saves the engine's games as .gioreplay.
+Wrappers: ``GeneralsGymEnv`` (Gymnasium, id ``Generals-v0``) and ``GeneralsParallelEnv``
+(PettingZoo's Parallel API), imported only when used.
+
 `python generals_env.py bench` measures ticks per second; `python generals_env.py demo` prints a
-game between two random movers.
+game between two random movers; `python generals_env.py replay FILE` plays a replay.
 """
 from __future__ import annotations
 
