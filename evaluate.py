@@ -85,8 +85,9 @@ class RPSConfig(StageFlags):
     QUICK = dict(n_subpolicies=3, selfplay_seeds=1, iterations=3, n_envs=16)
 
 
-# Stage-key fields added after runs were made: a key leaves them out at these defaults, so those
-# runs stay up to date (csp.stage_key), and a key without them had them at these values.
+# Stage-key fields added after runs were made, at the values those runs had: a key leaves them out
+# at these values, so those runs stay up to date (csp.stage_key), and a run whose manifest does not
+# record one had it at this value, whatever the default is now (Run.open).
 LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4}
 
 
@@ -140,11 +141,10 @@ class GeneralsConfig(StageFlags):
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
     iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
-    update_epochs: int = option(2, "PPO passes over each rollout (on a CPU, 2 run at 1.7x the samples/s of 4)",
+    update_epochs: int = option(1, "PPO passes over each rollout (the learner benchmark: 1 pass in 8 minibatches "
+                                   "learns as much per sample as 2 in 4, at 1.5x the samples per CPU second)",
                                 "training", minimum=1)
-    n_minibatches: int = option(4, "PPO minibatches per pass over a rollout (the learner benchmark: 1 pass x 8 "
-                                   "minibatches learns as much per sample as 2 x 4 at 1.5x the samples per CPU second)",
-                                "training", minimum=1)
+    n_minibatches: int = option(8, "PPO minibatches per pass over a rollout", "training", minimum=1)
     lr: float = option(3e-4, "PPO Adam learning rate", "training", above=0)
     anneal_lr: bool = option(True, "anneal PPO's learning rate linearly to 0 over each policy's iterations "
                                    "(--no-anneal-lr: constant)", "training")
@@ -332,7 +332,8 @@ class Run:
             raise ValueError(f"{run_dir} was made with other flags: {changes}. Use a new --run-dir for a new run, "
                              f"or --force to retrain the stages these flags change")
         names = {f.name for f in dataclasses.fields(config_cls)}
-        values = {k: v for k, v in recorded.items() if k in names and k not in RUNTIME_FIELDS}
+        values = {k: v for k, v in LATER_FIELDS.items() if recorded and k in names}   # a run made before them
+        values.update({k: v for k, v in recorded.items() if k in names and k not in RUNTIME_FIELDS})
         values.update(asked)
         cfg = config_cls(**values)
         validate(cfg)
