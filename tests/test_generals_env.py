@@ -1222,7 +1222,7 @@ def small_starts(n_envs, side, n_players, rng):
 
 
 @pytest.mark.parametrize("rules", ge.RULES)
-@pytest.mark.parametrize("n_players, side", [(2, 4), (3, 5), (8, 7)])
+@pytest.mark.parametrize("n_players, side", [(2, 4), (3, 5), (8, 7), (16, 9)])
 def test_recorded_games_replay_to_the_engine_s_own_result(tmp_path, rules, n_players, side):
     """Seeded games of random movers that often attack generals, saved as .gioreplay files:
     play_replay reads each back and reproduces the engine's final tick, winner, kills (in order,
