@@ -398,21 +398,19 @@ def replay_timeline(name: str, data: bytes) -> dict:
     for each later tick, the tiles the update changed as a flat list [tile, kind, owner, army, ...];
     plus who played and play_replay's result. Raises ValueError naming what is wrong."""
     replay = generals_env.load_replay(name, data)
-    boards, diffs = [], []
+    start, latest, diffs = {}, {}, []   # the board at tick 0, the board now, each tick's changes
 
     def on_tick(tick, env):
         board = np.stack([env.kind[0].ravel(), env.owner[0].ravel(), env.army[0].ravel()]).astype(np.int64)
-        if boards:
-            changed = np.flatnonzero((board != boards[-1]).any(axis=0))
+        if latest:
+            changed = np.flatnonzero((board != latest["board"]).any(axis=0))
             diffs.append(np.column_stack([changed, board[:, changed].T]).ravel().tolist())
-            boards[-1] = board
         else:
-            boards.append(board)
-            start.extend(board.tolist())
-    start = []
+            start.update(zip(("kind", "owner", "army"), board.tolist()))
+        latest["board"] = board
     result = generals_env.play_replay(replay, on_tick=on_tick)
     return dict(name=Path(name).name, version=replay.version, width=replay.width, height=replay.height,
-                usernames=replay.usernames, kind=start[0], owner=start[1], army=start[2], diffs=diffs,
+                usernames=replay.usernames, **start, diffs=diffs,
                 result=dict(final_tick=result["final_tick"], winner=result["winner"], kills=result["kills"],
                             general_trades=result["general_trades"], quits=result["quits"], land=result["land"],
                             army=result["army"], executed=result["executed"],

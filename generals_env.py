@@ -417,52 +417,56 @@ def _sent_and_reserve(army, e, start, half):
 
 
 @numba.njit(cache=True)
+def _trade_surplus(e, army, move_a, move_b, general_a, general_b):
+    """Rules 6.3: what each of two moves, a onto b's general and b onto a's, would leave on the
+    general it meets: (sent by a minus what general_b holds, sent by b minus what general_a holds),
+    a general that a move starts from holding only that move's reserve."""
+    sent_a, reserve_a = _sent_and_reserve(army, e, move_a[1], move_a[3] == 1)
+    sent_b, reserve_b = _sent_and_reserve(army, e, move_b[1], move_b[3] == 1)
+    held_b = reserve_b if move_b[1] == general_b else army[e, general_b]
+    held_a = reserve_a if move_a[1] == general_a else army[e, general_a]
+    return sent_a - held_b, sent_b - held_a
+
+
+@numba.njit(cache=True)
 def _trade_partner(e, owner, army, general, moves, order, used, slot, n):
-    """The move resolver from version 16 (rules 6.3): the index of the later, unused move that
-    trades generals with move order[slot] (each onto the other's general, both still valid, each
-    sending more than the general it meets keeps), or -1."""
+    """The move resolver from version 16 (rules 6.3): (j, surplus of move i, surplus of move j) for
+    the later, unused move j that trades generals with move i = order[slot] (each onto the other's
+    general, both still valid, each sending more than the general it meets keeps), or (-1, 0, 0)."""
     i = order[slot]
-    p, start, end = moves[i, 0], moves[i, 1], moves[i, 2]
+    p, end = moves[i, 0], moves[i, 2]
     b = owner[e, end]
     if b < 0 or b == p or general[e, b] != end:
-        return -1
+        return -1, 0, 0
     for later in range(slot + 1, n):
         j = order[later]
         if used[j] or moves[j, 0] != b or moves[j, 2] != general[e, p]:
             continue
         if owner[e, moves[j, 1]] != b or army[e, moves[j, 1]] < 2:
             continue
-        sent_i, reserve_i = _sent_and_reserve(army, e, start, moves[i, 3] == 1)
-        sent_j, reserve_j = _sent_and_reserve(army, e, moves[j, 1], moves[j, 3] == 1)
-        held_by_b = reserve_j if moves[j, 1] == end else army[e, end]
-        held_by_p = reserve_i if start == moves[j, 2] else army[e, moves[j, 2]]
-        if sent_i > held_by_b and sent_j > held_by_p:
-            return j
-    return -1
+        surplus_i, surplus_j = _trade_surplus(e, army, moves[i], moves[j], general[e, p], end)
+        if surplus_i > 0 and surplus_j > 0:
+            return j, surplus_i, surplus_j
+    return -1, 0, 0
 
 
 @numba.njit(cache=True)
-def _trade_generals(e, owner, army, general, events, move_a, move_b, N):
+def _trade_generals(e, owner, army, general, events, move_a, move_b, surplus_a, surplus_b, N):
     """Players a and b trade generals (rules 6.3): every other tile of each goes to the other,
     halved rounding up (the two source tiles first left with their reserve); each general goes to
     the other player with the attack's surplus and becomes that player's general. Nobody dies."""
-    a, start_a, half_a = move_a[0], move_a[1], move_a[3] == 1
-    b, start_b, half_b = move_b[0], move_b[1], move_b[3] == 1
+    a, start_a, b, start_b = move_a[0], move_a[1], move_b[0], move_b[1]
     general_a, general_b = general[e, a], general[e, b]
-    sent_a, reserve_a = _sent_and_reserve(army, e, start_a, half_a)
-    sent_b, reserve_b = _sent_and_reserve(army, e, start_b, half_b)
-    held_b = reserve_b if start_b == general_b else army[e, general_b]
-    held_a = reserve_a if start_a == general_a else army[e, general_a]
     if start_a != general_a:
-        army[e, start_a] = reserve_a
+        army[e, start_a] = _sent_and_reserve(army, e, start_a, move_a[3] == 1)[1]
     if start_b != general_b:
-        army[e, start_b] = reserve_b
+        army[e, start_b] = _sent_and_reserve(army, e, start_b, move_b[3] == 1)[1]
     for i in range(N):
         if i != general_a and i != general_b and (owner[e, i] == a or owner[e, i] == b):
             owner[e, i] = b if owner[e, i] == a else a
             army[e, i] = (army[e, i] + 1) // 2
-    owner[e, general_a], army[e, general_a] = b, max(0, sent_b - held_a)
-    owner[e, general_b], army[e, general_b] = a, max(0, sent_a - held_b)
+    owner[e, general_a], army[e, general_a] = b, surplus_b
+    owner[e, general_b], army[e, general_b] = a, surplus_a
     general[e, a], general[e, b] = general_b, general_a
     _record(events, e, TRADE, a, b)
 
@@ -566,10 +570,10 @@ def _step_game(e, kind, owner, army, tick, general, actions, active, H, W, max_t
             if owner[e, start] != p or army[e, start] < 2:
                 illegal[e, p] = 1
                 continue
-            j = _trade_partner(e, owner, army, general, moves, order, used, slot, n)
+            j, surplus_i, surplus_j = _trade_partner(e, owner, army, general, moves, order, used, slot, n)
             if j >= 0:
                 used[j] = True
-                _trade_generals(e, owner, army, general, events, moves[i], moves[j], N)
+                _trade_generals(e, owner, army, general, events, moves[i], moves[j], surplus_i, surplus_j, N)
             else:
                 _carry_out(e, kind, owner, army, general, reward, events, p, start, end, moves[i, 3] == 1, N)
     t += 1
@@ -1719,16 +1723,16 @@ def _make_parallel_env_class():
         def action_space(self, agent):
             return spaces.Discrete(self.env.n_actions)
 
-        def _observations(self, obs, info):
+        def _observations(self, obs, info, agents):
             return {agent: {"observation": obs[0, p], "action_mask": info["action_mask"][0, p].astype(np.int8)}
-                    for p, agent in enumerate(self.possible_agents) if agent in self.agents}
+                    for p, agent in enumerate(self.possible_agents) if agent in agents}
 
         def reset(self, seed=None, options=None):
             if seed is not None:
                 self.env = GeneralsEnv(1, autoreset=False, seed=seed, **self.env_kwargs)
             obs, info = self.env.reset()
             self.agents = list(self.possible_agents)
-            return self._observations(obs, info), {agent: {} for agent in self.agents}
+            return self._observations(obs, info, self.agents), {agent: {} for agent in self.agents}
 
         def step(self, actions):
             acting = list(self.agents)
@@ -1744,11 +1748,9 @@ def _make_parallel_env_class():
             terminations = {agent: bool(terminated[0]) or fallen[agent] for agent in acting}
             truncations = {agent: bool(truncated[0]) and not fallen[agent] for agent in acting}
             self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
-            observations = {agent: {"observation": obs[0, p], "action_mask": info["action_mask"][0, p].astype(np.int8)}
-                            for agent, p in index.items()}
             infos = {agent: {"winner": int(info["winner"][0]), "illegal": bool(info["illegal"][0, p])}
                      for agent, p in index.items()}
-            return observations, rewards, terminations, truncations, infos
+            return self._observations(obs, info, acting), rewards, terminations, truncations, infos
 
         def render(self):
             if self.render_mode == "rgb_array":
