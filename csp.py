@@ -548,6 +548,8 @@ class LearnerConfig:
                              above=0, maximum=1)
     ema_decay: float = option(0.0, "the saved and scored policy is an EMA of the weights, this decay per step "
                                    "(0: the weights themselves)", "ppo", minimum=0, maximum=0.9999)
+    norm_returns: bool = option(False, "divide the training reward by a running std of the discounted return "
+                                       "(return normalisation, ppo.ReturnScale)", "ppo")
 
 
 def milestones(text: str, flag_name: str) -> list[float]:
@@ -563,6 +565,8 @@ def learner_key(cfg: LearnerConfig) -> dict:
     key["start_digest"] = ppo.file_digest(cfg.start)
     if not cfg.anneal_lr:
         key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
+    if not cfg.norm_returns:
+        key.pop("norm_returns")  # a later flag: runs made before it, without it, keep their key
     return key
 
 
@@ -591,9 +595,9 @@ class LearnerClock:
 
 class LearnerRun:
     """One run directory of the learner benchmark: learner.json (the settings' key, a score against
-    FloBot at each milestone, ``final``), state.pt (weights, Adam's state, the EMA, iteration, the
-    per-iteration history and the clock: all a rerun needs to resume), policy_<samples>.pt at each
-    milestone and logs/train.csv."""
+    FloBot at each milestone, ``final``), state.pt (weights, Adam's state, the EMA, the return scale,
+    iteration, the per-iteration history and the clock: all a rerun needs to resume),
+    policy_<samples>.pt at each milestone and logs/train.csv."""
 
     def __init__(self, cfg: LearnerConfig):
         self.cfg, self.dir = cfg, Path(cfg.run_dir)
@@ -613,6 +617,8 @@ class LearnerRun:
         self.net = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0]
         self.ema = copy.deepcopy(self.net) if cfg.ema_decay else None
         self.ppo_cfg = learner_ppo_config(cfg, self.precision)
+        reward = evaluate.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma)
+        self.reward_fn = ppo.ReturnScale(reward, cfg.gamma) if cfg.norm_returns else reward
         self.history, self.optimizer_state, self.iteration, self.clock = [], None, 0, LearnerClock()
         if self.state_path.exists():
             state = ppo.load_plain(self.state_path, "learner state")
@@ -621,6 +627,8 @@ class LearnerRun:
                 self.ema.load_state_dict(state["ema"])
             self.optimizer_state, self.iteration, self.history = state["optimizer"], state["iteration"], state["history"]
             self.clock = LearnerClock(state["train_seconds"], state["cpu_seconds"])
+            if cfg.norm_returns:
+                self.reward_fn.load_state_dict(state["return_scale"])
             print(f"resuming {self.dir} at iteration {self.iteration} "
                   f"({self.iteration * cfg.n_envs * cfg.n_steps:,} samples, {self.clock.cpu / 60:.1f} CPU minutes)")
         self.sample_marks = milestones(cfg.eval_samples, "--eval-samples")
@@ -656,7 +664,8 @@ class LearnerRun:
         ppo.atomic_write(self.state_path, lambda f: torch.save(dict(
             net=self.net.state_dict(), ema=None if self.ema is None else self.ema.state_dict(),
             optimizer=optimizer.state_dict(), iteration=self.iteration, history=self.history,
-            train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu), f))
+            train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu,
+            return_scale=self.reward_fn.state_dict() if self.cfg.norm_returns else None), f))
 
     def after_iteration(self, row: dict, net: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
         """ppo.train's hook: log, save the state now and then, score at the milestones; True ends training."""
@@ -686,8 +695,7 @@ class LearnerRun:
             reference = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
             self.clock.resume()
             ppo.train(env, self.net, self.ppo_cfg, opponents=[flobot.FloBotAgent(cfg.n_envs, 1)],
-                      reward_fn=evaluate.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma),
-                      reference=reference, desc=f"learn {self.dir.name}", progress=cfg.progress,
+                      reward_fn=self.reward_fn, reference=reference, desc=f"learn {self.dir.name}", progress=cfg.progress,
                       start_iteration=self.iteration, optimizer_state=self.optimizer_state, ema_net=self.ema,
                       on_iteration=self.after_iteration)
         if self.history and self.history[-1]["samples"] not in self.scored:

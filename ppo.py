@@ -562,6 +562,45 @@ def value_parameters(net: nn.Module) -> list[nn.Parameter]:
 RewardFn = Callable[[object, np.ndarray, np.ndarray, np.ndarray, dict], np.ndarray]
 
 
+class ReturnScale:
+    """Return normalisation as a reward_fn: ``inner``'s reward divided by a running standard
+    deviation of the discounted return within the game, R_t = gamma R_{t-1} + r_t, restarted at 0
+    after each game (the reward scaling of Engstrom et al. 2020; gymnasium's NormalizeReward), so
+    the critic's targets keep a scale near 1 whatever the reward's. The running variance is over
+    every (game, seat) column and every step so far (Chan et al.'s parallel update); it goes on
+    across rollouts, and ``state_dict`` / ``load_state_dict`` carry it across a resume.
+
+    Called as reward_fn(env, reward, terminated, truncated, info) -> (n_envs, n_players) float32.
+    """
+
+    def __init__(self, inner: RewardFn | None, gamma: float, epsilon: float = 1e-8):
+        self.inner, self.gamma, self.epsilon = inner, gamma, epsilon
+        self.count, self.mean, self.var = 0, 0.0, 1.0
+        self.running = None  # (n_envs, n_players) discounted return of each game so far
+
+    def __call__(self, env, reward, terminated, truncated, info) -> np.ndarray:
+        reward = np.asarray(reward if self.inner is None else self.inner(env, reward, terminated, truncated, info),
+                            dtype=np.float64)
+        self.running = reward if self.running is None else self.gamma * self.running + reward
+        self.update(self.running.ravel())
+        self.running = np.where((terminated | truncated)[:, None], 0.0, self.running)
+        return (reward / math.sqrt(self.var + self.epsilon)).astype(np.float32)
+
+    def update(self, batch: np.ndarray) -> None:
+        """Fold a batch of returns into the running count, mean and (population) variance."""
+        n, mean, var = len(batch), float(batch.mean()), float(batch.var())
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = self.var * self.count + var * n + delta ** 2 * self.count * n / total
+        self.count, self.mean, self.var = total, self.mean + delta * n / total, m2 / total
+
+    def state_dict(self) -> dict:
+        return dict(count=self.count, mean=self.mean, var=self.var)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.count, self.mean, self.var = int(state["count"]), float(state["mean"]), float(state["var"])
+
+
 @dataclass
 class Rollout:
     """One rollout's buffers: (T, N, ...) with T = cfg.n_steps and N = n_envs * learner seats
@@ -1215,6 +1254,7 @@ class BenchConfig:
     memory: bool = field(default=False, metadata={"help": "observations with the memory planes (31 instead of 18)"})
     core: str = field(default="none", metadata={"help": "ConvPolicy's core: none, or gru (a memory through the game)",
                                                 "choices": list(CORES)})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the network (inductor) in both loops"})
 
 
 def flops_per_sample(net: nn.Module, obs: torch.Tensor) -> float:
@@ -1277,7 +1317,9 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     device = torch.device(cfg.device)
     env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed, memory=cfg.memory)
     torch.manual_seed(cfg.seed)
-    net = ConvPolicy(env.n_channels, channels=cfg.channels, core=cfg.core).to(device)
+    model = ConvPolicy(env.n_channels, channels=cfg.channels, core=cfg.core).to(device)
+    # the compiled module shares the model's parameters; the first call of each batch shape compiles
+    net = torch.compile(model) if cfg.compile else model
     ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
     samples = cfg.n_steps * cfg.n_envs * 2
     minibatch = samples // ppo_cfg.n_minibatches
@@ -1322,7 +1364,7 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     end_to_end = samples / float(np.median(ppo_times[1:]))
     bound = samples / float(np.median(bound_times[1:]))
     # per sample: one rollout forward pass, and update_epochs passes of forward + backward (3x)
-    flops = flops_per_sample(net, step_obs[:8]) * (1 + 3 * ppo_cfg.update_epochs)
+    flops = flops_per_sample(model, step_obs[:8]) * (1 + 3 * ppo_cfg.update_epochs)
     peak = matmul_peak(precision, device)
     return dict(end_to_end_samples_per_s=end_to_end, network_bound_samples_per_s=bound,
                 fraction_of_bound=end_to_end / bound, flops_per_sample=flops,
@@ -1347,7 +1389,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     for precision in dict.fromkeys(chosen):
         result = bench(cfg, precision)
-        print(f"{precision}, {'memory' if cfg.memory else 'classic'} planes, core {cfg.core}: end to end "
+        print(f"{precision}{', compiled' if cfg.compile else ''}, {'memory' if cfg.memory else 'classic'} planes, "
+              f"core {cfg.core}: end to end "
               f"{result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound "
               f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
               f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "

@@ -98,6 +98,34 @@ class ScriptedSeat1(ppo.Agent):
         return np.zeros((1, 1), dtype=np.int64)
 
 
+def test_return_scale_divides_by_the_running_std_of_the_discounted_return_and_resumes():
+    """ReturnScale against a plain loop: R_t = gamma R_{t-1} + r_t per (game, seat), restarted after a
+    game ends; every reward divided by sqrt of the population variance of all R so far (this step's
+    included). A second scaler loaded from the first's state goes on with the same statistics."""
+    rng = np.random.default_rng(0)
+    gamma, steps, n_envs = 0.9, 12, 3
+    rewards = rng.normal(0.0, 2.0, (steps, n_envs, 2))
+    ended = rng.random((steps, n_envs)) < 0.25
+    scale = ppo.ReturnScale(None, gamma)
+    running, seen = np.zeros((n_envs, 2)), []
+    for t in range(steps):
+        running = gamma * running + rewards[t]
+        seen.extend(running.ravel())
+        expected = rewards[t] / np.sqrt(np.var(seen) + 1e-8)
+        got = scale(None, rewards[t], ended[t], np.zeros(n_envs, dtype=bool), {})
+        assert got.dtype == np.float32 and np.allclose(got, expected, rtol=1e-5)
+        running[ended[t]] = 0.0
+    assert scale.count == len(seen) and np.isclose(scale.mean, np.mean(seen)) and np.isclose(scale.var, np.var(seen))
+    resumed = ppo.ReturnScale(None, gamma)
+    resumed.load_state_dict(scale.state_dict())
+    more = rng.normal(0.0, 2.0, (n_envs, 2))   # a resumed run's games start afresh
+    assert np.allclose(resumed(None, more, ended[0], ended[0], {}),
+                       more / np.sqrt(np.var(seen + list(more.ravel())) + 1e-8), rtol=1e-5)
+    doubled = ppo.ReturnScale(lambda env, r, term, trunc, info: 2 * r, gamma)   # wraps another reward_fn
+    assert np.allclose(doubled(None, rewards[0], ended[0], ended[0], {}),
+                       2 * rewards[0] / np.sqrt(np.var(2 * rewards[0]) + 1e-8), rtol=1e-5)
+
+
 class HeadStart(generals_env.GeneralsEnv):
     """Open 5x5 boards with a known answer: seat 0's general starts on the top row with 20 armies,
     seat 1's on the bottom row with 1, in the fog. Marching the stack down wins within a few ticks
@@ -160,6 +188,14 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert "resuming" in capsys.readouterr().out
     assert csp.main(flags + ["--samples", "160", "--lr", "1e-3"]) == 1  # not the same run any more
     assert "--lr" in capsys.readouterr().err
+    normalised = tmp_path / "norm_s0"    # return normalisation: its statistics resume with the run
+    norm_flags = [*flags[:2], str(normalised), *flags[3:], "--norm-returns"]
+    assert csp.main(norm_flags + ["--samples", "64"]) == 0
+    scale = ppo.load_plain(normalised / "state.pt", "learner state")["return_scale"]
+    assert scale["count"] == 2 * 64 and scale["var"] > 0   # both seats of 4 games x 8 ticks x 2 iterations
+    assert csp.main(norm_flags + ["--samples", "96"]) == 0
+    assert ppo.load_plain(normalised / "state.pt", "learner state")["return_scale"]["count"] == 2 * 96
+    assert "norm_returns" not in json.loads((run / "learner.json").read_text())["key"]  # older runs keep their key
     (run / "state.pt").write_bytes(b"not a checkpoint")
     assert csp.main(flags + ["--samples", "192"]) == 1
     assert "learner state" in capsys.readouterr().err
