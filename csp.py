@@ -280,7 +280,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
                             anneal_lr=cfg.anneal_lr,
                             ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
                             critic_warmup=cfg.critic_warmup, kl_coef=cfg.kl_coef,
-                            precision=cfg.precision)
+                            precision=cfg.precision, compile=cfg.compile)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,
@@ -494,8 +494,8 @@ LEARNER_PPO_FIELDS = ("n_steps", "update_epochs", "n_minibatches", "lr", "anneal
                       "clip_vloss", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm", "critic_warmup",
                       "kl_coef", "adv_keep", "ema_decay")
 # how the benchmark runs, how long and what it scores: may change when a run resumes
-LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "progress", "minutes", "eval_samples",
-                          "eval_minutes", "eval_games", "save_every")
+LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "minutes",
+                          "eval_samples", "eval_minutes", "eval_games", "save_every")
 
 
 @dataclass
@@ -508,6 +508,8 @@ class LearnerConfig:
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
                             choices=["auto", *ppo.PRECISIONS])
+    compile: bool = option(False, "torch.compile the network's passes in training (compiling takes a minute or "
+                                  "two, counted in the CPU minutes)", "run")
     progress: bool = option(True, "show a progress bar", "run")
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)
@@ -573,7 +575,7 @@ def learner_key(cfg: LearnerConfig) -> dict:
 def learner_ppo_config(cfg: LearnerConfig, precision: str) -> ppo.PPOConfig:
     batch = cfg.n_envs * cfg.n_steps
     return ppo.PPOConfig(seed=1000 + cfg.ppo_seed, device=cfg.device, iterations=-(-cfg.samples // batch),
-                         target_kl=cfg.target_kl or None, precision=precision,
+                         target_kl=cfg.target_kl or None, precision=precision, compile=cfg.compile,
                          **{k: getattr(cfg, k) for k in LEARNER_PPO_FIELDS})
 
 

@@ -138,6 +138,9 @@ class GeneralsConfig(StageFlags):
                                     "AVX-512 bf16; falls back to fp32 elsewhere), or fp32; auto: bf16 where native. "
                                     "How a command runs, like --device: each stage records what it used", "run",
                             choices=["auto", *ppo.PRECISIONS])
+    compile: bool = option(False, "torch.compile the networks' passes in PPO training (about 2x the samples per "
+                                  "second in bf16 on a CPU with AMX; compiling takes a minute or two per policy). "
+                                  "How a command runs: not part of a stage's key", "run")
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
     iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
@@ -199,9 +202,8 @@ class GeneralsConfig(StageFlags):
 CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
 # Flags that say how and where a command runs, or how many games an evaluation plays (a smaller
 # evaluation never replaces a larger one), not what the run is: never compared with the manifest.
-RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "precision", "eval_only", "until",
-                  "eval_games",
-                  "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
+RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "precision", "compile", "eval_only",
+                  "until", "eval_games", "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
 
 
 def flag(name: str) -> str:
@@ -383,6 +385,8 @@ class Run:
         record = dict(key=key, inputs=self.digests(sorted(set(inputs))), files=self.digests(files), **facts)
         if hasattr(self.cfg, "precision"):  # how it ran (not what it is: not in the key)
             record["precision"] = self.cfg.precision
+        if getattr(self.cfg, "compile", False):
+            record["compiled"] = True
         self.manifest["stages"][name] = record
         self.save()
         return record

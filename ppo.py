@@ -552,6 +552,8 @@ class PPOConfig:
                                                             "average of the weights, with train(ema_net=...) (0: off)"})
     precision: str = field(default="fp32", metadata={"help": "fp32, or bf16 autocast for the network passes",
                                                       "choices": list(PRECISIONS)})
+    compile: bool = field(default=False, metadata={"help": "torch.compile the network's forward pass (a "
+                                                         "feedforward network's rollout and update passes)"})
 
 
 def value_parameters(net: nn.Module) -> list[nn.Parameter]:
@@ -851,6 +853,8 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     Adam's saved state. ``ema_net`` (a copy of ``net``) becomes an exponential moving average of
     its weights, decay cfg.ema_decay per optimizer step. ``on_iteration(row, net, optimizer)`` runs
     after each iteration; True stops training there.
+    ``cfg.compile``: the forward passes run through ``torch.compile(net)`` (a recurrent network's
+    ``step`` and ``sequence`` are not compiled).
     A recurrent ``net`` (ConvPolicy(core="gru")) carries its memory through the rollout; the
     update replays each minibatch's games over the whole rollout from the memory they had at
     its start (minibatches are sets of games, not of ticks).
@@ -890,14 +894,20 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
                   ref_memory=torch.zeros(N, memory_size(reference), device=device) if memory_size(reference) else None,
                   game_return=np.zeros((env.n_envs, len(seats))))
 
+    # the compiled module shares net's parameters (the optimizer, the EMA and checkpoints see net); it
+    # compiles once per batch shape (rollout step, minibatch), static shapes being the faster code
+    model = torch.compile(net, dynamic=False) if cfg.compile else net
+    if cfg.compile:  # compile within the command's thread budget (and its CPU time), not a pool of workers
+        import torch._inductor.config as inductor_config
+        inductor_config.compile_threads = min(inductor_config.compile_threads or 1, torch.get_num_threads())
     history = []
     progress_bar = tqdm(range(start_iteration + 1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
     for iteration in progress_bar:
         start = time.perf_counter()
         optimizer.param_groups[0]["lr"] = lr = learning_rate(cfg, iteration)
-        scores, game_returns = collect_rollout(env, net, cfg, seats, opponents, reward_fn, reference, carry, buf)
-        advantages, returns = rollout_advantages(net, cfg, seats, carry, buf)
-        stats = update(net, optimizer, cfg, buf, advantages, returns, iteration <= cfg.critic_warmup, value_only,
+        scores, game_returns = collect_rollout(env, model, cfg, seats, opponents, reward_fn, reference, carry, buf)
+        advantages, returns = rollout_advantages(model, cfg, seats, carry, buf)
+        stats = update(model, optimizer, cfg, buf, advantages, returns, iteration <= cfg.critic_warmup, value_only,
                        ema_net)
         row = log_row(iteration, cfg.n_steps * N, time.perf_counter() - start, lr, stats, buf, returns, scores,
                       game_returns)
@@ -1319,7 +1329,7 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     torch.manual_seed(cfg.seed)
     model = ConvPolicy(env.n_channels, channels=cfg.channels, core=cfg.core).to(device)
     # the compiled module shares the model's parameters; the first call of each batch shape compiles
-    net = torch.compile(model) if cfg.compile else model
+    net = torch.compile(model, dynamic=False) if cfg.compile else model
     ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
     samples = cfg.n_steps * cfg.n_envs * 2
     minibatch = samples // ppo_cfg.n_minibatches

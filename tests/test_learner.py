@@ -145,6 +145,26 @@ class HeadStart(generals_env.GeneralsEnv):
         return kind, owner, army
 
 
+def test_compiled_training_is_the_same_training():
+    """PPOConfig(compile=True) is a fast path of the same PPO: two iterations from the same seed
+    give the same games and weights within float32 rounding of the eager passes'."""
+    def train(compile: bool):
+        torch.manual_seed(0)
+        env = HeadStart(4, height=5, width=5, max_ticks=20, seed=0)
+        net = ppo.ConvPolicy(env.n_channels, channels=8, n_shared=1, n_head=1)
+        cfg = ppo.PPOConfig(seed=0, iterations=2, n_steps=8, update_epochs=1, n_minibatches=2, compile=compile)
+        history = ppo.train(env, net, cfg, opponents=[flobot.RandomAgent(4, 1, seed=0)], progress=False)
+        return net, history
+    (eager, eager_history), (compiled, compiled_history) = train(False), train(True)
+    games = lambda history: [(r["games"], np.nan_to_num(r["win_rate"])) for r in history]  # noqa: E731
+    assert games(eager_history) == games(compiled_history)
+    assert eager.state_dict().keys() == compiled.state_dict().keys()   # checkpoints see the plain network
+    for name, weight in eager.state_dict().items():
+        assert torch.allclose(weight, compiled.state_dict()[name], atol=1e-5), name
+    assert any((w != ppo.ConvPolicy(compiled.kwargs["in_channels"], channels=8, n_shared=1, n_head=1).state_dict()[n])
+               .any() for n, w in compiled.state_dict().items())   # and it did learn
+
+
 @pytest.mark.parametrize("opponent", ["idle", "random"])
 def test_ppo_from_scratch_learns_to_win_a_small_generals_game(opponent):
     """CleanRL-style smoke run with a stated answer: a random ConvPolicy starts near a draw (score
