@@ -494,8 +494,8 @@ LEARNER_PPO_FIELDS = ("n_steps", "update_epochs", "n_minibatches", "lr", "anneal
                       "clip_vloss", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm", "critic_warmup",
                       "kl_coef", "adv_keep", "ema_decay")
 # how the benchmark runs, how long and what it scores: may change when a run resumes
-LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "minutes",
-                          "eval_samples", "eval_minutes", "eval_games", "save_every")
+LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "stop_samples",
+                          "minutes", "eval_samples", "eval_minutes", "eval_games", "save_every")
 
 
 @dataclass
@@ -515,6 +515,9 @@ class LearnerConfig:
                            "run", minimum=0)
     samples: int = option(4_000_000, "training budget in samples (an annealed learning rate reaches 0 there)",
                           "budget", minimum=1)
+    stop_samples: int = option(0, "stop training after this many samples, the learning rate's schedule still "
+                                  "that of --samples (0: stop at --samples); a rerun with more goes on", "budget",
+                               minimum=0)
     minutes: float = option(60.0, "training budget in CPU minutes of this process, evaluations excluded; training "
                                   "stops at whichever budget ends first", "budget", above=0)
     eval_samples: str = option("0,250000,500000,1000000,2000000,4000000",
@@ -643,7 +646,8 @@ class LearnerRun:
         return self.net if self.ema is None else self.ema
 
     def finished(self) -> bool:
-        return bool(self.history) and (self.history[-1]["samples"] >= self.cfg.samples
+        budget = min(self.cfg.samples, self.cfg.stop_samples or self.cfg.samples)
+        return bool(self.history) and (self.history[-1]["samples"] >= budget
                                        or self.clock.cpu >= self.cfg.minutes * 60)
 
     def score(self, samples: int, minute_mark: float | None = None) -> None:

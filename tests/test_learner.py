@@ -216,6 +216,12 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert csp.main(norm_flags + ["--samples", "96"]) == 0
     assert ppo.load_plain(normalised / "state.pt", "learner state")["return_scale"]["count"] == 2 * 96
     assert "norm_returns" not in json.loads((run / "learner.json").read_text())["key"]  # older runs keep their key
+    stopped = tmp_path / "stop_s0"   # --stop-samples ends training early, the schedule still --samples'
+    stop_flags = [f for f in flags if f != "--no-anneal-lr"]
+    stop_flags[2] = str(stopped)
+    assert csp.main(stop_flags + ["--samples", "320", "--stop-samples", "64"]) == 0
+    history = ppo.load_plain(stopped / "state.pt", "learner state")["history"]
+    assert [r["samples"] for r in history] == [32, 64] and np.isclose(history[1]["lr"], 3e-4 * (1 - 1 / 10))
     (run / "state.pt").write_bytes(b"not a checkpoint")
     assert csp.main(flags + ["--samples", "192"]) == 1
     assert "learner state" in capsys.readouterr().err
