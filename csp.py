@@ -280,7 +280,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
                             anneal_lr=cfg.anneal_lr,
                             ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
                             critic_warmup=cfg.critic_warmup, kl_coef=cfg.kl_coef,
-                            precision=cfg.precision, compile=cfg.compile)
+                            precision=cfg.precision, compile=cfg.compile == "on")
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,
@@ -508,8 +508,9 @@ class LearnerConfig:
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
                             choices=["auto", *ppo.PRECISIONS])
-    compile: bool = option(False, "torch.compile the network's passes in training (compiling takes a minute or "
-                                  "two, counted in the CPU minutes)", "run")
+    compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
+                                  "compiler is at hand); 1.5x the samples per CPU second in bf16 with AMX, its "
+                                  "minute of compiling counted", "run", choices=list(ppo.COMPILE_CHOICES))
     progress: bool = option(True, "show a progress bar", "run")
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)
@@ -575,10 +576,10 @@ def learner_key(cfg: LearnerConfig) -> dict:
     return key
 
 
-def learner_ppo_config(cfg: LearnerConfig, precision: str) -> ppo.PPOConfig:
+def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
     batch = cfg.n_envs * cfg.n_steps
     return ppo.PPOConfig(seed=1000 + cfg.ppo_seed, device=cfg.device, iterations=-(-cfg.samples // batch),
-                         target_kl=cfg.target_kl or None, precision=precision, compile=cfg.compile,
+                         target_kl=cfg.target_kl or None, precision=precision, compile=compiled,
                          **{k: getattr(cfg, k) for k in LEARNER_PPO_FIELDS})
 
 
@@ -609,6 +610,7 @@ class LearnerRun:
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
         ppo.remove_stale_temp_files(self.dir)
         self.precision = ppo.resolve_precision(cfg.precision, cfg.device)
+        self.compiled = ppo.resolve_compile(cfg.compile, cfg.device)
         self.record_path, self.state_path = self.dir / "learner.json", self.dir / "state.pt"
         self.key = learner_key(cfg)
         self.record = (evaluate.read_json(self.record_path, "learner record") if self.record_path.exists()
@@ -621,7 +623,7 @@ class LearnerRun:
         self.record["config"] = dataclasses.asdict(cfg)
         self.net = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0]
         self.ema = copy.deepcopy(self.net) if cfg.ema_decay else None
-        self.ppo_cfg = learner_ppo_config(cfg, self.precision)
+        self.ppo_cfg = learner_ppo_config(cfg, self.precision, self.compiled)
         reward = evaluate.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma)
         self.reward_fn = ppo.ReturnScale(reward, cfg.gamma) if cfg.norm_returns else reward
         self.history, self.optimizer_state, self.iteration, self.clock = [], None, 0, LearnerClock()
@@ -659,7 +661,7 @@ class LearnerRun:
                                 cfg.step_penalty, cfg.device, precision=self.precision)
         self.record["points"] = sorted([p for p in self.record["points"] if p["samples"] != samples] + [dict(
             samples=samples, minute_mark=minute_mark, policy=name, train_seconds=self.clock.wall,
-            cpu_seconds=self.clock.cpu, precision=self.precision,
+            cpu_seconds=self.clock.cpu, precision=self.precision, compiled=self.compiled,
             **{k: result[k] for k in ("games", "wins", "draws", "losses", "score", "win_rate", "win_ci")})],
             key=lambda p: p["samples"])
         self.scored.add(samples)

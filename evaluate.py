@@ -138,9 +138,11 @@ class GeneralsConfig(StageFlags):
                                     "AVX-512 bf16; falls back to fp32 elsewhere), or fp32; auto: bf16 where native. "
                                     "How a command runs, like --device: each stage records what it used", "run",
                             choices=["auto", *ppo.PRECISIONS])
-    compile: bool = option(False, "torch.compile the networks' passes in PPO training (about 2x the samples per "
-                                  "second in bf16 on a CPU with AMX; compiling takes a minute or two per policy). "
-                                  "How a command runs: not part of a stage's key", "run")
+    compile: str = option("auto", "torch.compile the networks' passes in PPO training: on, off, or auto (on where "
+                                  "a compiler is at hand, off with --quick); about 2x the samples per second in "
+                                  "bf16 on a CPU with AMX, a minute of compiling per policy. How a command runs, "
+                                  "like --precision: not part of a stage's key", "run",
+                          choices=list(ppo.COMPILE_CHOICES))
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)
     iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training", minimum=1)
@@ -341,6 +343,9 @@ class Run:
         validate(cfg)
         if hasattr(cfg, "precision"):  # what will run: auto, or bf16 where the device has no bf16 units
             cfg.precision = ppo.resolve_precision(cfg.precision, cfg.device)
+        if hasattr(cfg, "compile"):  # what will run: on or off (--quick's stages are too short to repay it)
+            auto_off = cfg.compile == "auto" and cfg.quick
+            cfg.compile = "on" if not auto_off and ppo.resolve_compile(cfg.compile, cfg.device) else "off"
         torch.set_num_threads(cfg.threads)
         generals_env.set_threads(cfg.threads)  # the simulator's kernels too: --threads bounds the whole command
         return cls(cfg, game)
@@ -385,7 +390,7 @@ class Run:
         record = dict(key=key, inputs=self.digests(sorted(set(inputs))), files=self.digests(files), **facts)
         if hasattr(self.cfg, "precision"):  # how it ran (not what it is: not in the key)
             record["precision"] = self.cfg.precision
-        if getattr(self.cfg, "compile", False):
+        if getattr(self.cfg, "compile", "off") == "on":
             record["compiled"] = True
         self.manifest["stages"][name] = record
         self.save()

@@ -138,7 +138,7 @@ def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
     env = HASPEnv(engine, bank)
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.hasp_iterations, n_steps=cfg.n_steps,
                             update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
-                            gamma=cfg.gamma, precision=cfg.precision, compile=cfg.compile)
+                            gamma=cfg.gamma, precision=cfg.precision, compile=cfg.compile == "on")
     started = time.perf_counter()
     history = ppo.train(env, meta, ppo_cfg, learner_seats=(0, 1), reward_fn=evaluate.GeneralsReward(cfg.step_penalty),
                         log_path=run.path(f"logs/hasp_{k}.csv"), desc=f"hasp_{k}", progress=cfg.progress)

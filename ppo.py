@@ -362,6 +362,29 @@ def resolve_precision(precision: str, device: str | torch.device) -> str:
     return precision
 
 
+COMPILE_CHOICES = ("auto", "on", "off")
+
+
+def resolve_compile(choice: str, device: str | torch.device) -> bool:
+    """Whether training runs the network through torch.compile: ``on``, ``off``, or ``auto``, on
+    where its code generator is at hand (a C++ compiler for the CPU, triton for CUDA)."""
+    if choice not in COMPILE_CHOICES:
+        raise ValueError(f"--compile must be one of {', '.join(COMPILE_CHOICES)}, got {choice!r}")
+    if choice == "off":
+        return False
+    cuda = str(device).startswith("cuda")
+    if cuda:
+        import importlib.util
+        available, needs = importlib.util.find_spec("triton") is not None, "triton"
+    else:
+        import shutil
+        compilers = (os.environ.get("CXX", "g++"), "g++", "c++", "clang++")
+        available, needs = any(shutil.which(c) for c in compilers), "a C++ compiler (g++ or clang++)"
+    if not available and choice == "on":
+        raise ValueError(f"--compile on needs {needs}, which this machine lacks; use --compile off")
+    return available
+
+
 def autocast(precision: str, device: str | torch.device):
     """The forward passes' context: bf16 autocast (convolutions and matrix products in bf16, the
     networks' outputs in fp32) or plain fp32."""

@@ -103,9 +103,10 @@ def main(argv=None) -> int:
         print("error: this cross-check needs sb3-contrib: pip install -r bench/requirements.txt", file=sys.stderr)
         return 1
     cfg = ppo.parse_config(csp.LearnerConfig, argv, "The learner benchmark with sb3-contrib's MaskablePPO.")
-    if cfg.kl_coef or cfg.critic_warmup or cfg.adv_keep < 1 or cfg.ema_decay or cfg.lr_warmup:
+    if (cfg.kl_coef or cfg.critic_warmup or cfg.adv_keep < 1 or cfg.ema_decay or cfg.lr_warmup or cfg.norm_returns
+            or cfg.stop_samples):
         print("error: the cross-check runs none of ppo.train's own levers (--kl-coef, --critic-warmup, --adv-keep, "
-              "--ema-decay, --lr-warmup)", file=sys.stderr)
+              "--ema-decay, --lr-warmup, --norm-returns) and trains to --samples (no --stop-samples)", file=sys.stderr)
         return 1
     try:
         evaluate.validate(cfg)

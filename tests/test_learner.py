@@ -165,6 +165,23 @@ def test_compiled_training_is_the_same_training():
                .any() for n, w in compiled.state_dict().items())   # and it did learn
 
 
+def test_compile_auto_follows_the_machine_and_on_without_a_compiler_is_refused(monkeypatch, tmp_path):
+    import shutil
+    assert ppo.resolve_compile("off", "cpu") is False
+    monkeypatch.setattr(shutil, "which", lambda name: None)   # a machine without a C++ compiler
+    assert ppo.resolve_compile("auto", "cpu") is False
+    with pytest.raises(ValueError, match="C\\+\\+ compiler"):
+        ppo.resolve_compile("on", "cpu")
+    with pytest.raises(ValueError, match="--compile must be one of"):
+        ppo.resolve_compile("yes", "cpu")
+    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)
+    assert ppo.resolve_compile("auto", "cpu") is True
+    quick = evaluate.Run.open(evaluate.GeneralsConfig, "generals", dict(quick=True, run_dir=str(tmp_path / "q")))
+    assert quick.cfg.compile == "off"   # --quick's stages are too short to repay compiling
+    full = evaluate.Run.open(evaluate.GeneralsConfig, "generals", dict(run_dir=str(tmp_path / "f")))
+    assert full.cfg.compile == "on"
+
+
 @pytest.mark.parametrize("opponent", ["idle", "random"])
 def test_ppo_from_scratch_learns_to_win_a_small_generals_game(opponent):
     """CleanRL-style smoke run with a stated answer: a random ConvPolicy starts near a draw (score
@@ -195,7 +212,7 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     run = tmp_path / "arm_s0"
     flags = ["learn", "--run-dir", str(run), "--start", str(start), "--n-envs", "4", "--n-steps", "8",
              "--max-ticks", "30", "--eval-games", "4", "--eval-samples", "0,64", "--no-anneal-lr",
-             "--no-progress", "--precision", "fp32"]
+             "--no-progress", "--precision", "fp32", "--compile", "off"]
     assert csp.main(flags + ["--samples", "96"]) == 0
     record = json.loads((run / "learner.json").read_text())
     assert [p["samples"] for p in record["points"]] == [0, 64, 96]   # the start, a milestone, the end
