@@ -540,6 +540,8 @@ def read_learner_runs(root: Path) -> dict[str, list[dict]]:
         marks = [float(x) for x in record["config"]["eval_samples"].split(",") if x.strip()]
         for p in record["points"]:  # which milestone of --eval-samples a point was scored at (None: not one)
             p["sample_mark"] = next((m for m in marks if p["samples"] - batch < m <= p["samples"]), None)
+            # points from before they recorded it: an explicit --compile (on) in the config
+            p.setdefault("compiled", record["config"].get("compile") in (True, "on"))
         arms.setdefault(arm, []).append(dict(seed=int(seed), key=record["key"], points=record["points"],
                                              log=read_log(d / "logs/train.csv")))
     return arms
@@ -575,7 +577,11 @@ def learner_table(arms: dict[str, list[dict]]) -> str:
         runs = sorted(runs, key=lambda r: r["seed"])
         last = [r["points"][-1] for r in runs]
         speed = np.concatenate([r["log"]["samples"][-1:] / r["log"]["cpu_seconds"][-1:] for r in runs])
-        rows.append([arm, flags[arm], " ".join(str(r["seed"]) for r in runs)]
+        # --compile is how a run ran, not what it is (not in the key): said beside the flags
+        compiled = [r["seed"] for r in runs if all(p.get("compiled") for p in r["points"])]
+        how = ("" if not compiled else "; compiled" if len(compiled) == len(runs)
+               else f"; compiled: seed{'s' if len(compiled) > 1 else ''} {' '.join(map(str, compiled))}")
+        rows.append([arm, flags[arm] + how, " ".join(str(r["seed"]) for r in runs)]
                     + [mean_if_all([win_at(r, samples=m) for r in runs]) for m in shared]
                     + [mean_if_all([win_at(r, minutes=m) for r in runs]) for m in minute_marks]
                     + [" / ".join(f"{100 * p['win_rate']:.1f}" for p in last),
