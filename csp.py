@@ -510,7 +510,7 @@ class LearnerConfig:
                             choices=["auto", *ppo.PRECISIONS])
     compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
                                   "compiler is at hand); 1.5x the samples per CPU second in bf16 with AMX, its "
-                                  "minute of compiling counted", "run", choices=list(ppo.COMPILE_CHOICES))
+                                  "half minute of compiling counted", "run", choices=list(ppo.COMPILE_CHOICES))
     progress: bool = option(True, "show a progress bar", "run")
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)

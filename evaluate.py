@@ -140,9 +140,8 @@ class GeneralsConfig(StageFlags):
                             choices=["auto", *ppo.PRECISIONS])
     compile: str = option("auto", "torch.compile the networks' passes in PPO training: on, off, or auto (on where "
                                   "a compiler is at hand, off with --quick); 1.5-2.3x the samples per second in "
-                                  "bf16 on a CPU with AMX, 1.3x in fp32, a minute of compiling per policy. How a "
-                                  "command runs, "
-                                  "like --precision: not part of a stage's key", "run",
+                                  "bf16 on a CPU with AMX, 1.3x in fp32, about half a minute of compiling per "
+                                  "policy. How a command runs, like --precision: not part of a stage's key", "run",
                           choices=list(ppo.COMPILE_CHOICES))
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1)
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1)

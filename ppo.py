@@ -919,10 +919,11 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
 
     # the compiled module shares net's parameters (the optimizer, the EMA and checkpoints see net); it
     # compiles once per batch shape (rollout step, minibatch), static shapes being the faster code
-    model = torch.compile(net, dynamic=False) if cfg.compile else net
-    if cfg.compile:  # compile within the command's thread budget (and its CPU time), not a pool of workers
-        import torch._inductor.config as inductor_config
+    model = net
+    if cfg.compile:
+        import torch._inductor.config as inductor_config  # compile in the command's own threads (and CPU time)
         inductor_config.compile_threads = min(inductor_config.compile_threads or 1, torch.get_num_threads())
+        model = torch.compile(net, dynamic=False)
     history = []
     progress_bar = tqdm(range(start_iteration + 1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
     for iteration in progress_bar:
