@@ -226,18 +226,9 @@ class FloBot:
         cset = set(_to_list(cities))
         self.cities = cset
         me = self.me
-        own = []
-        enemy = []
-        walk = []
-        for i, t in enumerate(terrain):
-            if t >= 0:
-                if t == me:
-                    own.append(i)
-                else:
-                    enemy.append(i)
-                walk.append(True)
-            else:
-                walk.append(t != -2 and t != -4)
+        own = [i for i, t in enumerate(terrain) if t == me]
+        enemy = [i for i, t in enumerate(terrain) if t >= 0 and t != me]
+        walk = [t != -2 and t != -4 for t in terrain]  # owned, empty or fog; not a (fogged) obstacle
         for c in cset:
             if 0 <= c < size:
                 walk[c] = False
@@ -735,7 +726,8 @@ class FloBotAgent(ScriptedAgent):
        previous call, a fresh ``FloBot`` (and an empty server queue) replaces the old one.
        ``reset(env_indices)`` does the same explicitly (use it after ``set_state``).
     2. if ``tick >= 1`` (spec A5) and the player's own general is still visible (i.e. it is
-       alive), ``update(tick, **env.api_view(e, seat))`` runs on the view of ``S_tick`` and
+       alive), ``update`` runs on ``env.api_view(e, seat)``, the view of ``S_tick`` (from one
+       batched ``env.api_views`` call per seat column), and
        its emitted moves are appended to the seat's FIFO queue (``agent.queues[e][j]``).
     3. like the server (rules §4.4), queued moves are popped until one is valid on the
        current board (own start tile, army >= 2, orthogonal on-board neighbour, not a
@@ -776,6 +768,7 @@ class FloBotAgent(ScriptedAgent):
         pass_a = generals_env.pass_action(H, W)
         out = np.full((self.n_envs, self.k), pass_a, dtype=np.int64)
         ticks = np.asarray(env.tick)
+        views = [None] * self.k  # per seat column, every game's bot-API view in one kernel call, when needed
         for e in range(self.n_envs):
             if active is not None and not active[e]:
                 self.last_emitted[e] = [[] for _ in range(self.k)]
@@ -792,11 +785,13 @@ class FloBotAgent(ScriptedAgent):
                     bot = self.bots[e][j] = FloBot(p, W, H)
                 q = self.queues[e][j]
                 if t >= 1:
-                    v = env.api_view(e, p)
-                    gens = v["generals"]
-                    if p < len(gens) and gens[p] != -1:
+                    if views[j] is None:
+                        views[j] = env.api_views(self.seat_array[:, j])
+                    v = views[j]
+                    if v["generals"][e, p] != -1:
                         t0 = perf()
-                        em = bot.update(t, v["armies"], v["terrain"], v["cities"], gens)
+                        em = bot.update(t, v["armies"][e].tolist(), v["terrain"][e].tolist(),
+                                        np.flatnonzero(v["city"][e]).tolist(), v["generals"][e].tolist())
                         self.update_time += perf() - t0
                         self.n_updates += 1
                         self.last_emitted[e][j] = em

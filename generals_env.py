@@ -351,6 +351,30 @@ def _visible_one(owner, player, H, W):
     return visible.astype(np.bool_)
 
 
+@numba.njit(cache=True)
+def _api_view_kernel(kind, owner, army, general, players, H, W, terrain, armies, city, generals):
+    """The bot-API view of seat players[e] in every game e (see GeneralsEnv.api_view), written into
+    terrain, armies (n, H*W) int64, city (n, H*W) bool (the visible cities) and generals (n, P)."""
+    N = H * W
+    own, row_visible, visible = np.empty((3, N), dtype=np.int16)
+    for e in range(owner.shape[0]):
+        _mark_visible(owner[e], players[e], H, W, own, row_visible, visible)
+        for i in range(N):
+            k = kind[e, i]
+            if visible[i]:
+                o = owner[e, i]
+                terrain[e, i] = o if o >= 0 else (-2 if k == MOUNTAIN else -1)
+                armies[e, i] = army[e, i]
+                city[e, i] = k == CITY
+            else:
+                terrain[e, i] = -4 if (k == MOUNTAIN or k == CITY) else -3
+                armies[e, i] = 0
+                city[e, i] = False
+        for q in range(general.shape[1]):
+            g = general[e, q]
+            generals[e, q] = g if g >= 0 and visible[g] else -1
+
+
 RULES = ("classic", "v15")  # move order: parity alternation (replay versions 5-14), or the move resolver
 
 
@@ -1092,16 +1116,27 @@ class GeneralsEnv:
         generals[q] = q's general tile when visible, else -1. Lists are row-major (i = row*W+col).
         """
         self._check_seat(env_index, player)
-        kind, owner, army = self._kind[env_index], self._owner[env_index], self._army[env_index]
-        visible = _visible_one(owner, player, self.height, self.width)
-        obstacle = (kind == MOUNTAIN) | (kind == CITY)
-        terrain = np.where(visible, np.where(owner >= 0, owner, np.where(kind == MOUNTAIN, -2, -1)),
-                           np.where(obstacle, -4, -3))
-        generals = [int(g) if g >= 0 and visible[g] else -1 for g in self._general[env_index]]
+        views = self.api_views(np.full(self.n_envs, player), games=[env_index])
         return dict(turn=int(self.tick[env_index]), width=self.width, height=self.height,
-                    armies=np.where(visible, army, 0).tolist(), terrain=terrain.tolist(),
-                    cities=np.flatnonzero(visible & (kind == CITY)).tolist(), generals=generals,
+                    armies=views["armies"][0].tolist(), terrain=views["terrain"][0].tolist(),
+                    cities=np.flatnonzero(views["city"][0]).tolist(), generals=views["generals"][0].tolist(),
                     scores=self.scores(env_index))
+
+    def api_views(self, players: np.ndarray, games=None) -> dict:
+        """Batched ``api_view`` of seat players[e] in each game e (or in the listed ``games`` only),
+        in one kernel call: terrain, armies (G, H*W) int64, city (G, H*W) bool (visible cities),
+        generals (G, n_players) int64, for the G games in order; no scores."""
+        players = np.asarray(players, dtype=np.int64)
+        if players.shape != (self.n_envs,) or players.min() < 0 or players.max() >= self.n_players:
+            raise ValueError(f"players must be ({self.n_envs},) seats in [0, {self.n_players}), got {players!r}")
+        games = np.arange(self.n_envs) if games is None else np.asarray(games, dtype=np.int64)
+        G, N = len(games), self.height * self.width
+        views = dict(terrain=np.empty((G, N), dtype=np.int64), armies=np.empty((G, N), dtype=np.int64),
+                     city=np.empty((G, N), dtype=np.bool_), generals=np.empty((G, self.n_players), dtype=np.int64))
+        _api_view_kernel(self._kind[games], self._owner[games], self._army[games], self._general[games],
+                         players[games], self.height, self.width, views["terrain"], views["armies"], views["city"],
+                         views["generals"])
+        return views
 
     def _check_seat(self, env_index, player):
         if not 0 <= env_index < self.n_envs:

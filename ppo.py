@@ -1281,6 +1281,8 @@ class BenchConfig:
     n_steps: int = field(default=32, metadata={"help": "steps per env per rollout"})
     iterations: int = field(default=4, metadata={"help": "timed PPO iterations (after one warm-up)"})
     channels: int = field(default=32, metadata={"help": "ConvPolicy width"})
+    n_head: int = field(default=1, metadata={"help": "ConvPolicy's head depth: conv layers of each head (the "
+                                                    "pipeline's clone has 2)"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
     seed: int = field(default=1, metadata={"help": "seed"})
     precision: str = field(default="both", metadata={"help": "fp32, bf16, or both in turn",
@@ -1351,7 +1353,7 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     device = torch.device(cfg.device)
     env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed, memory=cfg.memory)
     torch.manual_seed(cfg.seed)
-    model = ConvPolicy(env.n_channels, channels=cfg.channels, core=cfg.core).to(device)
+    model = ConvPolicy(env.n_channels, channels=cfg.channels, n_head=cfg.n_head, core=cfg.core).to(device)
     # the compiled module shares the model's parameters; the first call of each batch shape compiles
     net = torch.compile(model, dynamic=False) if cfg.compile else model
     ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
@@ -1424,7 +1426,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for precision in dict.fromkeys(chosen):
         result = bench(cfg, precision)
         print(f"{precision}{', compiled' if cfg.compile else ''}, {'memory' if cfg.memory else 'classic'} planes, "
-              f"core {cfg.core}: end to end "
+              f"width {cfg.channels}, head depth {cfg.n_head}, core {cfg.core}: end to end "
               f"{result['end_to_end_samples_per_s']:.0f} samples/s, network-only bound "
               f"{result['network_bound_samples_per_s']:.0f} samples/s, ratio {result['fraction_of_bound']:.0%} "
               f"(batch {result['batch']}, minibatch {result['minibatch']}, {result['device']}, "

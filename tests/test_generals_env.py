@@ -756,6 +756,48 @@ def test_api_view_encoding():
     assert [(s["total"], s["tiles"]) for s in view1["scores"]] == [(5, 2), (5, 2)]
 
 
+def _api_view_reference(env, e, p):
+    """The bot-API view of seat p in game e, in plain numpy from the state (the encoding above)."""
+    state = env.get_state()
+    kind, owner, army = (state[k][e].reshape(-1) for k in ("kind", "owner", "army"))
+    own = (owner == p).reshape(env.height, env.width)
+    padded = np.pad(own, 1)
+    visible = np.zeros_like(own)
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            visible |= padded[dr:dr + env.height, dc:dc + env.width]
+    visible = visible.reshape(-1)
+    terrain = np.where(visible, np.where(owner >= 0, owner, np.where(kind == MOUNTAIN, -2, -1)),
+                       np.where((kind == MOUNTAIN) | (kind == CITY), -4, -3))
+    generals = [int(np.flatnonzero((kind == GENERAL) & (owner == q))[0])
+                if ((kind == GENERAL) & (owner == q) & visible).any() else -1 for q in range(env.n_players)]
+    return terrain.tolist(), np.where(visible, army, 0).tolist(), np.flatnonzero(visible & (kind == CITY)).tolist(), generals
+
+
+def test_batched_api_views_match_a_numpy_reference_on_played_games():
+    env = GeneralsEnv(6, n_players=3, seed=5)
+    obs, info = env.reset()
+    mover = ge.RandomLegalMover(2)
+    for t in range(120):
+        obs, _, _, _, info = env.step(mover(info["action_mask"]))
+        if t % 30 != 29:
+            continue
+        for seat in range(3):
+            players = (np.arange(env.n_envs) + seat) % 3
+            views = env.api_views(players)
+            for e in range(env.n_envs):
+                expected = _api_view_reference(env, e, players[e])
+                got = (views["terrain"][e].tolist(), views["armies"][e].tolist(),
+                       np.flatnonzero(views["city"][e]).tolist(), views["generals"][e].tolist())
+                assert got == expected
+                single = env.api_view(e, int(players[e]))
+                assert (single["terrain"], single["armies"], single["cities"], single["generals"]) == expected
+    with pytest.raises(ValueError, match="players must be"):
+        env.api_views(np.zeros(5, dtype=int))
+    with pytest.raises(ValueError, match="players must be"):
+        env.api_views(np.full(6, 3))
+
+
 def _perturb_hidden(state, env_index, player, n_players, rng):
     """Change what `player` cannot see in game env_index, keeping public totals equal."""
     kind, owner, army = (state[k][env_index].copy() for k in ("kind", "owner", "army"))

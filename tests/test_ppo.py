@@ -464,3 +464,17 @@ def test_flops_per_sample_counts_every_layer_by_hand():
                     + 1 * 4                  # pass logit from 4 pooled features
                     + 4 * 8 + 1 * 4)         # value head: 8 pooled -> 4 -> 1
     assert ppo.flops_per_sample(net, torch.zeros(2, 5, H, W)) == expected
+
+
+def test_bench_times_the_network_it_is_asked_for():
+    """`ppo.py bench --channels/--n-head` time that network: its FLOPs per sample follow the width
+    and head depth (the counted forward pass of ConvPolicy), and the run reports its speeds."""
+    results = {(c, h): ppo.bench(ppo.BenchConfig(n_envs=2, n_steps=2, iterations=1, channels=c, n_head=h))
+               for c, h in ((16, 1), (32, 1), (32, 2))}
+    for (c, h), result in results.items():
+        net = ppo.ConvPolicy(18, channels=c, n_head=h)
+        epochs = ppo.PPOConfig().update_epochs
+        assert result["flops_per_sample"] == pytest.approx(
+            ppo.flops_per_sample(net, torch.zeros(8, 18, 12, 12)) * (1 + 3 * epochs))
+        assert result["end_to_end_samples_per_s"] > 0 and result["batch"] == 8
+    assert results[(16, 1)]["flops_per_sample"] < results[(32, 1)]["flops_per_sample"] < results[(32, 2)]["flops_per_sample"]
