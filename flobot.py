@@ -31,6 +31,7 @@ import sys
 import time
 from collections import deque
 
+import numba
 import numpy as np
 
 import generals_env
@@ -48,95 +49,125 @@ COLLECT_TURNS = 20
 
 EMPTY, MOUNTAIN_T, FOG, FOG_OBSTACLE, OFF_LIMITS = -1, -2, -3, -4, -5
 
-# priority key of a ucs node: g (== f up to the constant heuristic, §7.3) first, then
-# more armies first.  key = g * _ARMY_SPAN - armies, compared with a strict "<", is exactly
-# "f_a < f_b or (f_a == f_b and armies_a > armies_b)" for 0 <= armies < _ARMY_SPAN.
-_ARMY_SPAN = 1 << 40
-
-
 # --------------------------------------------------------------------------------------
-# the binary heap of code42day-binary-heap 2.2.0 (§7.4)
+# uniform-cost search (§7.3) on the binary heap of code42day-binary-heap 2.2.0 (§7.4), in numba
 # --------------------------------------------------------------------------------------
-# ``heap`` is a Python list whose slot 0 is unused; the items live in slots 1..n.
-# ``key[item]`` gives the item's priority; the item in slot i comes before the one in
-# slot j iff key[heap[i]] < key[heap[j]] (strict).  Swaps happen only on strict
-# comparisons.  This order differs from Python's heapq (which sifts a popped hole down to
-# a leaf and then back up), so ties come out differently; FloBot's path choices depend
-# on it.
+# ``heap`` is an int64 array whose slot 0 is unused; the n items (tiles) live in slots 1..n.
+# The tile in slot i comes before the one in slot j iff it is ``_before`` it (strict), and
+# swaps happen only on strict comparisons.  This order differs from Python's heapq (which
+# sifts a popped hole down to a leaf and then back up), so ties come out differently;
+# FloBot's path choices depend on it.  A tile's priority is its cost so far g (== f up to
+# the constant heuristic, §7.3), then more armies first.
 
-def heap_push(heap, key, x):
-    heap.append(x)
-    k = len(heap) - 1
-    kx = key[x]
+@numba.njit(cache=True)
+def _before(g, armies, a, b):
+    return g[a] < g[b] or (g[a] == g[b] and armies[a] > armies[b])
+
+
+@numba.njit(cache=True)
+def heap_push(heap, n, g, armies, x):
+    """Push tile x onto the n-item heap; -> n + 1."""
+    n += 1
+    heap[n] = x
+    k = n
     while k > 1:
         p = k >> 1
-        hp = heap[p]
-        if kx < key[hp]:
-            heap[k] = hp
+        if _before(g, armies, x, heap[p]):
+            heap[k] = heap[p]
             heap[p] = x
             k = p
         else:
             break
+    return n
 
 
-def _sift_down(heap, key, k):
-    n = len(heap) - 1
+@numba.njit(cache=True)
+def _sift_down(heap, n, g, armies, k):
     while True:
         m = k
-        l = k << 1
-        if l <= n and key[heap[l]] < key[heap[m]]:
-            m = l
-        r = l + 1
-        if r <= n and key[heap[r]] < key[heap[m]]:
-            m = r
+        left = k << 1
+        if left <= n and _before(g, armies, heap[left], heap[m]):
+            m = left
+        right = left + 1
+        if right <= n and _before(g, armies, heap[right], heap[m]):
+            m = right
         if m == k:
             return
         heap[k], heap[m] = heap[m], heap[k]
         k = m
 
 
-def heap_pop(heap, key):
-    """Pop the top item (None when empty)."""
-    n = len(heap) - 1
-    if n < 1:
-        return None
+@numba.njit(cache=True)
+def heap_pop(heap, n, g, armies):
+    """Pop the top of the n-item heap (n >= 1): the last item moves to the root and sifts
+    down. -> (top, n - 1)."""
     top = heap[1]
-    last = heap.pop()
     if n > 1:
-        heap[1] = last
-        _sift_down(heap, key, 1)
-    return top
+        heap[1] = heap[n]
+        _sift_down(heap, n - 1, g, armies, 1)
+    return top, n - 1
 
 
-def heap_rebuild(heap, key):
-    n = len(heap) - 1
-    for k in range((n + 1) // 2, 0, -1):
-        _sift_down(heap, key, k)
+@numba.njit(cache=True)
+def _ucs_kernel(start, is_end, neighbours, walk, cost, armies):
+    """The tile path [start, ..., end] to the first tile of ``is_end`` that the search pops, or
+    an empty array. neighbours (N, 4) int64 (up, right, down, left; -1 off the board), walk,
+    is_end (N,) bool, cost (N,) int64: the cost of entering a tile, armies (N,) int64."""
+    size = len(walk)
+    g = np.zeros(size, dtype=np.int64)
+    seen = np.zeros(size, dtype=np.bool_)
+    closed = np.zeros(size, dtype=np.bool_)
+    parent = np.full(size, -1, dtype=np.int64)
+    heap = np.empty(size + 2, dtype=np.int64)  # every tile is pushed at most once (seen), the start once
+    heap[1], n = start, 1
+    while n > 0:
+        u, n = heap_pop(heap, n, g, armies)
+        if is_end[u]:
+            length = 1
+            v = u
+            while v != start:
+                v = parent[v]
+                length += 1
+            path = np.empty(length, dtype=np.int64)
+            for i in range(length - 1, -1, -1):
+                path[i] = u
+                u = parent[u]
+            return path
+        closed[u] = True
+        for d in range(4):
+            v = neighbours[u, d]
+            if v < 0 or closed[v] or not walk[v]:
+                continue
+            g2 = g[u] + cost[v]
+            if not seen[v]:
+                seen[v] = True
+                parent[v] = u
+                g[v] = g2
+                n = heap_push(heap, n, g, armies, v)
+            elif g2 < g[v]:  # never fires with a constant heuristic (§7.3); then the heap is rebuilt
+                parent[v] = u
+                g[v] = g2
+                for k in range((n + 1) // 2, 0, -1):
+                    _sift_down(heap, n, g, armies, k)
+    return np.empty(0, dtype=np.int64)
 
 
-class BinaryHeap:
-    """Stand-alone wrapper of the heap functions (used by the tests).
-
-    ``key`` maps an item to a priority compared with ``<``; smaller comes first."""
-
-    def __init__(self, key):
-        self._key_fn = key
-        self._keys = {}
-        self._heap = [None]
-
-    def push(self, x):
-        self._keys[x] = self._key_fn(x)
-        heap_push(self._heap, self._keys, x)
-
-    def pop(self):
-        return heap_pop(self._heap, self._keys)
-
-    def __len__(self):
-        return len(self._heap) - 1
-
-    def items(self):
-        """The items in slot order 1..n."""
-        return list(self._heap[1:])
+@numba.njit(cache=True)
+def _best_values_kernel(depth, neighbours, walk, capture):
+    """V (N,) int64 after ``depth`` rounds of V[s] = max(V[s], max over walkable neighbours n
+    of capture[n] + V[n]): the value of best(s, depth) for every tile (§6.2)."""
+    values = np.zeros(len(walk), dtype=np.int64)
+    for _ in range(depth):
+        new = values.copy()
+        for s in range(len(walk)):
+            m = values[s]
+            for d in range(4):
+                n = neighbours[s, d]
+                if n >= 0 and walk[n] and capture[n] + values[n] > m:
+                    m = capture[n] + values[n]
+            new[s] = m
+        values = new
+    return values
 
 
 # --------------------------------------------------------------------------------------
@@ -190,6 +221,7 @@ class FloBot:
             on.append(tuple(nb))
         self._nbr_raw = raw
         self._nbr = on
+        self._nbr_table = np.array([[n if n in nb else -1 for n in r] for r, nb in zip(raw, on)], dtype=np.int64)
         self._edge_w = [min(i // W, H - 1 - i // W) * min(i % W, W - 1 - i % W)
                         for i in range(size)]
         # bot state (§4)
@@ -208,7 +240,7 @@ class FloBot:
         self.own_tiles = []
         self.enemy_tiles = []
         self._walk = [False] * size
-        self._cost = None
+        self._search = None  # the tick's arrays for the searches (_arrays)
         self._fogadj = None
         self._out = []
 
@@ -235,7 +267,7 @@ class FloBot:
         self.own_tiles = own
         self.enemy_tiles = enemy
         self._walk = walk
-        self._cost = None
+        self._search = None  # the tick's arrays for the searches (_arrays)
         self._fogadj = None
         # generals (step 3)
         self.enemy_general = -1
@@ -334,22 +366,17 @@ class FloBot:
         a = self.armies
         return [i for i in self.own_tiles if a[i] > 1]
 
-    def _costs(self):
-        c = self._cost
-        if c is None:
-            me = self.me
-            c = []
-            for t, a in zip(self.terrain, self.armies):
-                if t == me or t == -3:
-                    c.append(1)
-                elif t == -1:
-                    c.append(2)
-                elif t >= 0:
-                    c.append(1 + a)
-                else:
-                    c.append(1)  # not walkable; never used
-            self._cost = c
-        return c
+    def _arrays(self):
+        """The tick's view as the numba searches read it (cached until the next observe):
+        walk (N,) bool, armies (N,) int64, cost (N,) int64 of entering each tile (§7.3: 1 own
+        or fog, 2 empty, 1 + armies an enemy tile), capture (N,) int64 (capture_weight)."""
+        if self._search is None:
+            terrain, armies = np.array(self.terrain, dtype=np.int64), np.array(self.armies, dtype=np.int64)
+            cost = np.where((terrain == self.me) | (terrain == FOG), 1,
+                            np.where(terrain == EMPTY, 2, np.where(terrain >= 0, 1 + armies, 1)))
+            capture = ((terrain == EMPTY) | (terrain == FOG)).astype(np.int64)
+            self._search = np.array(self._walk, dtype=np.bool_), armies, cost, capture
+        return self._search
 
     # ---------------------------------------------------------------- searches (§7)
     def radius_bfs(self, start, radius):
@@ -413,65 +440,15 @@ class FloBot:
         size = self.size
         if start is None or not (0 <= start < size) or not ends:
             return []
-        endset = ends if isinstance(ends, (set, frozenset)) else set(ends)
-        nbr = self._nbr
-        walk = self._walk
-        cost = self._costs()
-        armies = self.armies
-        g = [0] * size
-        key = [0] * size
-        seen = [False] * size
-        closed = [False] * size
-        parent = [-1] * size
-        heap = [None, start]
-        span = _ARMY_SPAN
-        while len(heap) > 1:
-            u = heap_pop(heap, key)
-            if u in endset:
-                path = [u]
-                while u != start:
-                    u = parent[u]
-                    path.append(u)
-                path.reverse()
-                return path
-            closed[u] = True
-            gu = g[u]
-            for n in nbr[u]:
-                if closed[n] or not walk[n]:
-                    continue
-                g2 = gu + cost[n]
-                if not seen[n]:
-                    seen[n] = True
-                    parent[n] = u
-                    g[n] = g2
-                    key[n] = g2 * span - armies[n]
-                    heap_push(heap, key, n)
-                elif g2 < g[n]:  # never fires with a constant heuristic (§7.3)
-                    parent[n] = u
-                    g[n] = g2
-                    key[n] = g2 * span - armies[n]
-                    heap_rebuild(heap, key)
-        return []
+        is_end = np.zeros(size, dtype=np.bool_)
+        is_end[[e for e in ends if e is not None and 0 <= e < size]] = True
+        walk, armies, cost, _ = self._arrays()
+        return _ucs_kernel(start, is_end, self._nbr_table, walk, cost, armies).tolist()
 
     def best_values(self, depth):
         """Value table V[s] = best(s, depth).value for every tile s (memoised §6.2)."""
-        size = self.size
-        nbr = self._nbr
-        walk = self._walk
-        cw = [self.capture_weight(i) if walk[i] else 0 for i in range(size)]
-        wn = [tuple(n for n in nbr[i] if walk[n]) for i in range(size)]
-        V = [0] * size
-        for _ in range(depth):
-            NV = V[:]
-            for s in range(size):
-                m = V[s]
-                for n in wn[s]:
-                    v = cw[n] + V[n]
-                    if v > m:
-                        m = v
-                NV[s] = m
-            V = NV
-        return V
+        walk, _, _, capture = self._arrays()
+        return _best_values_kernel(depth, self._nbr_table, walk, capture).tolist()
 
     def best(self, s, d, _V=None):
         """best(s, d) of §6.2: (value, next tile). ``next`` is None when d == 0."""

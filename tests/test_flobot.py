@@ -14,7 +14,7 @@ import pytest
 
 import evaluate
 import flobot
-from flobot import FloBot, FloBotAgent, IdleAgent, RandomAgent, BinaryHeap
+from flobot import FloBot, FloBotAgent, IdleAgent, RandomAgent
 
 ge = pytest.importorskip("generals_env")
 
@@ -88,27 +88,54 @@ def test_walkable_and_fog_adjacency():
     assert bot.adjacent_to_fog(2) and bot.adjacent_to_fog(5) and not bot.adjacent_to_fog(0)
 
 
+class Heap:
+    """flobot's numba heap over tiles 0..len(g)-1, priorities g (then more armies first)."""
+
+    def __init__(self, g, armies=None):
+        self.g = np.asarray(g, dtype=np.int64)
+        self.armies = np.zeros(len(g), dtype=np.int64) if armies is None else np.asarray(armies, dtype=np.int64)
+        self.heap, self.n = np.zeros(len(g) + 2, dtype=np.int64), 0
+
+    def push(self, x):
+        self.n = flobot.heap_push(self.heap, self.n, self.g, self.armies, x)
+
+    def pop(self):
+        if self.n == 0:
+            return None
+        top, self.n = flobot.heap_pop(self.heap, self.n, self.g, self.armies)
+        return int(top)
+
+    def items(self):
+        return self.heap[1:self.n + 1].tolist()
+
+
 def test_heap_exact_behaviour_and_difference_from_heapq():
     # code42day-binary-heap: after popping a, the last item (c) moves to the root and
     # stays there on equal keys, so equal items come out a, c, b (heapq FIFO: a, b, c)
-    h = BinaryHeap(key=lambda x: 0)
-    for x in "abc":
+    a, b, c = 0, 1, 2
+    h = Heap([0, 0, 0])
+    for x in (a, b, c):
         h.push(x)
-    assert h.items() == ["a", "b", "c"]
-    assert [h.pop(), h.pop(), h.pop(), h.pop()] == ["a", "c", "b", None]
-    q, c = [], itertools.count()
-    for x in "abc":
-        heapq.heappush(q, (0, next(c), x))
-    assert [heapq.heappop(q)[2] for _ in range(3)] == ["a", "b", "c"]
+    assert h.items() == [a, b, c]
+    assert [h.pop(), h.pop(), h.pop(), h.pop()] == [a, c, b, None]
+    q, count = [], itertools.count()
+    for x in (a, b, c):
+        heapq.heappush(q, (0, next(count), x))
+    assert [heapq.heappop(q)[2] for _ in range(3)] == [a, b, c]
     # strict order on distinct keys; exact slot layout after pushes and a pop
-    keys = {"p": 5, "q": 3, "r": 4, "s": 1, "t": 3}
-    h = BinaryHeap(key=keys.get)
-    for x in "pqrst":
+    p, q_, r, s_, t = range(5)
+    h = Heap([5, 3, 4, 1, 3])
+    for x in (p, q_, r, s_, t):
         h.push(x)
-    assert h.items() == ["s", "q", "r", "p", "t"]
-    assert h.pop() == "s"
-    assert h.items() == ["t", "q", "r", "p"]   # t replaces the root; q is not < t
-    assert [h.pop() for _ in range(4)] == ["t", "q", "r", "p"]  # heapq: q before t
+    assert h.items() == [s_, q_, r, p, t]
+    assert h.pop() == s_
+    assert h.items() == [t, q_, r, p]   # t replaces the root; q is not before t
+    assert [h.pop() for _ in range(4)] == [t, q_, r, p]  # heapq: q before t
+    # equal cost: more armies first
+    h = Heap([2, 2, 2], armies=[1, 7, 3])
+    for x in range(3):
+        h.push(x)
+    assert [h.pop() for _ in range(3)] == [1, 2, 0]
 
 
 def test_ucs_tie_order_follows_ported_heap():
@@ -169,13 +196,81 @@ def test_best_memo_equals_exhaustive_recursion():
                 assert bot.best(s, d) == naive(s, d), (s, d)
 
 
+def _ucs_reference(bot, start, ends):
+    """§7.3 in plain Python on a list heap with the same sift rules (FloBot's search before it
+    moved to numba): g, then more armies first; the heap rebuilt on a cheaper path."""
+    def before(a, b):
+        return g[a] < g[b] or (g[a] == g[b] and armies[a] > armies[b])
+
+    def sift_down(k):
+        while True:
+            m, left = k, 2 * k
+            for child in (left, left + 1):
+                if child < len(heap) and before(heap[child], heap[m]):
+                    m = child
+            if m == k:
+                return
+            heap[k], heap[m] = heap[m], heap[k]
+            k = m
+    if start is None or not 0 <= start < bot.size or not ends:
+        return []
+    cost, armies = bot._arrays()[2].tolist(), bot.armies
+    g, parent, seen, closed, heap = {start: 0}, {}, set(), set(), [None, start]
+    while len(heap) > 1:
+        u, last = heap[1], heap.pop()
+        if len(heap) > 1:
+            heap[1] = last
+            sift_down(1)
+        if u in ends:
+            path = [u]
+            while path[-1] != start:
+                path.append(parent[path[-1]])
+            return path[::-1]
+        closed.add(u)
+        for n in bot._nbr[u]:
+            if n in closed or not bot.walkable(n):
+                continue
+            g2 = g[u] + cost[n]
+            if n not in seen:
+                seen.add(n)
+                parent[n], g[n] = u, g2
+                heap.append(n)
+                k = len(heap) - 1
+                while k > 1 and before(n, heap[k >> 1]):
+                    heap[k], heap[k >> 1] = heap[k >> 1], n
+                    k >>= 1
+            elif g2 < g[n]:
+                parent[n], g[n] = u, g2
+                for k in range((len(heap)) // 2, 0, -1):
+                    sift_down(k)
+    return []
+
+
+def test_ucs_equals_the_plain_python_search_on_random_views():
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(60):
+        H, W = (int(x) for x in rng.integers(2, 9, 2))
+        v = _random_view(rng, H, W)
+        v["armies"] = [a * int(rng.integers(1, 40)) for a in v["armies"]]  # large armies too
+        bot = FloBot(int(rng.integers(0, 2)), W, H)
+        bot.observe(60, v["armies"], v["terrain"], v["cities"], v["generals"])
+        for _ in range(8):
+            start = int(rng.integers(0, H * W))
+            ends = set(rng.integers(0, H * W, int(rng.integers(1, 4))).tolist())
+            path = bot.ucs(start, ends)
+            assert path == _ucs_reference(bot, start, ends)
+            checked += bool(path)
+    assert checked > 100  # most searches find a path
+
+
 def test_ucs_cost_is_optimal():
     rng = np.random.default_rng(1)
     for _ in range(20):
         v = _random_view(rng, 6, 6)
         bot = FloBot(0, 6, 6)
         bot.observe(60, v["armies"], v["terrain"], v["cities"], v["generals"])
-        cost = bot._costs()
+        cost = bot._arrays()[2]
         start, goal = (int(x) for x in rng.integers(0, 36, 2))
         # reference Dijkstra on entry costs
         dist = {start: 0}
