@@ -128,9 +128,9 @@ class GeneralsConfig(StageFlags):
                                    "its states, the clone is fitted on everything so far", "training", minimum=0)
     dagger_games: int = option(100, "games the clone plays per DAgger round", "training", minimum=1)
     dagger_epochs: int = option(2, "cloning epochs per DAgger round", "training", minimum=1)
-    bc_value_coef: float = option(0.0, "weight of fitting the value head to FloBot's returns in BC, under the reward "
-                                       "PPO trains on (the paper's, with --shaping) (0: policy only)",
-                                  "training")
+    bc_value_coef: float = option(0.5, "weight of fitting the value head to FloBot's returns in BC, under the reward "
+                                       "PPO trains on (the paper's, with --shaping) (0: policy only; the runs "
+                                       "committed before it was measured to help PPO: 0)", "training")
     observation: str = option("memory", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
                                          "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
                               choices=["classic", "memory"])
