@@ -15,7 +15,9 @@ This script plays no game and runs no network: it reads the run directory's ``re
   against FloBot, the FloBot budget curve when ``evaluate.py curve`` measured it, and each
   stage's training time), ``tsne.png``, ``learning_curves.png`` and ``flobot_budget.png``;
 - an ablation directory: ``tables.md`` (one row per arm, mean +- sd over its seeds) and, for
-  PPO ablations, ``curves.png`` (csp_1's training curves, the seeds' range shaded).
+  PPO ablations, ``curves.png`` (csp_1's training curves, the seeds' range shaded); for the
+  learner benchmark, ``curves.png`` (win rate against samples and CPU minutes) and ``levers.png``
+  (every arm scored at 1M samples, seed by seed).
 
 Sub-policies are named as their files everywhere: RPS tables number them 1..n as the paper
 does (sub-policy k = ``csp_{k-1}.pt``), generals tables and figures call them ``csp_i``.
@@ -619,19 +621,46 @@ def plot_learner(path: Path, arms: dict[str, list[dict]]) -> None:
     save_figure(fig, path, dpi=110)
 
 
+def plot_levers(path: Path, arms: dict[str, list[dict]], samples: int = 1_000_000,
+                reference: str = "e1mb8_anneal") -> bool:
+    """Every arm whose seeds were all scored at ``samples``: each seed's win rate against FloBot
+    (dots) and their mean (a bar), sorted by the mean, with the ``reference`` arm's mean as a line.
+    -> False, writing nothing, when no arm was scored there."""
+    scored = {arm: [win_at(r, samples=samples) for r in runs] for arm, runs in arms.items()}
+    scored = sorted(((arm, [100 * w for w in wins]) for arm, wins in scored.items() if None not in wins),
+                    key=lambda item: np.mean(item[1]))
+    if not scored:
+        return False
+    fig, ax = plt.subplots(figsize=(8, 0.32 * len(scored) + 1.4))
+    for row, (arm, wins) in enumerate(scored):
+        ax.plot(wins, [row] * len(wins), "o", color="tab:blue", alpha=0.6, markersize=4)
+        ax.plot([np.mean(wins)], [row], "|", color="black", markersize=12, markeredgewidth=2)
+        if arm == reference:
+            ax.axvline(np.mean(wins), color="grey", linestyle=":", linewidth=1)
+    ax.set_yticks(range(len(scored)), [f"{arm} ({len(wins)})" for arm, wins in scored], fontsize=7)
+    ax.set_xlabel(f"wins against FloBot after {samples / 1e6:g}M samples, % (unseen maps; dots: seeds, bar: mean)")
+    ax.grid(axis="x", alpha=0.3)
+    ax.set_title(f"The learner benchmark's arms at {samples / 1e6:g}M samples (dotted: {reference})", fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return True
+
+
 def run_ablation(root: Path) -> None:
     before = evaluate.snapshot(root)
     learner_arms = read_learner_runs(root)
     if learner_arms:
         text = "\n\n".join([
             "### The learner benchmark: PPO trained directly against FloBot (a diagnostic, not a paper result)",
-            "Each run: `csp.py learn --run-dir DIR/<arm>_s<k> --ppo-seed k` from the same clone; wins against FloBot "
+            "Each run: `csp.py learn --run-dir DIR/<arm>_s<k> --ppo-seed k` from the clone of its `--start` (the "
+            "flags name any other than the default); wins against FloBot "
             "in % over the same evaluation maps (never used in training) for every run, seats alternated; "
             "mean +- sd over seeds; CPU minutes of training alone.", learner_table(learner_arms)]) + "\n"
         plot_learner(root / "curves.png", learner_arms)
+        levers = ["levers.png"] if plot_levers(root / "levers.png", learner_arms) else []
         ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
         print(text)
-        print(evaluate.report(root, ["tables.md", "curves.png"], before))
+        print(evaluate.report(root, ["tables.md", "curves.png", *levers], before))
         return
     arms = read_ablation(root)
     ppo_arms = {a: runs for a, runs in arms.items() if all("generation" in r for r in runs)}

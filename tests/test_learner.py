@@ -239,6 +239,13 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert csp.main(stop_flags + ["--samples", "320", "--stop-samples", "64"]) == 0
     history = ppo.load_plain(stopped / "state.pt", "learner state")["history"]
     assert [r["samples"] for r in history] == [32, 64] and np.isclose(history[1]["lr"], 3e-4 * (1 - 1 / 10))
+    import plots  # the arms tabulated: one row each, seeds and milestones, the curves; levers where scored
+    assert plots.main(["ablation", str(tmp_path)]) == 0
+    table = (tmp_path / "tables.md").read_text()
+    assert all(f"| {arm} |" in table for arm in ("arm", "norm", "stop")) and (tmp_path / "curves.png").is_file()
+    assert not (tmp_path / "levers.png").exists()   # no arm reached 1M samples
+    arms = plots.read_learner_runs(tmp_path)
+    assert plots.plot_levers(tmp_path / "levers.png", arms, samples=64) and (tmp_path / "levers.png").is_file()
     (run / "state.pt").write_bytes(b"not a checkpoint")
     assert csp.main(flags + ["--samples", "192"]) == 1
     assert "learner state" in capsys.readouterr().err
