@@ -129,8 +129,8 @@ class GeneralsConfig(StageFlags):
     dagger_games: int = option(100, "games the clone plays per DAgger round", "training", minimum=1)
     dagger_epochs: int = option(2, "cloning epochs per DAgger round", "training", minimum=1)
     bc_value_coef: float = option(0.5, "weight of fitting the value head to FloBot's returns in BC, under the reward "
-                                       "PPO trains on (the paper's, with --shaping) (0: policy only; the runs "
-                                       "committed before it was measured to help PPO: 0)", "training")
+                                       "PPO trains on (the paper's, with --shaping) (0: policy only, as in the runs "
+                                       "committed before this default)", "training")
     observation: str = option("memory", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
                                          "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
                               choices=["classic", "memory"])

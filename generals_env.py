@@ -1116,25 +1116,27 @@ class GeneralsEnv:
         generals[q] = q's general tile when visible, else -1. Lists are row-major (i = row*W+col).
         """
         self._check_seat(env_index, player)
-        views = self.api_views(np.full(self.n_envs, player), games=[env_index])
+        views = self.api_views([player], games=[env_index])
         return dict(turn=int(self.tick[env_index]), width=self.width, height=self.height,
                     armies=views["armies"][0].tolist(), terrain=views["terrain"][0].tolist(),
                     cities=np.flatnonzero(views["city"][0]).tolist(), generals=views["generals"][0].tolist(),
                     scores=self.scores(env_index))
 
-    def api_views(self, players: np.ndarray, games=None) -> dict:
-        """Batched ``api_view`` of seat players[e] in each game e (or in the listed ``games`` only),
-        in one kernel call: terrain, armies (G, H*W) int64, city (G, H*W) bool (visible cities),
-        generals (G, n_players) int64, for the G games in order; no scores."""
+    def api_views(self, players, games=None) -> dict:
+        """Batched ``api_view``: seat players[i] of game games[i] (default: every game in order), in
+        one kernel call -> terrain, armies (G, H*W) int64, city (G, H*W) bool (the visible cities),
+        generals (G, n_players) int64 for those G games; no scores."""
+        state = (self._kind, self._owner, self._army, self._general)
+        if games is not None:
+            games = np.asarray(games, dtype=np.int64)
+            state = tuple(a[games] for a in state)
+        G, N = len(state[0]), self.height * self.width
         players = np.asarray(players, dtype=np.int64)
-        if players.shape != (self.n_envs,) or players.min() < 0 or players.max() >= self.n_players:
-            raise ValueError(f"players must be ({self.n_envs},) seats in [0, {self.n_players}), got {players!r}")
-        games = np.arange(self.n_envs) if games is None else np.asarray(games, dtype=np.int64)
-        G, N = len(games), self.height * self.width
+        if players.shape != (G,) or players.min() < 0 or players.max() >= self.n_players:
+            raise ValueError(f"players must be ({G},) seats in [0, {self.n_players}), got {players!r}")
         views = dict(terrain=np.empty((G, N), dtype=np.int64), armies=np.empty((G, N), dtype=np.int64),
                      city=np.empty((G, N), dtype=np.bool_), generals=np.empty((G, self.n_players), dtype=np.int64))
-        _api_view_kernel(self._kind[games], self._owner[games], self._army[games], self._general[games],
-                         players[games], self.height, self.width, views["terrain"], views["armies"], views["city"],
+        _api_view_kernel(*state, players, self.height, self.width, views["terrain"], views["armies"], views["city"],
                          views["generals"])
         return views
 
