@@ -26,9 +26,11 @@ behind Tables 2-5.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -39,6 +41,11 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 from tqdm import tqdm
+
+try:
+    import fcntl
+except ImportError:  # no advisory locks (Windows): there, run one command per run directory at a time
+    fcntl = None
 
 import flobot
 import generals_env
@@ -185,6 +192,9 @@ class GeneralsConfig(StageFlags):
     until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "
                                "csp_1: csp_0 and one generation against it, a PPO ablation)", "run",
                         choices=["bc", "csp_1", "csp", "heldout", "table3", "all"])
+    only: str = option("", "csp.py: build the warm start (or reuse it), then only these sections, comma-separated "
+                           "(csp, heldout, table3, selfplay, tsne; table3 and tsne need the whole chain): two "
+                           "commands on one run directory may build different sections side by side", "run")
     eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation", minimum=2)
     hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation", minimum=2)
     probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures", minimum=2)
@@ -205,7 +215,7 @@ CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
 # Flags that say how and where a command runs, or how many games an evaluation plays (a smaller
 # evaluation never replaces a larger one), not what the run is: never compared with the manifest.
 RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "precision", "compile", "eval_only",
-                  "until", "eval_games", "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
+                  "until", "only", "eval_games", "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
 
 
 def flag(name: str) -> str:
@@ -299,6 +309,10 @@ class Run:
     it, whichever command retrained it. Evaluations live in ``evaluations.json`` with the
     digests of the agents, the seed and the game settings; a stored evaluation with at least as
     many games is reused, and a smaller one never replaces it.
+
+    Two commands may work on one run side by side when they build different stages (``csp.py
+    --only``): each reads the shared files again before it checks a stage and rewrites them under
+    a lock on the directory, keeping the other's records (``locked``, ``refresh``).
     """
 
     def __init__(self, cfg, game: str):
@@ -313,8 +327,8 @@ class Run:
                 raise ValueError(f"{self.dir} holds a {self.manifest.get('game')!r} run, not {game!r}; "
                                  f"choose another --run-dir")
         self.manifest["config"] = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
-        self.evaluations = (read_json(self.evaluations_path, "evaluations file")
-                            if self.evaluations_path.exists() else {})
+        self.evaluations = self.stored_evaluations()
+        self.own_stages, self.own_members = set(), set()  # what this command wrote: kept when the disk is merged in
         self.before = snapshot(self.dir)  # what the files were when the command began, for report()
 
     @classmethod
@@ -361,6 +375,31 @@ class Run:
             return None
         return {n: ppo.file_digest(self.path(n)) for n in names}
 
+    @contextlib.contextmanager
+    def locked(self):
+        """Hold an exclusive lock on the run directory (flock on the folder itself) while the shared
+        files are read and rewritten, so that two commands on one run never lose each other's records."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if fcntl is None:
+            yield
+            return
+        fd = os.open(self.dir, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing releases the lock
+
+    def refresh(self) -> None:
+        """Merge the manifest on disk into this one (call under ``locked``): the stages and members this
+        command wrote keep its records, every other one takes the disk's, which another command
+        working on the same run may have added since this one began."""
+        if not self.manifest_path.exists():
+            return
+        disk = read_json(self.manifest_path, "run manifest")
+        for part, own in (("stages", self.own_stages), ("members", self.own_members)):
+            self.manifest[part] = {**disk.get(part, {}), **{n: self.manifest[part][n] for n in own}}
+
     def stage(self, name: str, key: dict, inputs: Sequence[str], build: Callable[[], dict],
               at_least: str | None = None) -> dict:
         """Run ``build`` unless stage ``name`` is up to date; return its record.
@@ -369,6 +408,8 @@ class Run:
         samples, metrics: plain data kept in the record). ``at_least``: a key field (a number of
         games) for which a record with a larger value is up to date too, so that a smaller
         measurement never replaces a larger one."""
+        with self.locked():
+            self.refresh()
         record = self.manifest["stages"].get(name)
 
         def same_key(stored: dict) -> bool:
@@ -393,20 +434,26 @@ class Run:
         if getattr(self.cfg, "compile", "off") == "on":
             record["compiled"] = True
         self.manifest["stages"][name] = record
+        self.own_stages.add(name)
         self.save()
         return record
 
     def set_members(self, **members) -> None:
         self.manifest["members"].update(members)
+        self.own_members.update(members)
         self.save()
 
     def members(self, name: str, made_by: str):
+        with self.locked():
+            self.refresh()
         if name not in self.manifest["members"]:
             raise FileNotFoundError(f"{self.dir} has no {name.replace('_', ' ')} in its manifest; run {made_by} first")
         return self.manifest["members"][name]
 
     def save(self) -> None:
-        write_json(self.manifest_path, self.manifest)
+        with self.locked():
+            self.refresh()
+            write_json(self.manifest_path, self.manifest)
 
     # ---- results and evaluations
 
@@ -414,12 +461,16 @@ class Run:
         path = self.path("results.json")
         return read_json(path, "results file") if path.exists() else {}
 
-    def write_results(self, section: str, data) -> bool:
-        """Store ``data`` as results.json's ``section``; the file is rewritten only if a value moved by more
-        than RESULTS_TOLERANCE. True if written."""
-        results = self.results()
-        results[section] = data
-        return write_json(self.path("results.json"), results, RESULTS_TOLERANCE)
+    def write_results(self, section: str, data, merge: bool = False) -> bool:
+        """Store ``data`` as results.json's ``section`` (``merge``: update the section's keys, keeping the
+        others); the file is rewritten only if a value moved by more than RESULTS_TOLERANCE. True if written."""
+        with self.locked():
+            results = self.results()
+            results[section] = {**results.get(section, {}), **data} if merge else data
+            return write_json(self.path("results.json"), results, RESULTS_TOLERANCE)
+
+    def stored_evaluations(self) -> dict:
+        return read_json(self.evaluations_path, "evaluations file") if self.evaluations_path.exists() else {}
 
     def report(self, *names: str) -> str:
         """'wrote A; B unchanged in RUN_DIR': which files this command changed (see evaluate.report)."""
@@ -437,14 +488,17 @@ class Run:
                            for p in spec_files(spec)})
         settings = dict(a=a, b=b, inputs=inputs, seed=seed, max_ticks=self.cfg.max_ticks,
                         step_penalty=self.cfg.step_penalty)
+        self.evaluations = self.stored_evaluations()  # with what another command on this run may have added
         stored = self.evaluations.get(name)
         if stored is not None and {k: stored.get(k) for k in settings} == settings and stored["games"] >= games:
             return stored
         result = match(*resolved, games=games, seed=seed, max_ticks=self.cfg.max_ticks,
                        step_penalty=self.cfg.step_penalty, device=self.cfg.device,
                        progress=self.cfg.progress, desc=desc or name, precision=self.cfg.precision)
-        self.evaluations[name] = {**settings, **result, "precision": self.cfg.precision}
-        write_json(self.evaluations_path, self.evaluations)
+        with self.locked():
+            self.evaluations = self.stored_evaluations()
+            self.evaluations[name] = {**settings, **result, "precision": self.cfg.precision}
+            write_json(self.evaluations_path, self.evaluations)
         print(f"  {name}: {describe(result)}")
         return self.evaluations[name]
 

@@ -1162,9 +1162,12 @@ def file_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def remove_stale_temp_files(folder: str | Path) -> list[Path]:
-    """Delete the temp files that a killed atomic_write left in ``folder`` (and its subfolders)."""
-    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file()] if Path(folder).is_dir() else []
+def remove_stale_temp_files(folder: str | Path, older_than: float = 300.0) -> list[Path]:
+    """Delete the temp files that a killed atomic_write left in ``folder`` (and its subfolders): those
+    untouched for ``older_than`` seconds, so that another command's write in progress is left alone."""
+    now = time.time()
+    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file() and now - p.stat().st_mtime > older_than] \
+        if Path(folder).is_dir() else []
     for p in stale:
         p.unlink()
     return stale

@@ -285,6 +285,24 @@ def test_until_bc_stops_after_the_warm_start_and_its_evaluation(tmp_path):
     assert "| FloBot | 8 |" in (tmp_path / "tables.md").read_text()
 
 
+def test_only_builds_the_named_sections_and_keeps_the_others_results(quick_generals_run, tmp_path, capsys):
+    import shutil
+    for name in ("bc.pt", "manifest.json", "evaluations.json", "results.json"):
+        shutil.copy(quick_generals_run / name, tmp_path / name)
+    assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path), "--only", "selfplay"]) == 0
+    assert sorted(p.name for p in tmp_path.glob("*.pt")) == ["bc.pt", "selfplay_0.pt"] + [
+        f"selfplay_0_round{r}.pt" for r in range(4)]
+    results = json.loads((tmp_path / "results.json").read_text())["csp"]
+    assert results == json.loads((quick_generals_run / "results.json").read_text())["csp"]  # the chain's kept
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["members"]["selfplay"] == ["selfplay_0.pt"]
+    for flags, message in ((["--only", "selfplay,foo"], "--only takes a comma-separated list"),
+                           (["--only", "csp", "--until", "bc"], "give --only or --until, not both")):
+        capsys.readouterr()
+        assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path), *flags]) == 1
+        assert message in capsys.readouterr().err
+
+
 def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_generals_run, tmp_path, capsys):
     """--until csp_1 trains one generation; --seed-policy gives every arm the same csp_0; plots.py
     ablation makes one row per arm over its seeds."""

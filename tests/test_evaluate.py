@@ -136,6 +136,36 @@ def test_commands_say_what_they_reused_and_what_they_left_unchanged(tmp_path, ca
     assert again.report("results.json", "manifest.json") == f"results.json, manifest.json unchanged in {again.dir}"
 
 
+def _write_stages(run_dir: str, prefix: str, count: int) -> None:
+    run = evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": run_dir, "quick": True})
+    for i in range(count):
+        run.stage(f"{prefix}{i}", {"i": i}, [], lambda: dict(files=[], seconds=0.0))
+    run.set_members(**{prefix: [prefix]})
+    run.write_results(prefix, {"done": count}, merge=True)
+
+
+def test_two_commands_on_one_run_keep_each_others_records(tmp_path):
+    """Two processes build stages of one run at once: every record, member and result of both is kept."""
+    import multiprocessing
+    run_dir = str(tmp_path / "r")
+    evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": run_dir, "quick": True}).save()
+    context = multiprocessing.get_context("fork")
+    workers = [context.Process(target=_write_stages, args=(run_dir, prefix, 40)) for prefix in ("a", "b")]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join(60)
+    assert [w.exitcode for w in workers] == [0, 0]
+    manifest = json.loads((tmp_path / "r" / "manifest.json").read_text())
+    assert sorted(manifest["stages"]) == sorted(f"{p}{i}" for p in "ab" for i in range(40))
+    assert manifest["members"] == {"a": ["a"], "b": ["b"]}
+    assert json.loads((tmp_path / "r" / "results.json").read_text()) == {"a": {"done": 40}, "b": {"done": 40}}
+    # a command opened before the other's stages existed sees them as up to date, and does not rebuild them
+    late = evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": run_dir, "quick": True})
+    _write_stages(run_dir, "c", 1)
+    late.stage("c0", {"i": 0}, [], lambda: pytest.fail("a stage another command built must be reused"))
+
+
 def test_tsne_embedding_is_stored_and_reused_until_its_inputs_change(tmp_path, monkeypatch):
     import plots
     rng = np.random.default_rng(0)

@@ -3,6 +3,7 @@ import dataclasses
 import fractions
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -385,13 +386,15 @@ def test_check_device_names_the_problem():
             ppo.check_device("cuda")
 
 
-def test_stale_temp_files_are_removed(tmp_path):
+def test_stale_temp_files_are_removed_and_a_write_in_progress_is_not(tmp_path):
     (tmp_path / "logs").mkdir()
     for stale in (tmp_path / ".csp_1.pt.abc.tmp", tmp_path / "logs" / ".csp_1.csv.x.tmp"):
         stale.write_bytes(b"half")
+        os.utime(stale, (time.time() - 600, time.time() - 600))  # left by a command killed 10 minutes ago
+    (tmp_path / ".csp_2.pt.def.tmp").write_bytes(b"being written")  # another command's write, right now
     (tmp_path / "csp_1.pt").write_bytes(b"whole")
     assert len(ppo.remove_stale_temp_files(tmp_path)) == 2
-    assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == ["csp_1.pt"]
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == [".csp_2.pt.def.tmp", "csp_1.pt"]
 
 
 def test_bf16_autocast_keeps_the_networks_outputs_close_and_float32():
