@@ -2,6 +2,7 @@
 directories, manifests, flags, devices, interrupts."""
 import json
 import os
+import time
 from pathlib import Path
 
 import numba
@@ -163,6 +164,7 @@ def test_ctrl_c_is_one_line_and_a_rerun_resumes(tmp_path, capsys, monkeypatch):
     assert err.count("\n") == 1 and "interrupted" in err
     stamp = (tmp_path / "csp_1.pt").stat().st_mtime_ns
     (tmp_path / ".csp_2.pt.x1y2.tmp").write_bytes(b"a write that a SIGKILL cut short")
+    os.utime(tmp_path / ".csp_2.pt.x1y2.tmp", (time.time() - 600, time.time() - 600))  # ten minutes ago
     monkeypatch.setattr(csp, "train_rps_policy", real)
     assert csp.main(run) == 0
     assert (tmp_path / "csp_1.pt").stat().st_mtime_ns == stamp and (tmp_path / "selfplay_1.pt").is_file()
