@@ -168,12 +168,17 @@ def evaluate_table4(run: Run, hasp: list[str]) -> dict:
     """Every agent of Table 4 against every held-out agent and FloBot, on the same seeded maps."""
     cfg = run.cfg
     opponents = {**run.members("heldout", "python csp.py --game generals"), "FloBot": "flobot"}
-    agents = {f"HASP seed {k}": name for k, name in enumerate(hasp)}
-    agents["Random-Ens"] = "random-ens"
-    agents.update({f"Self-Play seed {k}": name
-                   for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))})
-    evaluations = {agent: {o: run.evaluate(f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
-                           for o, opponent in opponents.items()} for agent, spec in agents.items()}
+
+    def against_all(agents: dict) -> dict:
+        return {agent: {o: run.evaluate(f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
+                        for o, opponent in opponents.items()} for agent, spec in agents.items()}
+    agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)}, "Random-Ens": "random-ens"}
+    evaluations = against_all(agents)
+    # the self-play seeds last: another command may still be training them (csp.py --only selfplay)
+    selfplay = {f"Self-Play seed {k}": name
+                for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))}
+    evaluations.update(against_all(selfplay))
+    agents.update(selfplay)
     methods = {m: [a for a in agents if a.startswith(m)] for m in ("HASP", "Random-Ens", "Self-Play")}
     table5 = {o: np.mean([evaluations[a][o]["choices"] for a in methods["HASP"]], axis=0).tolist() for o in opponents}
     return dict(table4=evaluate.table4(evaluations, methods), table5=table5)
