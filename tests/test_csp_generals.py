@@ -301,6 +301,12 @@ def test_only_builds_the_named_sections_and_keeps_the_others_results(quick_gener
         capsys.readouterr()
         assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path), *flags]) == 1
         assert message in capsys.readouterr().err
+    # a run whose Table 3 is not built yet: plots.py names the section to build
+    results = json.loads((tmp_path / "results.json").read_text())
+    del results["csp"]["table3"]
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    assert plots.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 1
+    assert "has no table3 results; run python csp.py --game generals (or --only table3) first" in capsys.readouterr().err
 
 
 def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_generals_run, tmp_path, capsys):
