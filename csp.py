@@ -468,31 +468,23 @@ def tsne_data(run: Run) -> None:
               build)
 
 
-SECTIONS = ("csp", "heldout", "table3", "selfplay", "tsne")  # what --only may name; each needs only the warm start
-# and what its inputs' sections made (table3 and tsne: the whole chain)
-
-
 def run_generals(run: Run) -> None:
     """The stages in order. --until SECTION stops after it (bc: the warm start alone, for an ablation
-    of the clone); --only SECTIONS builds the warm start (or reuses it) and then just those, so that
-    two commands can build independent sections of one run side by side."""
+    of the clone); --only SECTIONS builds the warm start (or reuses it) and then just those
+    (evaluate.GENERALS_SECTIONS), so that two commands can build independent sections of one run side by side."""
     cfg = run.cfg
-    only = [s for s in cfg.only.split(",") if s] if cfg.only else []
-    if [s for s in only if s not in SECTIONS]:
-        raise ValueError(f"--only takes a comma-separated list of {', '.join(SECTIONS)}; got {cfg.only!r}")
-    if only and cfg.until != "all":
-        raise ValueError("give --only or --until, not both")
-    results = {}
-    for section, name, build in (("bc", "bc", warm_start), ("csp", "chain", counter_self_play),
-                                 ("heldout", "heldout_land", held_out_agents), ("table3", "table3", table3),
-                                 ("selfplay", None, self_play_baseline), ("tsne", None, tsne_data)):
-        if section == "bc" or not only or section in only:
-            result = build(run)
-            if name is not None:
-                results[name] = result
+    only = cfg.only.split(",") if cfg.only else list(evaluate.GENERALS_SECTIONS)
+    results = {"bc": warm_start(run)}
+    builds = {"csp": counter_self_play, "heldout": held_out_agents, "table3": table3, "selfplay": self_play_baseline,
+              "tsne": tsne_data}
+    for section, key in ({} if cfg.until == "bc" else evaluate.GENERALS_SECTIONS).items():
+        if section in only:
+            result = builds[section](run)
+            if key is not None:
+                results[key] = result
         if cfg.until == section or (section == "csp" and cfg.until == "csp_1"):
             break
-    run.write_results("csp", results, merge=bool(only))  # --only: the other sections' results stay
+    run.write_results("csp", results, merge=bool(cfg.only))  # --only: the other sections' results stay
     print(run.report("results.json", "evaluations.json", "manifest.json"))
 
 

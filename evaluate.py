@@ -98,6 +98,11 @@ class RPSConfig(StageFlags):
 LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4}
 
 
+# csp.py's sections after the warm start, in the order they run (--only names them), and the key
+# each fills in results.json's "csp" section (None: its stages' records are its results)
+GENERALS_SECTIONS = {"csp": "chain", "heldout": "heldout_land", "table3": "table3", "selfplay": None, "tsne": None}
+
+
 @dataclass
 class GeneralsConfig(StageFlags):
     """Every flag of the generals stages (csp.py, hasp.py, plots.py --game generals)."""
@@ -193,8 +198,8 @@ class GeneralsConfig(StageFlags):
                                "csp_1: csp_0 and one generation against it, a PPO ablation)", "run",
                         choices=["bc", "csp_1", "csp", "heldout", "table3", "all"])
     only: str = option("", "csp.py: build the warm start (or reuse it), then only these sections, comma-separated "
-                           "(csp, heldout, table3, selfplay, tsne; table3 and tsne need the whole chain): two "
-                           "commands on one run directory may build different sections side by side", "run")
+                           f"({', '.join(GENERALS_SECTIONS)}; table3 and tsne need the whole chain): two commands "
+                           "on one run directory may build different sections side by side", "run")
     eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation", minimum=2)
     hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation", minimum=2)
     probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures", minimum=2)
@@ -236,6 +241,11 @@ def validate(cfg) -> None:
                 raise ValueError(f"{flag(f.name)} must be {text} {limits[bound]}{why}, got {value}")
     if isinstance(cfg, GeneralsConfig) and cfg.probe_states < cfg.tsne_points:
         raise ValueError(f"--probe-states ({cfg.probe_states}) must be at least --tsne-points ({cfg.tsne_points})")
+    if isinstance(cfg, GeneralsConfig) and cfg.only:
+        if any(s not in GENERALS_SECTIONS for s in cfg.only.split(",")):
+            raise ValueError(f"--only takes a comma-separated list of {', '.join(GENERALS_SECTIONS)}; got {cfg.only!r}")
+        if cfg.until != "all":
+            raise ValueError("give --only or --until, not both")
     ppo.check_device(cfg.device)
 
 

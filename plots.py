@@ -387,11 +387,11 @@ def run_generals(run: Run) -> None:
         print(text)
         print(f"{run.report('tables.md')} (a warm-start run: no figures)")
         return
-    sections = {"chain": "csp", "heldout_land": "heldout", "table3": "table3"}  # results key: csp.py --only section
-    missing = [key for key in sections if key not in results["csp"]]
+    missing = {section: key for section, key in evaluate.GENERALS_SECTIONS.items()
+               if key is not None and key not in results["csp"]}
     if missing:
-        raise FileNotFoundError(f"{run.path('results.json')} has no {', '.join(missing)} results; run python csp.py "
-                                f"--game generals (or --only {','.join(sections[k] for k in missing)}) first")
+        raise FileNotFoundError(f"{run.path('results.json')} has no {', '.join(missing.values())} results; run python "
+                                f"csp.py --game generals (or --only {','.join(missing)}) first")
     if "hasp" not in results:
         raise FileNotFoundError(f"{run.path('results.json')} has no hasp results; run python hasp.py --game generals first")
     text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + phase1_tables(results["csp"])
