@@ -497,7 +497,7 @@ def run_generals(run: Run) -> None:
 
 LEARNER_PPO_FIELDS = ("n_steps", "update_epochs", "n_minibatches", "lr", "anneal_lr", "lr_warmup", "clip_coef",
                       "clip_vloss", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm", "critic_warmup",
-                      "kl_coef", "adv_keep", "ema_decay")
+                      "kl_coef", "adv_keep", "ema_decay", "value_lr_scale")
 # how the benchmark runs, how long and what it scores: may change when a run resumes
 LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "stop_samples",
                           "minutes", "eval_samples", "eval_minutes", "eval_games", "save_every")
@@ -559,6 +559,8 @@ class LearnerConfig:
                              above=0, maximum=1)
     ema_decay: float = option(0.0, "the saved and scored policy is an EMA of the weights, this decay per step "
                                    "(0: the weights themselves)", "ppo", minimum=0, maximum=0.9999)
+    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr", "ppo",
+                                   above=0)
     norm_returns: bool = option(False, "divide the training reward by a running std of the discounted return "
                                        "(return normalisation, ppo.ReturnScale)", "ppo")
 
@@ -576,8 +578,9 @@ def learner_key(cfg: LearnerConfig) -> dict:
     key["start_digest"] = ppo.file_digest(cfg.start)
     if not cfg.anneal_lr:
         key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
-    if not cfg.norm_returns:
-        key.pop("norm_returns")  # a later flag: runs made before it, without it, keep their key
+    for later, default in (("norm_returns", False), ("value_lr_scale", 1.0)):
+        if key[later] == default:
+            key.pop(later)  # a later flag: runs made before it, without it, keep their key
     return key
 
 

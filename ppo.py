@@ -571,6 +571,8 @@ class PPOConfig:
                                                         "linearly from 0 (0: none)"})
     adv_keep: float = field(default=1.0, metadata={"help": "share of each minibatch's samples, those with the "
                                                            "largest |advantage|, that the policy loss uses (1: all)"})
+    value_lr_scale: float = field(default=1.0, metadata={"help": "learning rate of the critic's own layers (value*, "
+                                                                "critic*) as a multiple of lr"})
     ema_decay: float = field(default=0.0, metadata={"help": "decay per optimizer step of an exponential moving "
                                                             "average of the weights, with train(ema_net=...) (0: off)"})
     precision: str = field(default="fp32", metadata={"help": "fp32, or bf16 autocast for the network passes",
@@ -867,6 +869,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     ``reference``: a frozen policy (e.g. the behavioural clone) that the loss keeps the learner
     near, ``cfg.kl_coef * KL(policy || reference)`` per sample, so fine-tuning does not unlearn
     what the reference knew; its log-probabilities are computed once per rollout step.
+    ``cfg.value_lr_scale``: the critic's own layers step at that multiple of the learning rate.
     ``cfg.critic_warmup``: in the first iterations only the critic's own layers learn (a cloned
     policy's critic starts knowing nothing, and advantages it has not fitted are noise that
     would move the policy away from the clone).
@@ -897,12 +900,19 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     net.to(device).train()
     if reference is not None:
         reference = reference.to(device).eval()
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+    value_only = {id(p) for p in value_parameters(net)}
+    if (cfg.critic_warmup or cfg.value_lr_scale != 1.0) and not value_only:
+        raise ValueError(f"critic_warmup and value_lr_scale need value-only layers (named value* or critic*) in "
+                         f"{type(net).__name__}")
+    # the critic's own layers get a parameter group of their own only when their step size differs,
+    # so the optimizer states saved by runs without one still load
+    groups, lr_scales = [list(net.parameters())], [1.0]
+    if cfg.value_lr_scale != 1.0:
+        groups = [[p for p in net.parameters() if id(p) not in value_only], value_parameters(net)]
+        lr_scales = [1.0, cfg.value_lr_scale]
+    optimizer = torch.optim.Adam([dict(params=g) for g in groups], lr=cfg.lr, eps=1e-5)
     if optimizer_state is not None:
         optimizer.load_state_dict(optimizer_state)
-    value_only = {id(p) for p in value_parameters(net)}
-    if cfg.critic_warmup and not value_only:
-        raise ValueError(f"critic_warmup needs value-only layers (named value* or critic*) in {type(net).__name__}")
 
     N = env.n_envs * len(seats)  # learner samples per step: env-major, seat-minor
     recurrent = memory_size(net) > 0
@@ -928,7 +938,9 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     progress_bar = tqdm(range(start_iteration + 1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
     for iteration in progress_bar:
         start = time.perf_counter()
-        optimizer.param_groups[0]["lr"] = lr = learning_rate(cfg, iteration)
+        lr = learning_rate(cfg, iteration)
+        for group, scale in zip(optimizer.param_groups, lr_scales):
+            group["lr"] = lr * scale
         scores, game_returns = collect_rollout(env, model, cfg, seats, opponents, reward_fn, reference, carry, buf)
         advantages, returns = rollout_advantages(model, cfg, seats, carry, buf)
         stats = update(model, optimizer, cfg, buf, advantages, returns, iteration <= cfg.critic_warmup, value_only,

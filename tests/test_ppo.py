@@ -137,6 +137,28 @@ def test_critic_warmup_fits_the_critic_and_leaves_the_policy_alone():
                   learner_seats=(0, 1), progress=False)
 
 
+def test_value_lr_scale_steps_the_critics_own_layers_at_that_multiple():
+    def first_step(scale):  # one update of one minibatch: Adam's first step is lr * g / (|g| + eps)
+        torch.manual_seed(0)
+        net = ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS)
+        start = {name: p.detach().clone() for name, p in net.named_parameters()}
+        rock = ppo.PolicyAgent(rps_env.TablePolicy.of(rps_env.scripted_table("rock_only")), 64, 1)
+        cfg = ppo.PPOConfig(seed=0, iterations=1, n_steps=2, update_epochs=1, n_minibatches=1, value_lr_scale=scale)
+        ppo.train(rps_env.RPSEnv(64), net, cfg, opponents=[rock], progress=False)
+        return {name: p.detach() - start[name] for name, p in net.named_parameters()}
+    base, triple = first_step(1.0), first_step(3.0)
+    for name in base:
+        assert base[name].abs().max() > 0, name
+        if name.startswith("critic"):
+            # to fp32 rounding of weights near 1 (the steps are about 1e-3)
+            torch.testing.assert_close(triple[name], 3.0 * base[name], rtol=0, atol=5e-7)
+        else:
+            assert torch.equal(triple[name], base[name]), name
+    with pytest.raises(ValueError, match="value-only layers"):
+        ppo.train(rps_env.RPSEnv(4), torch.nn.Linear(1, 1), ppo.PPOConfig(iterations=1, value_lr_scale=2.0),
+                  learner_seats=(0, 1), progress=False)
+
+
 def test_training_is_reproducible_and_logs_csv(tmp_path):
     def run():
         torch.manual_seed(3)
