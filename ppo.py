@@ -900,7 +900,8 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     net.to(device).train()
     if reference is not None:
         reference = reference.to(device).eval()
-    value_only = {id(p) for p in value_parameters(net)}
+    critic = value_parameters(net)
+    value_only = {id(p) for p in critic}
     if (cfg.critic_warmup or cfg.value_lr_scale != 1.0) and not value_only:
         raise ValueError(f"critic_warmup and value_lr_scale need value-only layers (named value* or critic*) in "
                          f"{type(net).__name__}")
@@ -908,7 +909,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     # so the optimizer states saved by runs without one still load
     groups, lr_scales = [list(net.parameters())], [1.0]
     if cfg.value_lr_scale != 1.0:
-        groups = [[p for p in net.parameters() if id(p) not in value_only], value_parameters(net)]
+        groups = [[p for p in net.parameters() if id(p) not in value_only], critic]
         lr_scales = [1.0, cfg.value_lr_scale]
     optimizer = torch.optim.Adam([dict(params=g) for g in groups], lr=cfg.lr, eps=1e-5)
     if optimizer_state is not None:

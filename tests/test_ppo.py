@@ -150,7 +150,7 @@ def test_value_lr_scale_steps_the_critics_own_layers_at_that_multiple():
     for name in base:
         assert base[name].abs().max() > 0, name
         if name.startswith("critic"):
-            # to fp32 rounding of weights near 1 (the steps are about 1e-3)
+            # to fp32 rounding of weights near 1 (the steps are about 2.5e-4 and 7.5e-4)
             torch.testing.assert_close(triple[name], 3.0 * base[name], rtol=0, atol=5e-7)
         else:
             assert torch.equal(triple[name], base[name]), name
