@@ -498,6 +498,8 @@ def run_generals(run: Run) -> None:
 LEARNER_PPO_FIELDS = ("n_steps", "update_epochs", "n_minibatches", "lr", "anneal_lr", "lr_warmup", "clip_coef",
                       "clip_vloss", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm", "critic_warmup",
                       "kl_coef", "adv_keep", "ema_decay", "value_lr_scale")
+# whom the learner trains against -> its seats (samples per game tick: one per learner seat)
+LEARNER_OPPONENTS = {"flobot": (0,), "self": (0, 1), "self-one-seat": (0,)}
 # how the benchmark runs, how long and what it scores: may change when a run resumes
 LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "stop_samples",
                           "minutes", "eval_samples", "eval_minutes", "eval_games", "save_every")
@@ -519,6 +521,11 @@ class LearnerConfig:
     progress: bool = option(True, "show a progress bar", "run")
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)
+    opponent: str = option("flobot", "whom PPO trains against: flobot (seat 0 against it), self (self-play, both "
+                                     "seats' trajectories as data) or self-one-seat (the same games, seat 1 "
+                                     "played by a copy of the policy refreshed every iteration, only seat 0's "
+                                     "trajectories as data); every score is against FloBot", "run",
+                           choices=list(LEARNER_OPPONENTS))
     samples: int = option(4_000_000, "training budget in samples (an annealed learning rate reaches 0 there)",
                           "budget", minimum=1)
     stop_samples: int = option(0, "stop training after this many samples, the learning rate's schedule still "
@@ -578,14 +585,19 @@ def learner_key(cfg: LearnerConfig) -> dict:
     key["start_digest"] = ppo.file_digest(cfg.start)
     if not cfg.anneal_lr:
         key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
-    for later, default in (("norm_returns", False), ("value_lr_scale", 1.0)):
+    for later, default in (("norm_returns", False), ("value_lr_scale", 1.0), ("opponent", "flobot")):
         if key[later] == default:
             key.pop(later)  # a later flag: runs made before it, without it, keep their key
     return key
 
 
+def learner_batch(cfg: LearnerConfig) -> int:
+    """Samples per PPO iteration: every learner seat of every game, each rollout step."""
+    return cfg.n_envs * cfg.n_steps * len(LEARNER_OPPONENTS[cfg.opponent])
+
+
 def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
-    batch = cfg.n_envs * cfg.n_steps
+    batch = learner_batch(cfg)
     return ppo.PPOConfig(seed=1000 + cfg.ppo_seed, device=cfg.device, iterations=-(-cfg.samples // batch),
                          target_kl=cfg.target_kl or None, precision=precision, compile=compiled,
                          **{k: getattr(cfg, k) for k in LEARNER_PPO_FIELDS})
@@ -645,10 +657,19 @@ class LearnerRun:
             if cfg.norm_returns:
                 self.reward_fn.load_state_dict(state["return_scale"])
             print(f"resuming {self.dir} at iteration {self.iteration} "
-                  f"({self.iteration * cfg.n_envs * cfg.n_steps:,} samples, {self.clock.cpu / 60:.1f} CPU minutes)")
+                  f"({self.iteration * learner_batch(cfg):,} samples, {self.clock.cpu / 60:.1f} CPU minutes)")
+        self.opponent_net = copy.deepcopy(self.net) if cfg.opponent == "self-one-seat" else None
         self.sample_marks = milestones(cfg.eval_samples, "--eval-samples")
         self.minute_marks = milestones(cfg.eval_minutes, "--eval-minutes")
         self.scored = {p["samples"] for p in self.record["points"]}
+
+    def opponents(self) -> list[ppo.Agent]:
+        """The agents in the seats the learner does not play (none in self-play)."""
+        if self.cfg.opponent == "flobot":
+            return [flobot.FloBotAgent(self.cfg.n_envs, 1)]
+        if self.cfg.opponent == "self-one-seat":
+            return [ppo.PolicyAgent(self.opponent_net, self.cfg.n_envs, 1, self.cfg.device, precision=self.precision)]
+        return []
 
     @property
     def policy(self) -> nn.Module:
@@ -690,7 +711,9 @@ class LearnerRun:
         self.iteration = row["iteration"]
         self.history.append(dict(row, train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu))
         ppo.write_csv(self.dir / "logs" / "train.csv", self.history)
-        batch = self.ppo_cfg.n_steps * self.cfg.n_envs
+        if self.opponent_net is not None:
+            self.opponent_net.load_state_dict(net.state_dict())  # seat 1 plays the latest policy
+        batch = learner_batch(self.cfg)
         passed = [m for m in self.sample_marks if row["samples"] - batch < m <= row["samples"]]
         minutes = [m for m in self.minute_marks if before < m * 60 <= self.clock.cpu]
         done = self.finished()
@@ -710,8 +733,9 @@ class LearnerRun:
             env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=self.ppo_cfg.seed, memory=True)
             reference = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
             self.clock.resume()
-            ppo.train(env, self.net, self.ppo_cfg, opponents=[flobot.FloBotAgent(cfg.n_envs, 1)],
-                      reward_fn=self.reward_fn, reference=reference, desc=f"learn {self.dir.name}", progress=cfg.progress,
+            ppo.train(env, self.net, self.ppo_cfg, learner_seats=LEARNER_OPPONENTS[cfg.opponent],
+                      opponents=self.opponents(), reward_fn=self.reward_fn, reference=reference,
+                      desc=f"learn {self.dir.name}", progress=cfg.progress,
                       start_iteration=self.iteration, optimizer_state=self.optimizer_state, ema_net=self.ema,
                       on_iteration=self.after_iteration)
         if self.history and self.history[-1]["samples"] not in self.scored:

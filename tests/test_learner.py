@@ -251,6 +251,31 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert "learner state" in capsys.readouterr().err
 
 
+def test_learner_bench_self_play_arms_train_on_their_seats_and_score_against_flobot(tmp_path):
+    """--opponent self: both seats' trajectories are data (2 samples per game tick); self-one-seat: the
+    same games with seat 1 played by a copy of the policy that follows it every iteration, 1 sample per
+    tick; both are scored against FloBot, and the arms' keys name their opponent."""
+    start = tmp_path / "start.pt"
+    ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
+    common = dict(start=str(start), n_envs=4, n_steps=8, max_ticks=30, eval_games=4, eval_samples="0",
+                  eval_minutes="", anneal_lr=False, progress=False, precision="fp32", compile="off", samples=128)
+    both = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "self_s0"), opponent="self", **common))
+    record = both.train()
+    assert [r["samples"] for r in both.history] == [64, 128]
+    assert [p["samples"] for p in record["points"]] == [0, 128] and record["key"]["opponent"] == "self"
+    assert all(p["games"] == 4 for p in record["points"])   # scored against FloBot
+    one = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "one_s0"), opponent="self-one-seat", **common))
+    one.train()
+    assert [r["samples"] for r in one.history] == [32, 64, 96, 128]
+    trained, copied = one.net.state_dict(), one.opponent_net.state_dict()
+    assert all(torch.equal(trained[k], copied[k]) for k in trained)   # seat 1 played the latest policy
+    assert not all(torch.equal(trained[k], v) for k, v in ppo.load_checkpoint(start)[0].state_dict().items())
+    flobot_arm = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "flobot_s0"), **common))
+    assert "opponent" not in flobot_arm.key   # the default keeps the key of runs made before the flag
+    with pytest.raises(SystemExit):
+        csp.main(["learn", "--opponent", "random"])
+
+
 def test_the_maskable_ppo_cross_check_trains_the_same_network_and_scores_it(tmp_path):
     pytest.importorskip("sb3_contrib", reason="the cross-check's own requirements: pip install -r bench/requirements.txt")
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
