@@ -544,6 +544,8 @@ class LearnerConfig:
     step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
     shaping: float = option(1.0, "weight of the potential-based shaping (evaluate.GeneralsReward; 0: off)", "game",
                             minimum=0)
+    shaping_terms: str = option("army,land,cities", "the potential's terms the shaping uses, comma-separated "
+                                                    "(evaluate.POTENTIAL_TERMS, each at its own weight)", "game")
     n_envs: int = option(32, "games per rollout step", "ppo", minimum=1)
     n_steps: int = option(64, "rollout steps per game", "ppo", minimum=1)
     update_epochs: int = option(2, "passes over each rollout", "ppo", minimum=1)
@@ -585,7 +587,8 @@ def learner_key(cfg: LearnerConfig) -> dict:
     key["start_digest"] = ppo.file_digest(cfg.start)
     if not cfg.anneal_lr:
         key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
-    for later, default in (("norm_returns", False), ("value_lr_scale", 1.0), ("opponent", "flobot")):
+    for later, default in (("norm_returns", False), ("value_lr_scale", 1.0), ("opponent", "flobot"),
+                           ("shaping_terms", "army,land,cities")):
         if key[later] == default:
             key.pop(later)  # a later flag: runs made before it, without it, keep their key
     return key
@@ -644,7 +647,8 @@ class LearnerRun:
         self.net = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0]
         self.ema = copy.deepcopy(self.net) if cfg.ema_decay else None
         self.ppo_cfg = learner_ppo_config(cfg, self.precision, self.compiled)
-        reward = evaluate.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma)
+        reward = evaluate.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma,
+                                         terms=cfg.shaping_terms)
         self.reward_fn = ppo.ReturnScale(reward, cfg.gamma) if cfg.norm_returns else reward
         self.history, self.optimizer_state, self.iteration, self.clock = [], None, 0, LearnerClock()
         if self.state_path.exists():

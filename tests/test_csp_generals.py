@@ -57,9 +57,17 @@ def test_potential_is_the_army_land_and_city_balance():
     army[0, 0], army[0, 1], army[3, 3] = 14, 2, 10                                       # and one neutral
     env.set_state(kind[None], owner[None], army[None], np.array([5]))
     phi = evaluate.potential(env)
-    expected = (0.3 * min(1.0, np.log(16 / 10) / np.log(1.6)) + 0.3 * min(1.0, np.log(2) / np.log(1.3))
-                + 0.4 * (1 - 0) / 2)
+    army_term, land_term, city_term = (0.3 * min(1.0, np.log(16 / 10) / np.log(1.6)),
+                                       0.3 * min(1.0, np.log(2) / np.log(1.3)), 0.4 * (1 - 0) / 2)
+    expected = army_term + land_term + city_term
     assert np.allclose(phi, [[expected, -expected]])
+    assert np.allclose(evaluate.potential(env, ["land"]), [[land_term, -land_term]])   # one term, its own weight
+    assert np.allclose(evaluate.potential(env, ("army", "cities")), [[army_term + city_term, -army_term - city_term]])
+    shaped = evaluate.GeneralsReward(0.0, shaping=1.0, gamma=0.9, terms="cities")   # the first step: gamma Phi - 0
+    no_end = np.zeros(1, bool)
+    assert np.allclose(shaped(env, np.zeros((1, 2), np.float32), no_end, no_end, {}), [[0.9 * city_term, -0.9 * city_term]])
+    with pytest.raises(ValueError, match="army, land, cities.*roads"):
+        evaluate.GeneralsReward(0.0, shaping=1.0, terms="land,roads")
     with pytest.raises(ValueError, match="1v1"):
         evaluate.potential(ge.GeneralsEnv(1, n_players=3, seed=0))
 

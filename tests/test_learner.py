@@ -251,7 +251,7 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert "learner state" in capsys.readouterr().err
 
 
-def test_learner_bench_self_play_arms_train_on_their_seats_and_score_against_flobot(tmp_path):
+def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     """--opponent self: both seats' trajectories are data (2 samples per game tick); self-one-seat: the
     same games with seat 1 played by a copy of the policy that follows it every iteration, 1 sample per
     tick; both are scored against FloBot, and the arms' keys name their opponent."""
@@ -271,9 +271,14 @@ def test_learner_bench_self_play_arms_train_on_their_seats_and_score_against_flo
     assert all(torch.equal(trained[k], copied[k]) for k in trained)   # seat 1 played the latest policy
     assert not all(torch.equal(trained[k], v) for k, v in ppo.load_checkpoint(start)[0].state_dict().items())
     flobot_arm = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "flobot_s0"), **common))
-    assert "opponent" not in flobot_arm.key   # the default keeps the key of runs made before the flag
+    assert "opponent" not in flobot_arm.key and "shaping_terms" not in flobot_arm.key  # the defaults keep the key
+    land = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "land_s0"), shaping_terms="land", **common))
+    assert land.key["shaping_terms"] == "land" and land.reward_fn.terms == ("land",)   # of runs made before the flags
     with pytest.raises(SystemExit):
         csp.main(["learn", "--opponent", "random"])
+    assert csp.main(["learn", "--run-dir", str(tmp_path / "roads_s0"), "--start", str(start), "--shaping-terms",
+                     "land,roads"]) == 1
+    assert "roads" in capsys.readouterr().err
 
 
 def test_the_maskable_ppo_cross_check_trains_the_same_network_and_scores_it(tmp_path):
