@@ -498,8 +498,9 @@ def run_generals(run: Run) -> None:
 LEARNER_PPO_FIELDS = ("n_steps", "update_epochs", "n_minibatches", "lr", "anneal_lr", "lr_warmup", "clip_coef",
                       "clip_vloss", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm", "critic_warmup",
                       "kl_coef", "adv_keep", "ema_decay", "value_lr_scale")
-# whom the learner trains against -> its seats (samples per game tick: one per learner seat)
-LEARNER_OPPONENTS = {"flobot": (0,), "self": (0, 1), "self-one-seat": (0,)}
+# the self-play opponents of the learner -> its seats (samples per game tick: one per learner seat);
+# any other --opponent is an agent spec of evaluate.py (flobot, a checkpoint, ...) in seat 1
+SELF_PLAY_SEATS = {"self": (0, 1), "self-one-seat": (0,)}
 # how the benchmark runs, how long and what it scores: may change when a run resumes
 LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "stop_samples",
                           "minutes", "eval_samples", "eval_minutes", "eval_games", "save_every")
@@ -521,11 +522,11 @@ class LearnerConfig:
     progress: bool = option(True, "show a progress bar", "run")
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)
-    opponent: str = option("flobot", "whom PPO trains against: flobot (seat 0 against it), self (self-play, both "
-                                     "seats' trajectories as data) or self-one-seat (the same games, seat 1 "
-                                     "played by a copy of the policy refreshed every iteration, only seat 0's "
-                                     "trajectories as data); every score is against FloBot", "run",
-                           choices=list(LEARNER_OPPONENTS))
+    opponent: str = option("flobot", "whom PPO trains against: an agent spec of evaluate.py in seat 1 (flobot, a "
+                                     "checkpoint, ...), self (self-play, both seats' trajectories as data) or "
+                                     "self-one-seat (the same games, seat 1 played by a copy of the policy "
+                                     "refreshed every iteration, only seat 0's trajectories as data)", "run")
+    eval_opponent: str = option("flobot", "the agent spec every milestone is scored against", "run")
     samples: int = option(4_000_000, "training budget in samples (an annealed learning rate reaches 0 there)",
                           "budget", minimum=1)
     stop_samples: int = option(0, "stop training after this many samples, the learning rate's schedule still "
@@ -588,15 +589,19 @@ def learner_key(cfg: LearnerConfig) -> dict:
     if not cfg.anneal_lr:
         key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
     for later, default in (("norm_returns", False), ("value_lr_scale", 1.0), ("opponent", "flobot"),
-                           ("shaping_terms", "army,land,cities")):
+                           ("eval_opponent", "flobot"), ("shaping_terms", "army,land,cities")):
         if key[later] == default:
             key.pop(later)  # a later flag: runs made before it, without it, keep their key
+    for name in ("opponent", "eval_opponent"):  # an opponent checkpoint is what it holds, not its path
+        spec = getattr(cfg, name).removeprefix("greedy:")
+        if Path(spec).is_file():
+            key[f"{name}_digest"] = ppo.file_digest(spec)
     return key
 
 
 def learner_batch(cfg: LearnerConfig) -> int:
     """Samples per PPO iteration: every learner seat of every game, each rollout step."""
-    return cfg.n_envs * cfg.n_steps * len(LEARNER_OPPONENTS[cfg.opponent])
+    return cfg.n_envs * cfg.n_steps * len(SELF_PLAY_SEATS.get(cfg.opponent, (0,)))
 
 
 def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
@@ -663,17 +668,24 @@ class LearnerRun:
             print(f"resuming {self.dir} at iteration {self.iteration} "
                   f"({self.iteration * learner_batch(cfg):,} samples, {self.clock.cpu / 60:.1f} CPU minutes)")
         self.opponent_net = copy.deepcopy(self.net) if cfg.opponent == "self-one-seat" else None
+        self.opponent_agents = self.opponents()   # a wrong --opponent or --eval-opponent fails here, not later
+        evaluate.agent_factory(cfg.eval_opponent, cfg.device, cfg.eval_seed, self.precision)
         self.sample_marks = milestones(cfg.eval_samples, "--eval-samples")
         self.minute_marks = milestones(cfg.eval_minutes, "--eval-minutes")
         self.scored = {p["samples"] for p in self.record["points"]}
 
     def opponents(self) -> list[ppo.Agent]:
         """The agents in the seats the learner does not play (none in self-play)."""
-        if self.cfg.opponent == "flobot":
-            return [flobot.FloBotAgent(self.cfg.n_envs, 1)]
-        if self.cfg.opponent == "self-one-seat":
-            return [ppo.PolicyAgent(self.opponent_net, self.cfg.n_envs, 1, self.cfg.device, precision=self.precision)]
-        return []
+        cfg = self.cfg
+        if cfg.opponent == "self":
+            return []
+        if cfg.opponent == "self-one-seat":
+            return [ppo.PolicyAgent(self.opponent_net, cfg.n_envs, 1, cfg.device, precision=self.precision)]
+        make = evaluate.agent_factory(cfg.opponent, cfg.device, self.ppo_cfg.seed, self.precision)
+        if make.channels not in (0, generals_env.N_MEMORY_CHANNELS):
+            raise ValueError(f"--opponent {cfg.opponent} reads {make.channels} planes; the learner's games give "
+                             f"the {generals_env.N_MEMORY_CHANNELS} memory planes")
+        return [make(cfg.n_envs, 1)]
 
     @property
     def policy(self) -> nn.Module:
@@ -686,11 +698,11 @@ class LearnerRun:
                                        or self.clock.cpu >= self.cfg.minutes * 60)
 
     def score(self, samples: int, minute_mark: float | None = None) -> None:
-        """Save the policy as policy_<samples>.pt and score it against FloBot on the evaluation maps."""
+        """Save the policy as policy_<samples>.pt and score it against --eval-opponent on the evaluation maps."""
         cfg, name = self.cfg, f"policy_{samples}.pt"
         ppo.save_checkpoint(self.dir / name, self.policy, dict(learner=self.key, samples=samples,
                                                                cpu_seconds=self.clock.cpu))
-        result = evaluate.match(str(self.dir / name), "flobot", cfg.eval_games, cfg.eval_seed, cfg.max_ticks,
+        result = evaluate.match(str(self.dir / name), cfg.eval_opponent, cfg.eval_games, cfg.eval_seed, cfg.max_ticks,
                                 cfg.step_penalty, cfg.device, precision=self.precision)
         self.record["points"] = sorted([p for p in self.record["points"] if p["samples"] != samples] + [dict(
             samples=samples, minute_mark=minute_mark, policy=name, train_seconds=self.clock.wall,
@@ -737,8 +749,8 @@ class LearnerRun:
             env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=self.ppo_cfg.seed, memory=True)
             reference = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
             self.clock.resume()
-            ppo.train(env, self.net, self.ppo_cfg, learner_seats=LEARNER_OPPONENTS[cfg.opponent],
-                      opponents=self.opponents(), reward_fn=self.reward_fn, reference=reference,
+            ppo.train(env, self.net, self.ppo_cfg, learner_seats=SELF_PLAY_SEATS.get(cfg.opponent, (0,)),
+                      opponents=self.opponent_agents, reward_fn=self.reward_fn, reference=reference,
                       desc=f"learn {self.dir.name}", progress=cfg.progress,
                       start_iteration=self.iteration, optimizer_state=self.optimizer_state, ema_net=self.ema,
                       on_iteration=self.after_iteration)
@@ -772,7 +784,7 @@ def learner_main(argv: list[str]) -> int:
         return 130
     final = record["final"]
     print(f"{cfg.run_dir}: {final['samples']:,} samples, {final['cpu_seconds'] / 60:.1f} CPU min, "
-          f"{final['wins']}/{final['games']} wins against FloBot ({final['win_rate']:.1%})")
+          f"{final['wins']}/{final['games']} wins against {cfg.eval_opponent} ({final['win_rate']:.1%})")
     return 0
 
 

@@ -536,7 +536,7 @@ def warm_start_ablation_table(arms: dict[str, list[dict]]) -> str:
 
 def read_learner_runs(root: Path) -> dict[str, list[dict]]:
     """The finished runs of ``csp.py learn`` under ``root``, by arm: each subdirectory ``<arm>_s<k>`` with a
-    learner.json (its scores against FloBot at the milestones, and its ``final`` point) and logs/train.csv."""
+    learner.json (its scores at the milestones, and its ``final`` point) and logs/train.csv."""
     arms: dict[str, list[dict]] = {}
     for d in sorted(p for p in root.iterdir() if (p / "learner.json").is_file()):
         arm, sep, seed = d.name.rpartition("_s")
@@ -554,8 +554,18 @@ def read_learner_runs(root: Path) -> dict[str, list[dict]]:
     return arms
 
 
+def scored_against(arms: dict[str, list[dict]]) -> str:
+    """Whom the runs were scored against (``--eval-opponent``): FloBot, a checkpoint's name, or each arm's own."""
+    specs = {r["key"].get("eval_opponent", "flobot") for runs in arms.values() for r in runs}
+    if len(specs) > 1:
+        return "each arm's --eval-opponent (its flags)"
+    spec = specs.pop()
+    return "FloBot" if spec == "flobot" else Path(spec.removeprefix("greedy:")).stem if spec.endswith(".pt") else spec
+
+
 def win_at(run: dict, samples: int | None = None, minutes: float | None = None) -> float | None:
-    """A run's win rate against FloBot at a milestone of --eval-samples, or of --eval-minutes (None: not reached)."""
+    """A run's win rate against its --eval-opponent at a milestone of --eval-samples, or of --eval-minutes
+    (None: not reached)."""
     for p in run["points"]:
         if (samples is not None and p["sample_mark"] == samples) or (minutes is not None and p["minute_mark"] == minutes):
             return p["win_rate"]
@@ -600,7 +610,7 @@ def learner_table(arms: dict[str, list[dict]]) -> str:
 
 
 def plot_learner(path: Path, arms: dict[str, list[dict]]) -> None:
-    """Win rate against FloBot at the scored points, against training samples and against training
+    """Win rate against the evaluation opponent (``scored_against``) at the scored points, against training samples and against training
     CPU minutes: each seed's points, the arm's mean over seeds where all of them were scored."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for arm, runs in arms.items():
@@ -615,12 +625,14 @@ def plot_learner(path: Path, arms: dict[str, list[dict]]) -> None:
     axes[0].set_xlabel("PPO training samples")
     axes[0].xaxis.set_major_formatter(EngFormatter())
     axes[1].set_xlabel("training CPU minutes (one process, evaluations excluded)")
+    against = scored_against(arms)
     for ax in axes:
-        ax.set_ylabel("wins against FloBot, % (unseen maps)")
-        ax.axhline(65, color="grey", linewidth=0.8, linestyle=":", label="the benchmark's goal: 65% within an hour")
+        ax.set_ylabel(f"wins against {against}, % (unseen maps)")
+        if against == "FloBot":
+            ax.axhline(65, color="grey", linewidth=0.8, linestyle=":", label="the benchmark's goal: 65% within an hour")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle("The learner benchmark: PPO from the FloBot clone trained against FloBot (a diagnostic; "
+    fig.suptitle(f"The learner benchmark: PPO from a checkpoint, scored against {against} (a diagnostic; "
                  "each line one seed)", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
@@ -628,8 +640,8 @@ def plot_learner(path: Path, arms: dict[str, list[dict]]) -> None:
 
 def plot_levers(path: Path, arms: dict[str, list[dict]], samples: int = 1_000_000,
                 reference: str = "e1mb8_anneal") -> bool:
-    """Every arm whose seeds were all scored at ``samples``: each seed's win rate against FloBot
-    (dots) and their mean (a bar), sorted by the mean, with the ``reference`` arm's mean as a line.
+    """Every arm whose seeds were all scored at ``samples``: each seed's win rate against the evaluation
+    opponent (dots) and their mean (a bar), sorted by the mean, with the ``reference`` arm's mean as a line.
     -> False, writing nothing, when no arm was scored there."""
     scored = {arm: [win_at(r, samples=samples) for r in runs] for arm, runs in arms.items()}
     scored = sorted(((arm, [100 * w for w in wins]) for arm, wins in scored.items() if None not in wins),
@@ -643,7 +655,8 @@ def plot_levers(path: Path, arms: dict[str, list[dict]], samples: int = 1_000_00
         if arm == reference:
             ax.axvline(np.mean(wins), color="grey", linestyle=":", linewidth=1)
     ax.set_yticks(range(len(scored)), [f"{arm} ({len(wins)})" for arm, wins in scored], fontsize=7)
-    ax.set_xlabel(f"wins against FloBot after {samples / 1e6:g}M samples, % (unseen maps; dots: seeds, bar: mean)")
+    ax.set_xlabel(f"wins against {scored_against(arms)} after {samples / 1e6:g}M samples, % (unseen maps; "
+                  "dots: seeds, bar: mean)")
     ax.grid(axis="x", alpha=0.3)
     ax.set_title(f"The learner benchmark's arms at {samples / 1e6:g}M samples (dotted: {reference})", fontsize=9)
     fig.tight_layout()
@@ -655,10 +668,12 @@ def run_ablation(root: Path) -> None:
     before = evaluate.snapshot(root)
     learner_arms = read_learner_runs(root)
     if learner_arms:
+        against = scored_against(learner_arms)
         text = "\n\n".join([
-            "### The learner benchmark: PPO trained directly against FloBot (a diagnostic, not a paper result)",
+            "### The learner benchmark: PPO from a checkpoint, trained against its `--opponent` (FloBot unless the "
+            "flags name another; a diagnostic, not a paper result)",
             "Each run: `csp.py learn --run-dir DIR/<arm>_s<k> --ppo-seed k` from the clone of its `--start` (the "
-            "flags name any other than the default); wins against FloBot "
+            f"flags name any other than the default); wins against {against} "
             "in % over the same evaluation maps (never used in training) for every run, seats alternated; "
             "mean +- sd over seeds; CPU minutes of training alone.", learner_table(learner_arms)]) + "\n"
         plot_learner(root / "curves.png", learner_arms)

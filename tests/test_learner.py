@@ -254,7 +254,8 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
 def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     """--opponent self: both seats' trajectories are data (2 samples per game tick); self-one-seat: the
     same games with seat 1 played by a copy of the policy that follows it every iteration, 1 sample per
-    tick; both are scored against FloBot, and the arms' keys name their opponent."""
+    tick; both are scored against FloBot; a checkpoint opponent (and --eval-opponent) enter the key by
+    digest; --shaping-terms reaches the reward; a wrong name fails before any training."""
     start = tmp_path / "start.pt"
     ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     common = dict(start=str(start), n_envs=4, n_steps=8, max_ticks=30, eval_games=4, eval_samples="0",
@@ -274,8 +275,18 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     assert "opponent" not in flobot_arm.key and "shaping_terms" not in flobot_arm.key  # the defaults keep the key
     land = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "land_s0"), shaping_terms="land", **common))
     assert land.key["shaping_terms"] == "land" and land.reward_fn.terms == ("land",)   # of runs made before the flags
-    with pytest.raises(SystemExit):
-        csp.main(["learn", "--opponent", "random"])
+    frozen = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "frozen_s0"), opponent=str(start),
+                                              eval_opponent=str(start), **common))
+    record = frozen.train()   # against a frozen checkpoint in seat 1, scored against it
+    assert [r["samples"] for r in frozen.history] == [32, 64, 96, 128] and len(frozen.opponent_agents) == 1
+    assert record["key"]["opponent_digest"] == record["key"]["eval_opponent_digest"] == ppo.file_digest(start)
+    assert csp.main(["learn", "--run-dir", str(tmp_path / "nobody_s0"), "--start", str(start),
+                     "--eval-opponent", "nobody"]) == 1
+    assert "unknown agent 'nobody'" in capsys.readouterr().err
+    import plots   # the tables say whom the runs were scored against
+    assert plots.scored_against(plots.read_learner_runs(tmp_path)) == "each arm's --eval-opponent (its flags)"
+    assert plots.scored_against({"a": [dict(key={})]}) == "FloBot"
+    assert plots.scored_against({"a": [dict(key=dict(eval_opponent="runs/x/csp_5.pt"))]}) == "csp_5"
     assert csp.main(["learn", "--run-dir", str(tmp_path / "roads_s0"), "--start", str(start), "--shaping-terms",
                      "land,roads"]) == 1
     assert "roads" in capsys.readouterr().err
