@@ -784,7 +784,8 @@ def learner_main(argv: list[str]) -> int:
         return 130
     final = record["final"]
     print(f"{cfg.run_dir}: {final['samples']:,} samples, {final['cpu_seconds'] / 60:.1f} CPU min, "
-          f"{final['wins']}/{final['games']} wins against {cfg.eval_opponent} ({final['win_rate']:.1%})")
+          f"{final['wins']}/{final['games']} wins against "
+          f"{'FloBot' if cfg.eval_opponent == 'flobot' else cfg.eval_opponent} ({final['win_rate']:.1%})")
     return 0
 
 
