@@ -260,7 +260,8 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     common = dict(start=str(start), n_envs=4, n_steps=8, max_ticks=30, eval_games=4, eval_samples="0",
                   eval_minutes="", anneal_lr=False, progress=False, precision="fp32", compile="off", samples=128)
-    both = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "self_s0"), opponent="self", **common))
+    both = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "self_s0"), opponent="self",
+                                            **dict(common, eval_samples="0,70")))
     record = both.train()
     assert [r["samples"] for r in both.history] == [64, 128]
     assert [p["samples"] for p in record["points"]] == [0, 128] and record["key"]["opponent"] == "self"
@@ -283,7 +284,8 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     assert csp.main(["learn", "--run-dir", str(tmp_path / "nobody_s0"), "--start", str(start),
                      "--eval-opponent", "nobody"]) == 1
     assert "unknown agent 'nobody'" in capsys.readouterr().err
-    import plots   # the tables say whom the runs were scored against
+    import plots   # the tables say whom the runs were scored against; a self-play milestone is 2 seats' samples
+    assert [p["sample_mark"] for p in plots.read_learner_runs(tmp_path)["self"][0]["points"]] == [0, 70]
     assert plots.scored_against(plots.read_learner_runs(tmp_path)) == "each arm's --eval-opponent (its flags)"
     assert plots.scored_against({"a": [dict(key={})]}) == "FloBot"
     assert plots.scored_against({"a": [dict(key=dict(eval_opponent="runs/x/csp_5.pt"))]}) == "csp_5"
