@@ -599,9 +599,14 @@ def learner_key(cfg: LearnerConfig) -> dict:
     return key
 
 
+def learner_seats(cfg: LearnerConfig) -> tuple[int, ...]:
+    """The seats PPO plays (and trains on): both in self-play, else seat 0."""
+    return SELF_PLAY_SEATS.get(cfg.opponent, (0,))
+
+
 def learner_batch(cfg: LearnerConfig) -> int:
     """Samples per PPO iteration: every learner seat of every game, each rollout step."""
-    return cfg.n_envs * cfg.n_steps * len(SELF_PLAY_SEATS.get(cfg.opponent, (0,)))
+    return cfg.n_envs * cfg.n_steps * len(learner_seats(cfg))
 
 
 def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
@@ -749,7 +754,7 @@ class LearnerRun:
             env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=self.ppo_cfg.seed, memory=True)
             reference = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
             self.clock.resume()
-            ppo.train(env, self.net, self.ppo_cfg, learner_seats=SELF_PLAY_SEATS.get(cfg.opponent, (0,)),
+            ppo.train(env, self.net, self.ppo_cfg, learner_seats=learner_seats(cfg),
                       opponents=self.opponent_agents, reward_fn=self.reward_fn, reference=reference,
                       desc=f"learn {self.dir.name}", progress=cfg.progress,
                       start_iteration=self.iteration, optimizer_state=self.optimizer_state, ema_net=self.ema,

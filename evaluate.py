@@ -679,10 +679,11 @@ POTENTIAL_TERMS = {"army": 0.3, "land": 0.3, "cities": 0.4}
 
 
 def potential_terms(terms: Sequence[str] | str) -> tuple[str, ...]:
-    """A subset of POTENTIAL_TERMS, from a sequence or a comma-separated string; unknown names are refused."""
+    """A subset of POTENTIAL_TERMS, from a sequence or a comma-separated string; unknown or repeated names are
+    refused (a repeated term would count twice)."""
     names = tuple(t.strip() for t in terms.split(",")) if isinstance(terms, str) else tuple(terms)
     unknown = [t for t in names if t not in POTENTIAL_TERMS]
-    if unknown or not names:
+    if unknown or not names or len(set(names)) < len(names):
         raise ValueError(f"shaping terms must be some of {', '.join(POTENTIAL_TERMS)}, got {', '.join(names) or 'none'}")
     return names
 

@@ -612,8 +612,9 @@ def learner_table(arms: dict[str, list[dict]]) -> str:
 
 
 def plot_learner(path: Path, arms: dict[str, list[dict]]) -> None:
-    """Win rate against the evaluation opponent (``scored_against``) at the scored points, against training samples and against training
-    CPU minutes: each seed's points, the arm's mean over seeds where all of them were scored."""
+    """Win rate against the evaluation opponent (``scored_against``) at the scored points, against training
+    samples and against training CPU minutes: each seed's points, the arm's mean over seeds where all of
+    them were scored."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for arm, runs in arms.items():
         color = None

@@ -68,6 +68,8 @@ def test_potential_is_the_army_land_and_city_balance():
     assert np.allclose(shaped(env, np.zeros((1, 2), np.float32), no_end, no_end, {}), [[0.9 * city_term, -0.9 * city_term]])
     with pytest.raises(ValueError, match="army, land, cities.*roads"):
         evaluate.GeneralsReward(0.0, shaping=1.0, terms="land,roads")
+    with pytest.raises(ValueError, match="got land, land"):
+        evaluate.GeneralsReward(0.0, shaping=1.0, terms="land,land")
     with pytest.raises(ValueError, match="1v1"):
         evaluate.potential(ge.GeneralsEnv(1, n_players=3, seed=0))
 
