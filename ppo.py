@@ -852,6 +852,65 @@ def log_row(iteration: int, batch_size: int, elapsed: float, lr: float, stats: d
 IterationHook = Callable[[dict, nn.Module, torch.optim.Optimizer], bool]
 
 
+def check_seats(n_players: int, seats: list[int], opponents: list[Agent]) -> None:
+    """The learner's seats and the opponents' seats must split the game's seats, the same in every game."""
+    opponent_seats = sorted(int(s) for agent in opponents for s in agent.seat_array[0])
+    if (sorted(seats + opponent_seats) != list(range(n_players))
+            or any((agent.seat_array != agent.seat_array[0]).any() for agent in opponents)):
+        raise ValueError(f"learner seats {seats} and opponent seats {opponent_seats} must cover "
+                         f"each of the {n_players} seats exactly once, the same in every game")
+
+
+def make_optimizer(net: nn.Module, cfg: PPOConfig, optimizer_state: dict | None
+                   ) -> tuple[torch.optim.Optimizer, list[float], set[int]]:
+    """Adam over ``net`` -> (optimizer, each parameter group's learning-rate multiple, the ids of the
+    critic's own parameters)."""
+    critic = value_parameters(net)
+    value_only = {id(p) for p in critic}
+    if (cfg.critic_warmup or cfg.value_lr_scale != 1.0) and not value_only:
+        raise ValueError(f"critic_warmup and value_lr_scale need value-only layers (named value* or critic*) in "
+                         f"{type(net).__name__}")
+    # the critic's own layers get a parameter group of their own only when their step size differs,
+    # so the optimizer states saved by runs without one still load
+    groups, lr_scales = [list(net.parameters())], [1.0]
+    if cfg.value_lr_scale != 1.0:
+        groups = [[p for p in net.parameters() if id(p) not in value_only], critic]
+        lr_scales = [1.0, cfg.value_lr_scale]
+    optimizer = torch.optim.Adam([dict(params=g) for g in groups], lr=cfg.lr, eps=1e-5)
+    if optimizer_state is not None:
+        optimizer.load_state_dict(optimizer_state)
+    return optimizer, lr_scales, value_only
+
+
+def start_rollout(env, net: nn.Module, reference: nn.Module | None, cfg: PPOConfig, seats: list[int],
+                  start_iteration: int) -> tuple[Carry, Rollout]:
+    """Reset ``env`` (seed cfg.seed + start_iteration) -> (what carries over from one rollout to the
+    next, the empty rollout buffer)."""
+    device = torch.device(cfg.device)
+    N = env.n_envs * len(seats)
+    recurrent = memory_size(net) > 0
+    if (N if recurrent else cfg.n_steps * N) < cfg.n_minibatches:
+        raise ValueError(f"rollout of {N if recurrent else cfg.n_steps * N} {'games' if recurrent else 'samples'} "
+                         f"cannot fill {cfg.n_minibatches} minibatches")
+    obs_np, info = env.reset(seed=cfg.seed + start_iteration)
+    buf = Rollout.empty(cfg.n_steps, N, torch.as_tensor(obs_np[:, seats], device=device),
+                        info["action_mask"].shape[-1], with_reference=bool(cfg.kl_coef))
+    carry = Carry(obs=obs_np, info=info, starts=torch.ones(N, dtype=torch.bool, device=device),
+                  memory=torch.zeros(N, memory_size(net), device=device) if recurrent else None,
+                  ref_memory=torch.zeros(N, memory_size(reference), device=device) if memory_size(reference) else None,
+                  game_return=np.zeros((env.n_envs, len(seats))))
+    return carry, buf
+
+
+def compiled(net: nn.Module) -> nn.Module:
+    """``torch.compile(net)``: the compiled module shares net's parameters (the optimizer, the EMA and
+    checkpoints see net); it compiles once per batch shape (rollout step, minibatch), static shapes
+    being the faster code."""
+    import torch._inductor.config as inductor_config  # compile in the command's own threads (and CPU time)
+    inductor_config.compile_threads = min(inductor_config.compile_threads or 1, torch.get_num_threads())
+    return torch.compile(net, dynamic=False)
+
+
 def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0,),
           opponents: Sequence[Agent] = (), reward_fn: RewardFn | None = None,
           reference: nn.Module | None = None, log_path: str | Path | None = None, desc: str = "ppo",
@@ -886,11 +945,7 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     its start (minibatches are sets of games, not of ticks).
     """
     opponents, seats = list(opponents), list(learner_seats)
-    opponent_seats = sorted(int(s) for agent in opponents for s in agent.seat_array[0])
-    if (sorted(seats + opponent_seats) != list(range(env.n_players))
-            or any((agent.seat_array != agent.seat_array[0]).any() for agent in opponents)):
-        raise ValueError(f"learner seats {seats} and opponent seats {opponent_seats} must cover "
-                         f"each of the {env.n_players} seats exactly once, the same in every game")
+    check_seats(env.n_players, seats, opponents)
     if cfg.kl_coef and reference is None:
         raise ValueError("kl_coef > 0 needs a reference policy: train(..., reference=net)")
     if cfg.ema_decay and ema_net is None:
@@ -900,41 +955,10 @@ def train(env, net: nn.Module, cfg: PPOConfig, learner_seats: Sequence[int] = (0
     net.to(device).train()
     if reference is not None:
         reference = reference.to(device).eval()
-    critic = value_parameters(net)
-    value_only = {id(p) for p in critic}
-    if (cfg.critic_warmup or cfg.value_lr_scale != 1.0) and not value_only:
-        raise ValueError(f"critic_warmup and value_lr_scale need value-only layers (named value* or critic*) in "
-                         f"{type(net).__name__}")
-    # the critic's own layers get a parameter group of their own only when their step size differs,
-    # so the optimizer states saved by runs without one still load
-    groups, lr_scales = [list(net.parameters())], [1.0]
-    if cfg.value_lr_scale != 1.0:
-        groups = [[p for p in net.parameters() if id(p) not in value_only], critic]
-        lr_scales = [1.0, cfg.value_lr_scale]
-    optimizer = torch.optim.Adam([dict(params=g) for g in groups], lr=cfg.lr, eps=1e-5)
-    if optimizer_state is not None:
-        optimizer.load_state_dict(optimizer_state)
-
+    optimizer, lr_scales, value_only = make_optimizer(net, cfg, optimizer_state)
     N = env.n_envs * len(seats)  # learner samples per step: env-major, seat-minor
-    recurrent = memory_size(net) > 0
-    if (N if recurrent else cfg.n_steps * N) < cfg.n_minibatches:
-        raise ValueError(f"rollout of {N if recurrent else cfg.n_steps * N} {'games' if recurrent else 'samples'} "
-                         f"cannot fill {cfg.n_minibatches} minibatches")
-    obs_np, info = env.reset(seed=cfg.seed + start_iteration)
-    buf = Rollout.empty(cfg.n_steps, N, torch.as_tensor(obs_np[:, seats], device=device),
-                        info["action_mask"].shape[-1], with_reference=bool(cfg.kl_coef))
-    carry = Carry(obs=obs_np, info=info, starts=torch.ones(N, dtype=torch.bool, device=device),
-                  memory=torch.zeros(N, memory_size(net), device=device) if recurrent else None,
-                  ref_memory=torch.zeros(N, memory_size(reference), device=device) if memory_size(reference) else None,
-                  game_return=np.zeros((env.n_envs, len(seats))))
-
-    # the compiled module shares net's parameters (the optimizer, the EMA and checkpoints see net); it
-    # compiles once per batch shape (rollout step, minibatch), static shapes being the faster code
-    model = net
-    if cfg.compile:
-        import torch._inductor.config as inductor_config  # compile in the command's own threads (and CPU time)
-        inductor_config.compile_threads = min(inductor_config.compile_threads or 1, torch.get_num_threads())
-        model = torch.compile(net, dynamic=False)
+    carry, buf = start_rollout(env, net, reference, cfg, seats, start_iteration)
+    model = compiled(net) if cfg.compile else net
     history = []
     progress_bar = tqdm(range(start_iteration + 1, cfg.iterations + 1), desc=desc, disable=not progress, leave=False)
     for iteration in progress_bar:
@@ -990,6 +1014,21 @@ def game_streams(sequences: torch.Tensor, idx: torch.Tensor, lanes: int, window:
     return list(zip(index.split(window), starts.split(window)))
 
 
+def held_out_split(M: int, val_fraction: float, groups: torch.Tensor | None, generator: torch.Generator
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(training indices, held-out indices) of M samples: a random ``val_fraction`` of them, or with
+    ``groups`` (M,) that fraction of the groups (at least one group held out when there are two or more)."""
+    if groups is None:
+        order = torch.randperm(M, generator=generator)
+        n_val = int(M * val_fraction)
+        return order[n_val:], order[:n_val]
+    names = torch.unique(groups)
+    n_held = max(1, int(len(names) * val_fraction)) if len(names) > 1 else 0  # early stopping needs one
+    held = names[torch.randperm(len(names), generator=generator)[:n_held]]
+    is_val = torch.isin(groups, held)
+    return torch.nonzero(~is_val).squeeze(1), torch.nonzero(is_val).squeeze(1)
+
+
 def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, actions: torch.Tensor, *,
             value_targets: torch.Tensor | None = None, vf_coef: float = 0.5,
             epochs: int = 10, batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.1,
@@ -1026,18 +1065,9 @@ def imitate(net: nn.Module, obs: torch.Tensor, action_mask: torch.Tensor, action
     if not action_mask.gather(1, actions.long()[:, None]).all():
         raise ValueError("imitate: some expert actions are illegal under their action mask")
     generator = torch.Generator().manual_seed(seed)
-    groups = sequences if groups is None and recurrent else groups
-    if groups is None:
-        order = torch.randperm(M, generator=generator)
-        n_val = int(M * val_fraction)
-        val_idx, train_idx = order[:n_val], order[n_val:]
-    else:
-        names = torch.unique(groups)
-        n_held = max(1, int(len(names) * val_fraction)) if len(names) > 1 else 0  # early stopping needs one
-        held = names[torch.randperm(len(names), generator=generator)[:n_held]]
-        is_val = torch.isin(groups, held)
-        val_idx, train_idx = torch.nonzero(is_val).squeeze(1), torch.nonzero(~is_val).squeeze(1)
-        n_val = len(val_idx)
+    train_idx, val_idx = held_out_split(M, val_fraction, sequences if groups is None and recurrent else groups,
+                                        generator)
+    n_val = len(val_idx)
     torch.manual_seed(seed)
     net.to(device).train()
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
@@ -1370,8 +1400,7 @@ def bench(cfg: BenchConfig, precision: str = "fp32") -> dict:
     env = generals_env.GeneralsEnv(cfg.n_envs, height=12, width=12, n_players=2, seed=cfg.seed, memory=cfg.memory)
     torch.manual_seed(cfg.seed)
     model = ConvPolicy(env.n_channels, channels=cfg.channels, n_head=cfg.n_head, core=cfg.core).to(device)
-    # the compiled module shares the model's parameters; the first call of each batch shape compiles
-    net = torch.compile(model, dynamic=False) if cfg.compile else model
+    net = compiled(model) if cfg.compile else model  # the first call of each batch shape compiles
     ppo_cfg = PPOConfig(seed=cfg.seed, device=cfg.device, iterations=1, n_steps=cfg.n_steps, precision=precision)
     samples = cfg.n_steps * cfg.n_envs * 2
     minibatch = samples // ppo_cfg.n_minibatches
