@@ -578,6 +578,15 @@ def mean_if_all(values: list) -> str:
     return mean_sd(values) if values and all(v is not None for v in values) else "-"
 
 
+def which_seeds(runs: list[dict], label: str, ran_so) -> str:
+    """``"; label"`` when every run's points all ``ran_so(point)``, ``"; label: seeds 1 2"`` when only
+    some runs' did, ``""`` when none did."""
+    seeds = [str(r["seed"]) for r in runs if all(ran_so(p) for p in r["points"])]
+    if not seeds or len(seeds) == len(runs):
+        return f"; {label}" if seeds else ""
+    return f"; {label}: seed{'s' if len(seeds) > 1 else ''} {' '.join(seeds)}"
+
+
 def learner_table(arms: dict[str, list[dict]]) -> str:
     """One row per arm: the flags that tell it apart from the default arm, its seeds, the win rate
     against FloBot (mean +- sd over seeds) at each sample and CPU-minute milestone all its seeds
@@ -596,10 +605,9 @@ def learner_table(arms: dict[str, list[dict]]) -> str:
         runs = sorted(runs, key=lambda r: r["seed"])
         last = [r["points"][-1] for r in runs]
         speed = np.concatenate([r["log"]["samples"][-1:] / r["log"]["cpu_seconds"][-1:] for r in runs])
-        # --compile is how a run ran, not what it is (not in the key): said beside the flags
-        compiled = [r["seed"] for r in runs if all(p.get("compiled") for p in r["points"])]
-        how = ("" if not compiled else "; compiled" if len(compiled) == len(runs)
-               else f"; compiled: seed{'s' if len(compiled) > 1 else ''} {' '.join(map(str, compiled))}")
+        # --compile and the precision are how a run ran, not what it is (not in the key): said beside the flags
+        how = (which_seeds(runs, "compiled", lambda p: p.get("compiled"))
+               + which_seeds(runs, "fp32", lambda p: p.get("precision") == "fp32"))
         rows.append([arm, flags[arm] + how, " ".join(str(r["seed"]) for r in runs)]
                     + [mean_if_all([win_at(r, samples=m) for r in runs]) for m in shared]
                     + [mean_if_all([win_at(r, minutes=m) for r in runs]) for m in minute_marks]

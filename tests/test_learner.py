@@ -251,6 +251,19 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert "learner state" in capsys.readouterr().err
 
 
+def test_the_ablation_table_says_which_seeds_ran_compiled_or_in_fp32():
+    """How a run ran is not in its key: the table names it for all seeds, for some by number, or not at all."""
+    import plots
+    runs = [dict(seed=0, points=[dict(compiled=True, precision="bf16")] * 2),
+            dict(seed=1, points=[dict(compiled=True, precision="fp32"), dict(compiled=False, precision="fp32")]),
+            dict(seed=2, points=[dict(compiled=True, precision="fp32")])]
+    assert plots.which_seeds(runs, "compiled", lambda p: p["compiled"]) == "; compiled: seeds 0 2"
+    assert plots.which_seeds(runs, "fp32", lambda p: p["precision"] == "fp32") == "; fp32: seeds 1 2"
+    assert plots.which_seeds(runs[2:], "fp32", lambda p: p["precision"] == "fp32") == "; fp32"
+    assert plots.which_seeds(runs[:1], "fp32", lambda p: p["precision"] == "fp32") == ""
+    assert plots.which_seeds(runs[1:2], "compiled", lambda p: p["compiled"]) == ""
+
+
 def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     """--opponent self: both seats' trajectories are data (2 samples per game tick); self-one-seat: the
     same games with seat 1 played by a copy of the policy that follows it every iteration, 1 sample per
