@@ -582,8 +582,10 @@ def which_seeds(runs: list[dict], label: str, ran_so) -> str:
     """``"; label"`` when every run's points all ``ran_so(point)``, ``"; label: seeds 1 2"`` when only
     some runs' did, ``""`` when none did."""
     seeds = [str(r["seed"]) for r in runs if all(ran_so(p) for p in r["points"])]
-    if not seeds or len(seeds) == len(runs):
-        return f"; {label}" if seeds else ""
+    if not seeds:
+        return ""
+    if len(seeds) == len(runs):
+        return f"; {label}"
     return f"; {label}: seed{'s' if len(seeds) > 1 else ''} {' '.join(seeds)}"
 
 
