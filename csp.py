@@ -266,6 +266,9 @@ def pool(members: list[nn.Module], weights: list[float], cfg: GeneralsConfig, se
     return lambda n, seats: ppo.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
 
 
+RESUME_EVERY = 25  # PPO iterations between two saves of a training stage's resume state (51,200 samples)
+
+
 def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str, opponent=None,
                           region: str | None = None) -> dict:
     """PPO from the weights of checkpoint ``start``, saved as ``name``: self-play in both seats when
@@ -285,14 +288,31 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,
                                         shaping=cfg.shaping, gamma=cfg.gamma)
+    # a long stage saves its state every RESUME_EVERY iterations: a killed run goes on from there
+    state, log_path = run.load_resume(), run.path(f"logs/{Path(name).stem}.csv")
+    history, optimizer_state, done_seconds = [], None, 0.0
+    if state is not None:
+        net.load_state_dict(state["net"])
+        history, optimizer_state, done_seconds = state["history"], state["optimizer"], state["seconds"]
+        print(f"  {desc}: resuming at iteration {len(history)} of {iterations}")
     started = time.perf_counter()
-    history = ppo.train(env, net, ppo_cfg, learner_seats=seats, opponents=opponents, reward_fn=reward_fn,
-                        reference=load(run, "bc.pt") if cfg.kl_coef else None,
-                        log_path=run.path(f"logs/{Path(name).stem}.csv"), desc=desc, progress=cfg.progress)
-    return save_stage(run, name, net.cpu(), dict(
+
+    def after_iteration(row: dict, net: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
+        history.append(row)
+        ppo.write_csv(log_path, history)
+        if row["iteration"] % RESUME_EVERY == 0 and row["iteration"] < iterations:
+            run.save_resume(dict(net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
+                                 seconds=done_seconds + time.perf_counter() - started))
+        return False
+    ppo.train(env, net, ppo_cfg, learner_seats=seats, opponents=opponents, reward_fn=reward_fn,
+              reference=load(run, "bc.pt") if cfg.kl_coef else None, desc=desc, progress=cfg.progress,
+              start_iteration=len(history), optimizer_state=optimizer_state, on_iteration=after_iteration)
+    record = save_stage(run, name, net.cpu(), dict(
         config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed, iterations=iterations,
-        achievement_region=region, seconds=time.perf_counter() - started, samples=history[-1]["samples"],
-        metrics=history[-1]))
+        achievement_region=region, seconds=done_seconds + time.perf_counter() - started,
+        samples=history[-1]["samples"], metrics=history[-1]))
+    run.resume_path().unlink(missing_ok=True)
+    return record
 
 
 def load(run: Run, name: str) -> nn.Module:

@@ -7,7 +7,8 @@
 An agent spec is ``flobot``, ``random``, ``idle``, the path of any trained generals checkpoint
 (a ConvPolicy such as ``runs/generals/csp_3.pt``, or a HASP high-level policy such as
 ``runs/generals/hasp_0.pt``, which brings the sub-policies it was trained over), or
-``random-ens:RUN_DIR`` (a uniformly random sub-policy of that run every tick); ``greedy:PATH`` plays a
+``random-ens:RUN_DIR`` (a uniformly random sub-policy of that run every tick; ``random-ens-game:RUN_DIR``
+draws one per game); ``greedy:PATH`` plays a
 ConvPolicy's most likely action instead of sampling it.
 
 ``match`` plays N games of A against B on maps seeded by S, A in seat 0 in even-numbered
@@ -434,6 +435,7 @@ class Run:
         missing = [n for n in inputs if not self.path(n).is_file()]
         if missing:
             raise FileNotFoundError(f"stage {name} needs {', '.join(missing)} in {self.dir}, which it does not hold")
+        self.building = dict(stage=name, key=key, inputs=self.digests(sorted(set(inputs))))
         started = time.perf_counter()
         facts = build()
         files = facts.pop("files")
@@ -447,6 +449,29 @@ class Run:
         self.own_stages.add(name)
         self.save()
         return record
+
+    # ---- resuming a stage part-way
+
+    def resume_path(self) -> Path:
+        """Where the stage being built keeps its resume state: ``<stage>.state.pt``."""
+        return self.path(f"{self.building['stage']}.state.pt")
+
+    def load_resume(self) -> dict | None:
+        """The resume state the stage being built saved, if it was saved under the same key and
+        from the same input files; a stale one (other flags, a retrained input) is removed."""
+        path = self.resume_path()
+        if not path.exists():
+            return None
+        state = ppo.load_plain(path, "resume state")
+        if {k: state.get(k) for k in self.building} != self.building:
+            print(f"  {self.building['stage']}: {path.name} was saved under other flags or inputs; starting afresh")
+            path.unlink()
+            return None
+        return state
+
+    def save_resume(self, state: dict) -> None:
+        """Save the stage being built part-way (atomically), stamped with its key and inputs."""
+        ppo.atomic_write(self.resume_path(), lambda f: torch.save({**state, **self.building}, f))
 
     def set_members(self, **members) -> None:
         self.manifest["members"].update(members)
@@ -487,11 +512,11 @@ class Run:
         return report(self.dir, names, self.before)
 
     def evaluate(self, name: str, a: str, b: str, games: int, seed: int, desc: str | None = None) -> dict:
-        """match(a, b) with checkpoint specs relative to the run directory (``random-ens``: over the run's
-        sub-policies), reused from evaluations.json when the same agents (by digest), seed and game
+        """match(a, b) with checkpoint specs relative to the run directory (``random-ens`` and
+        ``random-ens-game``: over the run's sub-policies), reused from evaluations.json when the same agents (by digest), seed and game
         settings were played at least as often."""
-        resolved = [str(self.path(s)) if s.endswith(".pt") else f"random-ens:{self.dir}" if s == "random-ens" else s
-                    for s in (a, b)]
+        resolved = [str(self.path(s)) if s.endswith(".pt") else f"{s}:{self.dir}" if f"{s}:" in RANDOM_ENSEMBLES
+                    else s for s in (a, b)]
         inputs = {}
         for spec in resolved:
             inputs.update({str(p.relative_to(self.dir) if p.is_relative_to(self.dir) else p): ppo.file_digest(p)
@@ -582,7 +607,9 @@ def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], Non
 
 SCRIPTED = ("flobot", "random", "idle")
 AGENT_SPECS = ("flobot, random, idle, a generals checkpoint (a ConvPolicy or a HASP checkpoint), greedy:PATH (a "
-               "ConvPolicy's most likely action) or random-ens:RUN_DIR")
+               "ConvPolicy's most likely action), random-ens:RUN_DIR (a random sub-policy of the run every tick) "
+               "or random-ens-game:RUN_DIR (one per game)")
+RANDOM_ENSEMBLES = {"random-ens:": 1, "random-ens-game:": 0}  # spec prefix -> ticks a pick lasts (0: the game)
 AgentFactory = Callable[[int, np.ndarray], ppo.Agent]  # (n_envs, seats) -> Agent
 
 
@@ -615,16 +642,17 @@ def spec_files(spec: str) -> list[Path]:
     spec = spec.removeprefix("greedy:")
     if spec in SCRIPTED:
         return []
-    if spec.startswith("random-ens:"):
+    if spec.startswith(tuple(RANDOM_ENSEMBLES)):
         return random_ensemble_files(spec)
     net, metadata = ppo.load_checkpoint(check_spec(spec))
-    return [Path(spec)] + (hasp_sub_policy_files(Path(spec), metadata) if type(net).__name__ == "MetaPolicy" else [])
+    return [Path(spec)] + (hasp_sub_policy_files(Path(spec), metadata) if type(net).__name__ in ppo.HIGH_LEVEL
+                           else [])
 
 
 def check_spec(spec: str) -> Path:
     path = Path(spec)
     if path.suffix != ".pt":
-        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(SCRIPTED)}, random-ens:RUN_DIR, "
+        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(SCRIPTED)}, random-ens[-game]:RUN_DIR, "
                          f"a checkpoint path (.pt) or greedy:PATH (a ConvPolicy playing its most likely action)")
     return path
 
@@ -640,17 +668,21 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
                 "random": lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)}
     if spec in scripted:
         make, nets = scripted[spec], []
-    elif spec.startswith("random-ens:"):
+    elif spec.startswith(tuple(RANDOM_ENSEMBLES)):
         bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
                                  device, precision)
-        make, nets = (lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed)), bank.nets
+        interval = RANDOM_ENSEMBLES[spec.split(":", 1)[0] + ":"]
+        make, nets = (lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed,
+                                                     interval=interval)), bank.nets
     else:
         path = check_spec(spec)
         net, metadata = ppo.load_checkpoint(path, device=device)
-        if type(net).__name__ == "MetaPolicy":
+        if type(net).__name__ in ppo.HIGH_LEVEL:
             subs = hasp_sub_policy_files(path, metadata)
             bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
-            make, nets = (lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed)), [net, *bank.nets]
+            interval = metadata.get("interval", 1)  # HASP checkpoints made before the interval picked every tick
+            make = lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed, interval=interval)  # noqa: E731
+            nets = [*bank.nets] + ([net] if "in_channels" in net.kwargs else [])
         elif type(net).__name__ == "ConvPolicy":
             make, nets = (lambda n, seats: ppo.PolicyAgent(net, n, seats, device, greedy, precision)), [net]
         else:

@@ -285,6 +285,28 @@ class MetaPolicy(nn.Module):
         return self.policy(pooled).float(), self.value(pooled).squeeze(-1).float()
 
 
+@register_network
+class MixturePolicy(nn.Module):
+    """HASP's high-level policy as a fixed mixture over sub-policies (the LP route of paper section
+    3.3: the Nash mixture of an empirical payoff matrix), played with a pick once per game.
+    forward(obs (B, ...)) -> log-weights (B, n_options), value zeros (B,)."""
+
+    def __init__(self, weights: Sequence[float]):
+        super().__init__()
+        w = torch.as_tensor(list(weights), dtype=torch.float32)
+        if w.ndim != 1 or len(w) == 0 or (w < 0).any() or not torch.isclose(w.sum(), torch.tensor(1.0)):
+            raise ValueError(f"MixturePolicy needs non-negative weights summing to 1, got {list(weights)}")
+        self.kwargs = dict(weights=w.tolist())
+        self.register_buffer("log_weights", torch.log(w))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        batch = obs.shape[0]
+        return self.log_weights.expand(batch, -1), torch.zeros(batch, device=obs.device)
+
+
+HIGH_LEVEL = ("MetaPolicy", "MixturePolicy")  # the network classes of HASP checkpoints
+
+
 def memory_size(net: nn.Module) -> int:
     """How many numbers a recurrent network carries from tick to tick per game (0: feedforward)."""
     return getattr(net, "memory_size", 0)
@@ -503,39 +525,49 @@ class SubPolicyBank:
 
 
 class HASPAgent(Agent):
-    """HASP (paper section 3.3): every tick its high-level policy ``meta`` picks a sub-policy,
-    which plays that tick from the same observation. ``meta=None`` is the Random-Ens baseline
-    (a uniformly random sub-policy every tick, seeded by ``seed``). ``choices`` counts the
-    picks (Table 5); ``last_choice`` (n_envs,) is each game's latest pick (-1 before any)."""
+    """HASP (paper section 3.3): its high-level policy ``meta`` picks a sub-policy, which plays
+    from the same observation until the next pick: every tick (``interval`` 1, the paper's), at
+    every ``interval``-th tick of a game, or once per game (``interval`` 0). ``meta=None`` is the
+    Random-Ens baseline (a uniformly random sub-policy, seeded by ``seed``). ``choices`` counts
+    the ticks each sub-policy played (Table 5); ``last_choice`` (n_envs,) is each game's current
+    pick (-1 before any)."""
 
     def __init__(self, meta: nn.Module | None, bank: SubPolicyBank, n_envs: int, seats,
-                 device: str | torch.device = "cpu", seed: int = 0):
+                 device: str | torch.device = "cpu", seed: int = 0, interval: int = 1):
         super().__init__(n_envs, seats)
+        if interval < 0:
+            raise ValueError(f"a HASP pick lasts a positive number of ticks, or 0 (the whole game), not {interval}")
         self.meta = None if meta is None else meta.to(device).eval()
-        self.bank, self.device = bank, device
+        self.bank, self.device, self.interval = bank, device, interval
         self.rng = np.random.default_rng(seed)
         self.choices = np.zeros(len(bank.nets), dtype=np.int64)
         self.last_choice = np.full(self.n_envs, -1, dtype=np.int64)
+        self.held = np.zeros(self.n_envs, dtype=np.int64)  # ticks the current pick of each game has played
         self.memories = bank.new_memories(self.n_envs)  # recurrent sub-policies' memory of each game
 
     @torch.no_grad()
     def act(self, env, obs, action_mask, active=None) -> np.ndarray:
         games, o, m, out = self._one_seat(obs, action_mask, active)
         if len(games):
-            if self.meta is None:
-                choice = self.rng.integers(len(self.bank.nets), size=len(games))
-            else:
-                with autocast(self.bank.precision, self.device):
-                    logits = self.meta(torch.as_tensor(o, device=self.device))[0]
-                choice = sample_actions(torch.log_softmax(logits, dim=-1)).cpu().numpy()
+            due = (self.last_choice[games] < 0) | (self.interval > 0) & (self.held[games] >= self.interval)
+            if due.any():
+                if self.meta is None:
+                    picked = self.rng.integers(len(self.bank.nets), size=int(due.sum()))
+                else:
+                    with autocast(self.bank.precision, self.device):
+                        logits = self.meta(torch.as_tensor(o[due], device=self.device))[0]
+                    picked = sample_actions(torch.log_softmax(logits.float(), dim=-1)).cpu().numpy()
+                self.last_choice[games[due]], self.held[games[due]] = picked, 0
+            choice = self.last_choice[games]
+            self.held[games] += 1
             self.choices += np.bincount(choice, minlength=len(self.bank.nets))
-            self.last_choice[games] = choice
             out[games, 0] = self.bank.act(o, m, choice, self.memories, games)
         return out
 
     def games_ended(self, ended: np.ndarray) -> None:
         for memory in self.memories:
             forget(memory, ended)
+        self.last_choice[ended] = -1  # the next game starts with a fresh pick
 
     def reset(self, env_indices=None) -> None:
         self.games_ended(slice(None) if env_indices is None else env_indices)
