@@ -199,12 +199,6 @@ PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "n
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
-def stage_key(cfg: GeneralsConfig, fields: tuple, **extra) -> dict:
-    key = {name: getattr(cfg, name) for name in fields
-           if name not in evaluate.LATER_FIELDS or getattr(cfg, name) != evaluate.LATER_FIELDS[name]}
-    return {**key, **extra}
-
-
 def value_targets(data: dict, cfg: GeneralsConfig) -> torch.Tensor:
     """What PPO's critic will estimate, from the demonstrations (M,): the discounted return of the
     reward PPO trains on. Potential-based shaping adds ``shaping * (gamma Phi(s') - Phi(s))`` per
@@ -215,7 +209,7 @@ def value_targets(data: dict, cfg: GeneralsConfig) -> torch.Tensor:
 
 def bc_key(cfg: GeneralsConfig) -> dict:
     """The warm start's stage key; the value targets depend on --shaping only when the value head is fitted."""
-    return stage_key(cfg, BC_FIELDS, **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
+    return evaluate.stage_key(cfg, BC_FIELDS, **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
 
 
 def build_bc(run: Run) -> dict:
@@ -266,9 +260,6 @@ def pool(members: list[nn.Module], weights: list[float], cfg: GeneralsConfig, se
     return lambda n, seats: ppo.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
 
 
-RESUME_EVERY = 25  # PPO iterations between two saves of a training stage's resume state (51,200 samples)
-
-
 def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str, opponent=None,
                           region: str | None = None) -> dict:
     """PPO from the weights of checkpoint ``start``, saved as ``name``: self-play in both seats when
@@ -288,7 +279,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,
                                         shaping=cfg.shaping, gamma=cfg.gamma)
-    # a long stage saves its state every RESUME_EVERY iterations: a killed run goes on from there
+    # a long stage saves its state every evaluate.RESUME_EVERY iterations: a killed run goes on from there
     state, log_path = run.load_resume(), run.path(f"logs/{Path(name).stem}.csv")
     history, optimizer_state, done_seconds = [], None, 0.0
     if state is not None:
@@ -299,10 +290,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
 
     def after_iteration(row: dict, net: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
         history.append(row)
-        ppo.write_csv(log_path, history)
-        if row["iteration"] % RESUME_EVERY == 0 and row["iteration"] < iterations:
-            run.save_resume(dict(net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
-                                 seconds=done_seconds + time.perf_counter() - started))
+        run.save_progress(log_path, history, net, optimizer, iterations, done_seconds + time.perf_counter() - started)
         return False
     ppo.train(env, net, ppo_cfg, learner_seats=seats, opponents=opponents, reward_fn=reward_fn,
               reference=load(run, "bc.pt") if cfg.kl_coef else None, desc=desc, progress=cfg.progress,
@@ -354,7 +342,7 @@ def warm_start(run: Run) -> dict:
 def counter_self_play(run: Run) -> list[dict]:
     """Algorithm 1, lines 1-9: the achievement-seeded sub-policy csp_0, then each generation from
     the BC weights (re-initialised), trained only against the frozen previous generation."""
-    cfg, key = run.cfg, stage_key(run.cfg, PPO_FIELDS)
+    cfg, key = run.cfg, evaluate.stage_key(run.cfg, PPO_FIELDS)
     if cfg.seed_policy:
         run.stage("csp_0", dict(seed_policy=ppo.file_digest(checked_seed_policy(run))), ["bc.pt"],
                   lambda: copy_file(cfg.seed_policy, run.path("csp_0.pt")))
@@ -405,7 +393,7 @@ def held_out_agents(run: Run) -> dict:
     each expands (the share of its land in each half of the board)."""
     cfg = run.cfg
     for name, region in HELD_OUT.items():
-        run.stage(f"heldout_{name}", stage_key(cfg, PPO_FIELDS), ["bc.pt"], lambda: train_generals_policy(
+        run.stage(f"heldout_{name}", evaluate.stage_key(cfg, PPO_FIELDS), ["bc.pt"], lambda: train_generals_policy(
             run, f"heldout_{name}.pt", "bc.pt", cfg.seed + 100 + evaluate.REGIONS.index(region),
             f"{name}: self-play + achievement", region=region))
     run.set_members(heldout={name: f"heldout_{name}.pt" for name in HELD_OUT})
@@ -425,7 +413,7 @@ def table3(run: Run) -> dict:
     """Table 3: one agent trained against sub-policies 1-3 together, against each of them, beside
     the best sub-policy against each (its best response in the pool)."""
     cfg, against = run.cfg, ["csp_1.pt", "csp_2.pt", "csp_3.pt"]
-    run.stage("vs_csp123", stage_key(cfg, PPO_FIELDS), ["bc.pt", *against], lambda: train_generals_policy(
+    run.stage("vs_csp123", evaluate.stage_key(cfg, PPO_FIELDS), ["bc.pt", *against], lambda: train_generals_policy(
         run, "vs_csp123.pt", "bc.pt", cfg.seed + 300, "trained vs sub-policies 1-3",
         opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + 300)))
     table = {}
@@ -445,7 +433,7 @@ def self_play_round(run: Run, k: int, r: int, rounds: int) -> None:
     its own checkpoint: a killed run loses one round, and the rounds give the budget curve."""
     cfg, seed = run.cfg, run.cfg.seed + 200 + k
     latest = "bc.pt" if r == 0 else f"selfplay_{k}_round{r - 1}.pt"
-    run.stage(f"selfplay_{k}_round{r}", stage_key(cfg, SELFPLAY_FIELDS, round=r), ["bc.pt", latest],
+    run.stage(f"selfplay_{k}_round{r}", evaluate.stage_key(cfg, SELFPLAY_FIELDS, round=r), ["bc.pt", latest],
               lambda: train_generals_policy(
                   run, f"selfplay_{k}_round{r}.pt", latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
                   opponent=pool([load(run, latest), load(run, "bc.pt")],
@@ -468,7 +456,7 @@ def self_play_baseline(run: Run) -> None:
             net, metadata = ppo.load_checkpoint(run.path(last), expected_class="ConvPolicy")
             return save_stage(run, f"selfplay_{k}.pt", net, dict(metadata, rounds=rounds, samples=samples,
                                                                  seconds=seconds))
-        run.stage(f"selfplay_{k}", stage_key(cfg, SELFPLAY_FIELDS), [last], baseline)
+        run.stage(f"selfplay_{k}", evaluate.stage_key(cfg, SELFPLAY_FIELDS), [last], baseline)
         print(f"selfplay_{k}: {rounds} rounds, {run.manifest['stages'][f'selfplay_{k}']['samples']} samples")
     run.set_members(selfplay=[f"selfplay_{k}.pt" for k in range(cfg.selfplay_seeds)],
                     curve=["bc.pt"] + [f"selfplay_0_round{r}.pt" for r in range(rounds + cfg.curve_rounds)])

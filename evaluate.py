@@ -96,7 +96,19 @@ class RPSConfig(StageFlags):
 # Stage-key fields added after runs were made, at the values those runs had: a key leaves them out
 # at these values, so those runs stay up to date (csp.stage_key), and a run whose manifest does not
 # record one had it at this value, whatever the default is now (Run.open).
-LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4}
+LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4, "hasp_interval": 1, "hasp_opponent": "self",
+                "meta_layers": 2}
+
+
+def stage_key(cfg, fields: Sequence[str], **extra) -> dict:
+    """The config fields a stage depends on (a LATER_FIELDS field only where it differs from the
+    value the runs before it had), plus ``extra``."""
+    key = {name: getattr(cfg, name) for name in fields
+           if name not in LATER_FIELDS or getattr(cfg, name) != LATER_FIELDS[name]}
+    return {**key, **extra}
+
+
+RESUME_EVERY = 25  # PPO iterations between two saves of a training stage's resume state
 
 
 # csp.py's sections after the warm start, in the order they run (--only names them), and the key
@@ -194,6 +206,14 @@ class GeneralsConfig(StageFlags):
     hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1)
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp")
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
+    meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
+                              minimum=1)
+    hasp_interval: int = option(1, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
+                                   "high-level policy trains on one decision per pick, with gamma ** interval",
+                                "hasp", minimum=1)
+    hasp_opponent: str = option("self", "whom HASP trains against: self (both seats play HASP, Algorithm 1) or "
+                                        "pool (seat 1 plays, each game, one of the frozen sub-policies or HASP's "
+                                        "latest self)", "hasp", choices=["self", "pool"])
     eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp")
     until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "
                                "csp_1: csp_0 and one generation against it, a PPO ablation)", "run",
@@ -337,7 +357,11 @@ class Run:
             if self.manifest.get("game") != game:
                 raise ValueError(f"{self.dir} holds a {self.manifest.get('game')!r} run, not {game!r}; "
                                  f"choose another --run-dir")
-        self.manifest["config"] = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS}
+        recorded = self.manifest["config"]
+        # a field added later, at the value the run had before it, stays out of a manifest that lacks it:
+        # rerunning an old run leaves its manifest as it was
+        self.manifest["config"] = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUNTIME_FIELDS
+                                   and not (recorded and k not in recorded and LATER_FIELDS.get(k, ...) == v)}
         self.evaluations = self.stored_evaluations()
         self.own_stages, self.own_members = set(), set()  # what this command wrote: kept when the disk is merged in
         self.before = snapshot(self.dir)  # what the files were when the command began, for report()
@@ -472,6 +496,15 @@ class Run:
     def save_resume(self, state: dict) -> None:
         """Save the stage being built part-way (atomically), stamped with its key and inputs."""
         ppo.atomic_write(self.resume_path(), lambda f: torch.save({**state, **self.building}, f))
+
+    def save_progress(self, log_path: Path, history: list[dict], net: torch.nn.Module,
+                      optimizer: torch.optim.Optimizer, iterations: int, seconds: float) -> None:
+        """After each PPO iteration of the stage being built: its log (logs/*.csv), and every
+        RESUME_EVERY iterations but the last its resume state."""
+        ppo.write_csv(log_path, history)
+        if len(history) % RESUME_EVERY == 0 and len(history) < iterations:
+            self.save_resume(dict(net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
+                                  seconds=seconds))
 
     def set_members(self, **members) -> None:
         self.manifest["members"].update(members)

@@ -22,9 +22,11 @@ HASP's choice frequencies (Table 5) and one captioned game against FloBot as a G
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -87,14 +89,27 @@ def run_rps(run: Run) -> None:
 
 
 class HASPEnv:
-    """Generals as the high-level policy sees it: a player's action picks a sub-policy, which
-    then plays that tick from the same observation. Same batched interface as GeneralsEnv
-    (actions (n_envs, n_players) in 0..K-1, all always legal), so ppo.train trains the
-    high-level policy by self-play unchanged."""
+    """Generals as the high-level policy sees it, with the same batched interface as GeneralsEnv
+    (actions (n_envs, n_players) in 0..K-1, all always legal), so ppo.train trains the high-level
+    policy unchanged.
 
-    def __init__(self, env: generals_env.GeneralsEnv, bank: ppo.SubPolicyBank):
-        self.env, self.bank = env, bank
-        self.n_envs, self.n_players, self.n_options = env.n_envs, env.n_players, len(bank.nets)
+    An action picks a sub-policy for each seat HASP plays; the pick then plays ``interval`` ticks
+    from the observations of those ticks (a semi-MDP step: train with gamma ** interval). A step
+    ends early for a game that ends in it; that game's slot has started its next game, which
+    plays the step's remaining ticks with the same pick, unrewarded, before its own first pick.
+    ``reward_fn`` (per tick, as in ppo.train) gives each tick's reward; a step's reward is their
+    sum discounted by ``gamma`` per tick. ``opponent``: an Agent that plays seat 1 on every tick,
+    and the env shows HASP's seat 0 alone (n_players 1); None: HASP plays both seats (self-play,
+    Algorithm 1). info["winner"] and info["episode_ticks"] are those of the games that ended."""
+
+    def __init__(self, env: generals_env.GeneralsEnv, bank: ppo.SubPolicyBank, interval: int = 1,
+                 opponent: ppo.Agent | None = None, reward_fn=None, gamma: float = 1.0):
+        if interval < 1:
+            raise ValueError(f"a HASP training step lasts at least one tick, not {interval}")
+        self.env, self.bank, self.interval, self.opponent = env, bank, interval, opponent
+        self.reward_fn, self.gamma = reward_fn, gamma
+        self.seats = [0] if opponent is not None else list(range(env.n_players))
+        self.n_envs, self.n_players, self.n_options = env.n_envs, len(self.seats), len(bank.nets)
         self.last = None
         self.memories = bank.new_memories(self.n_envs * self.n_players)  # recurrent sub-policies', per (game, seat)
 
@@ -103,50 +118,126 @@ class HASPEnv:
 
     def reset(self, seed=None):
         self.memories = self.bank.new_memories(self.n_envs * self.n_players)
-        self.last = self.env.reset(seed=seed)
-        return self.last[0], self._meta_info(self.last[1])
+        if self.opponent is not None:
+            self.opponent.reset()
+        obs, info = self.last = self.env.reset(seed=seed)
+        return obs[:, self.seats], self._meta_info(info)
+
+    def _tick(self, choices: np.ndarray):
+        """One engine tick with the held picks -> what env.step returns, reward after reward_fn."""
+        obs, info = self.last
+        rows = self.n_envs * self.n_players
+        actions = np.full((self.n_envs, self.env.n_players), self.env.pass_action, dtype=np.int64)
+        actions[:, self.seats] = self.bank.act(
+            obs[:, self.seats].reshape(rows, *obs.shape[2:]), info["action_mask"][:, self.seats].reshape(rows, -1),
+            choices.reshape(-1), self.memories, np.arange(rows)).reshape(self.n_envs, self.n_players)
+        if self.opponent is not None:
+            self.opponent.place(self.opponent.act(self.env, obs, info["action_mask"]), actions)
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        self.last = (obs, info)
+        ended = terminated | truncated  # the env has started the next game of those that ended
+        for memory in self.memories:
+            ppo.forget(memory, np.repeat(ended, self.n_players))
+        if self.opponent is not None:
+            self.opponent.games_ended(ended)
+        if self.reward_fn is not None:
+            reward = self.reward_fn(self.env, reward, terminated, truncated, info)
+        return obs, reward, terminated, truncated, info
 
     def step(self, choices):
         choices = np.asarray(choices)
         if choices.shape != (self.n_envs, self.n_players) or choices.min() < 0 or choices.max() >= self.n_options:
             raise ValueError(f"HASP actions must be sub-policy indices 0..{self.n_options - 1} of shape "
                              f"{(self.n_envs, self.n_players)}")
-        obs, info = self.last
-        rows = self.n_envs * self.n_players
-        flat = self.bank.act(obs.reshape(-1, *obs.shape[2:]), info["action_mask"].reshape(rows, -1),
-                             choices.reshape(-1), self.memories, np.arange(rows))
-        obs, reward, terminated, truncated, info = self.env.step(flat.reshape(self.n_envs, self.n_players))
-        self.last = (obs, info)
-        for memory in self.memories:  # the env starts the next game of those that ended
-            ppo.forget(memory, np.repeat(terminated | truncated, self.n_players))
-        return obs, reward, terminated, truncated, self._meta_info(info)
+        total = np.zeros((self.n_envs, self.n_players), dtype=np.float32)
+        done = np.zeros(self.n_envs, dtype=bool)
+        terminated, truncated = done.copy(), done.copy()
+        winner, episode_ticks = np.full(self.n_envs, -1), np.zeros(self.n_envs, dtype=np.int64)
+        for j in range(self.interval):
+            obs, reward, term, trunc, info = self._tick(choices)
+            live = ~done
+            total += np.where(live[:, None], self.gamma ** j * np.asarray(reward)[:, self.seats], 0.0)
+            first_end = (term | trunc) & live
+            terminated |= term & live
+            truncated |= trunc & live
+            winner[first_end], episode_ticks[first_end] = info["winner"][first_end], info["episode_ticks"][first_end]
+            done |= first_end
+            if done.all():
+                break
+        info = self._meta_info({**info, "winner": winner, "episode_ticks": episode_ticks})
+        return obs[:, self.seats], total, terminated, truncated, info
 
 
 HASP_FIELDS = ("seed", "max_ticks", "step_penalty", "gamma", "n_envs", "n_steps", "lr", "hasp_iterations",
-               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "observation")
+               "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "observation", "hasp_interval",
+               "hasp_opponent", "meta_layers")
+
+
+def opponent_pool(bank: ppo.SubPolicyBank, meta: torch.nn.Module, n_envs: int, interval: int, seed: int,
+                  device: str) -> tuple[ppo.PoolAgent, torch.nn.Module]:
+    """HASP's training opponents in seat 1 (--hasp-opponent pool): each game one of the frozen
+    sub-policies or HASP's own latest self (a copy of ``meta``, which the caller keeps in step),
+    drawn uniformly -> (the pool, the copy)."""
+    latest = copy.deepcopy(meta).requires_grad_(False)
+    members = [ppo.PolicyAgent(net, n_envs, 1, device, precision=bank.precision) for net in bank.nets]
+    members.append(ppo.HASPAgent(latest, bank, n_envs, 1, device, seed=seed, interval=interval))
+    return ppo.PoolAgent(members, [1 / len(members)] * len(members), n_envs, 1, seed=seed), latest
+
+
+def hasp_training(cfg, subs: list[Path], seed: int, iterations: int, log_desc: str, state: dict | None = None,
+                  on_iteration=None) -> tuple[torch.nn.Module, ppo.PPOConfig, list[dict]]:
+    """A fresh high-level policy trained by PPO over the frozen sub-policies ``subs`` (paths),
+    with the settings of ``cfg`` (a GeneralsConfig or HASPBenchConfig): against itself in both
+    seats (Algorithm 1) or a pool, a pick every ``hasp_interval`` ticks. ``state``: a resume
+    state (net, optimizer, history) to go on from; ``on_iteration(history, net, optimizer)`` runs
+    after each iteration (True stops). -> (the policy, its PPOConfig, the metrics of every iteration)."""
+    bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], cfg.device, cfg.precision)
+    torch.manual_seed(seed)
+    engine = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed,
+                                      memory=cfg.observation == "memory")
+    meta = ppo.MetaPolicy(engine.n_channels, len(subs), channels=cfg.meta_channels, n_layers=cfg.meta_layers)
+    history, optimizer_state = [], None
+    if state is not None:
+        meta.load_state_dict(state["net"])
+        history, optimizer_state = list(state["history"]), state["optimizer"]
+    opponent, latest = None, None
+    if cfg.hasp_opponent == "pool":
+        opponent, latest = opponent_pool(bank, meta, cfg.n_envs, cfg.hasp_interval, seed, cfg.device)
+    env = HASPEnv(engine, bank, cfg.hasp_interval, opponent, evaluate.GeneralsReward(cfg.step_penalty), cfg.gamma)
+    ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
+                            update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
+                            gamma=cfg.gamma ** cfg.hasp_interval, precision=cfg.precision,
+                            compile=cfg.compile == "on")
+
+    def after_iteration(row, net, optimizer) -> bool:
+        history.append(row)
+        if latest is not None:
+            latest.load_state_dict(net.state_dict())  # the pool's latest self plays as HASP does now
+        return bool(on_iteration and on_iteration(history, net, optimizer))
+    ppo.train(env, meta, ppo_cfg, learner_seats=env.seats if opponent is None else (0,), desc=log_desc,
+              progress=cfg.progress, start_iteration=len(history), optimizer_state=optimizer_state,
+              on_iteration=after_iteration)
+    return meta.cpu(), ppo_cfg, history
 
 
 def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
-    """Algorithm 1, lines 11-14: a fresh high-level policy trained by self-play over the frozen sub-policies."""
+    """Algorithm 1, lines 11-14: a fresh high-level policy over the run's frozen sub-policies,
+    resumable part-way as the PPO stages of csp.py are."""
     cfg, seed, name = run.cfg, run.cfg.seed + k, f"hasp_{k}.pt"
-    bank = ppo.SubPolicyBank([ppo.load_checkpoint(run.path(f), "ConvPolicy")[0] for f in subs], cfg.device,
-                             cfg.precision)
-    torch.manual_seed(seed)
-    memory = cfg.observation == "memory"
-    engine = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=memory)
-    meta = ppo.MetaPolicy(engine.n_channels, len(subs), channels=cfg.meta_channels)
-    env = HASPEnv(engine, bank)
-    ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.hasp_iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
-                            gamma=cfg.gamma, precision=cfg.precision, compile=cfg.compile == "on")
-    started = time.perf_counter()
-    history = ppo.train(env, meta, ppo_cfg, learner_seats=(0, 1), reward_fn=evaluate.GeneralsReward(cfg.step_penalty),
-                        log_path=run.path(f"logs/hasp_{k}.csv"), desc=f"hasp_{k}", progress=cfg.progress)
-    seconds, samples = time.perf_counter() - started, history[-1]["samples"]
-    ppo.save_checkpoint(run.path(name), meta.cpu(), dict(
+    state, started = run.load_resume(), time.perf_counter()
+    done_seconds = 0.0 if state is None else state["seconds"]
+    meta, ppo_cfg, history = hasp_training(
+        cfg, [run.path(f) for f in subs], seed, cfg.hasp_iterations, f"hasp_{k}", state,
+        lambda history, net, optimizer: run.save_progress(run.path(f"logs/hasp_{k}.csv"), history, net, optimizer,
+                                                          cfg.hasp_iterations,
+                                                          done_seconds + time.perf_counter() - started))
+    seconds, samples = done_seconds + time.perf_counter() - started, history[-1]["samples"]
+    ppo.save_checkpoint(run.path(name), meta, dict(
         config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed,
         iterations=cfg.hasp_iterations, seconds=seconds, samples=samples, metrics=history[-1],
-        sub_policies=list(subs), sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
+        interval=cfg.hasp_interval, sub_policies=list(subs),
+        sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
+    run.resume_path().unlink(missing_ok=True)
     return dict(files=[name], seconds=seconds, samples=samples)
 
 
@@ -158,7 +249,7 @@ def hasp_policies(run: Run, subs: list[str]) -> list[str]:
                 raise FileNotFoundError(f"--eval-only: {run.path(name)} is not in the run; "
                                         f"train it without --eval-only")
             continue
-        key = {f: getattr(cfg, f) for f in HASP_FIELDS}
+        key = evaluate.stage_key(cfg, HASP_FIELDS)
         run.stage(f"hasp_{k}", key, subs, lambda: train_hasp(run, k, subs))
     run.set_members(hasp=names)
     return names

@@ -2,6 +2,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import csp  # noqa: E402
@@ -13,3 +14,12 @@ def quick_generals_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("generals_quick")
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
     return run_dir
+
+
+@pytest.fixture
+def one_thread():
+    """Torch on one thread for the test (tiny nets: more threads only add contention)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

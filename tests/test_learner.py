@@ -17,13 +17,9 @@ import flobot  # noqa: E402
 import generals_env  # noqa: E402
 import ppo  # noqa: E402
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny nets: threads only add contention
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+
 
 
 class ScriptedGames:

@@ -14,13 +14,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import ppo  # noqa: E402
 import rps_env  # noqa: E402
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny nets: threads only add contention
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny nets: threads only add contention
-    yield
-    torch.set_num_threads(threads)
+
 
 
 def test_gae_matches_plain_loop():

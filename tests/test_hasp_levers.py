@@ -1,0 +1,205 @@
+"""HASP's levers (hasp.py, ppo.HASPAgent): how long a pick lasts, whom it trains against, the
+Nash-mixture route, and resuming a stage part-way; one known answer: facing a fixed sub-policy,
+the high-level policy learns to pick that sub-policy's counter."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import csp
+import evaluate
+import generals_env as ge
+import hasp
+import ppo
+
+
+class Always(nn.Module):
+    """A stand-in sub-policy that always plays action ``action`` (of ``n_actions``)."""
+
+    def __init__(self, action: int, n_actions: int):
+        super().__init__()
+        self.action, self.n_actions = action, n_actions
+
+    def forward(self, obs):
+        logits = torch.full((len(obs), self.n_actions), -1e4)
+        logits[:, self.action] = 1e4
+        return logits, torch.zeros(len(obs))
+
+
+class RepeatedRPS:
+    """A two-seat engine with GeneralsEnv's batched interface where each tick is a round of
+    rock-paper-scissors (actions 0, 1, 2; 1 beats 0, 2 beats 1, 0 beats 2); a game lasts
+    ``length`` ticks and is won by whoever won more rounds (reward +1 / -1 on its last tick)."""
+    n_players, pass_action, n_channels = 2, 3, 1
+
+    def __init__(self, n_envs: int, length: int):
+        self.n_envs, self.length = n_envs, length
+        self.tick, self.lead = np.zeros(n_envs, dtype=np.int64), np.zeros(n_envs, dtype=np.int64)
+
+    def _observe(self):
+        return (np.zeros((self.n_envs, 2, 1, 3, 3), dtype=np.int16),
+                {"action_mask": np.ones((self.n_envs, 2, 4), dtype=bool), "winner": np.full(self.n_envs, -1),
+                 "episode_ticks": np.zeros(self.n_envs, dtype=np.int64)})
+
+    def reset(self, seed=None):
+        self.tick[:], self.lead[:] = 0, 0
+        return self._observe()
+
+    def step(self, actions):
+        a, b = actions[:, 0], actions[:, 1]
+        self.lead += np.where((a - b) % 3 == 1, 1, np.where((b - a) % 3 == 1, -1, 0))
+        self.tick += 1
+        ended = self.tick >= self.length
+        winner = np.where(ended & (self.lead > 0), 0, np.where(ended & (self.lead < 0), 1, -1))
+        reward = np.stack([np.where(winner == 0, 1.0, np.where(winner == 1, -1.0, 0.0))] * 2, axis=1)
+        reward[:, 1] *= -1
+        terminated, ticks = ended & (winner >= 0), np.where(ended, self.tick, 0)
+        truncated = ended & (winner < 0)
+        self.tick[ended], self.lead[ended] = 0, 0
+        obs, info = self._observe()
+        info.update(winner=winner, episode_ticks=ticks)
+        return obs, reward.astype(np.float32), terminated, truncated, info
+
+
+def rps_bank() -> ppo.SubPolicyBank:
+    return ppo.SubPolicyBank([Always(k, 4) for k in range(3)])  # rock, paper, scissors
+
+
+@pytest.mark.parametrize("interval", [1, 4])
+def test_facing_a_fixed_sub_policy_hasp_learns_to_pick_its_counter(interval, one_thread):
+    """A game of ``interval`` rounds, one pick: each pick decides a game, so its value is known."""
+    torch.manual_seed(0)
+    bank = rps_bank()
+    opponent = ppo.PolicyAgent(Always(0, 4), 32, 1)  # always rock: paper (sub-policy 1) is the counter
+    env = hasp.HASPEnv(RepeatedRPS(32, length=interval), bank, interval, opponent, evaluate.GeneralsReward(0.0),
+                       0.99)
+    meta = ppo.MetaPolicy(1, 3, channels=4)
+    cfg = ppo.PPOConfig(seed=0, iterations=40, n_steps=8, update_epochs=4, lr=1e-2, ent_coef=0.0,
+                        gamma=0.99 ** interval)
+    history = ppo.train(env, meta, cfg, learner_seats=(0,), progress=False)
+    picks = torch.softmax(meta(torch.zeros(1, 1, 3, 3, dtype=torch.int16))[0], -1)[0]
+    assert picks[1] > 0.9, picks
+    assert history[-1]["win_rate"] > 0.9
+
+
+def test_a_step_of_k_ticks_sums_their_discounted_rewards_and_ends_with_its_game():
+    bank = rps_bank()
+    opponent = ppo.PolicyAgent(Always(0, 4), 2, 1)
+    engine = RepeatedRPS(2, length=6)
+    env = hasp.HASPEnv(engine, bank, 4, opponent, lambda env, r, term, trunc, info: r - 0.1, 0.5)
+    obs, info = env.reset()
+    assert obs.shape == (2, 1, 1, 3, 3) and info["action_mask"].shape == (2, 1, 3)
+    _, reward, terminated, _, info = env.step(np.array([[1], [0]]))  # paper wins rounds, rock draws them
+    assert engine.tick.tolist() == [4, 4] and not terminated.any()
+    assert np.allclose(reward[:, 0], -0.1 * (1 + 0.5 + 0.25 + 0.125))
+    # the game ends on its 6th tick, two ticks into the step: the step stops crediting there
+    _, reward, terminated, truncated, info = env.step(np.array([[1], [0]]))
+    assert terminated.tolist() == [True, False] and truncated.tolist() == [False, True]
+    assert info["winner"].tolist() == [0, -1] and info["episode_ticks"].tolist() == [6, 6]
+    assert np.allclose(reward[:, 0], [-0.1 + 0.5 * 0.9, -0.1 - 0.05])
+    with pytest.raises(ValueError, match="at least one tick"):
+        hasp.HASPEnv(engine, bank, 0)
+
+
+class CountingMeta(nn.Module):
+    """A high-level policy that always prefers sub-policy 1 and counts the rows it decides for."""
+
+    def __init__(self):
+        super().__init__()
+        self.rows = 0
+
+    def forward(self, obs):
+        self.rows += len(obs)
+        logits = torch.full((len(obs), 2), -1e4)
+        logits[:, 1] = 0.0
+        return logits, torch.zeros(len(obs))
+
+
+@pytest.mark.parametrize("interval,picks", [(1, 10), (4, 3), (0, 1)])
+def test_hasp_agent_picks_at_the_start_and_every_interval_ticks(interval, picks):
+    meta = CountingMeta()
+    agent = ppo.HASPAgent(meta, ppo.SubPolicyBank([Always(0, 4), Always(1, 4)]), 1, 0, interval=interval)
+    env = RepeatedRPS(1, length=100)
+    obs, info = env.reset()
+    for _ in range(10):
+        assert agent.act(env, obs, info["action_mask"])[0, 0] == 1
+    assert meta.rows == picks and agent.choices.tolist() == [0, 10]
+    agent.games_ended(np.array([True]))  # a new game: a fresh pick at once
+    agent.act(env, obs, info["action_mask"])
+    assert meta.rows == picks + 1
+
+
+def test_random_ensemble_per_game_keeps_its_pick_through_the_game():
+    bank = ppo.SubPolicyBank([Always(k, 4) for k in range(3)])
+    agent = ppo.HASPAgent(None, bank, 64, 0, seed=0, interval=0)
+    env = RepeatedRPS(64, length=100)
+    obs, info = env.reset()
+    first = agent.act(env, obs, info["action_mask"])[:, 0]
+    for _ in range(20):
+        assert (agent.act(env, obs, info["action_mask"])[:, 0] == first).all()
+    assert len(set(first.tolist())) == 3
+
+
+def test_mixture_policy_is_its_weights():
+    mixture = ppo.MixturePolicy([0.25, 0.75, 0.0])
+    logits, value = mixture(torch.zeros(5, 1, 3, 3))
+    assert torch.allclose(torch.softmax(logits, -1), torch.tensor([[0.25, 0.75, 0.0]] * 5))
+    assert (value == 0).all()
+    with pytest.raises(ValueError, match="summing to 1"):
+        ppo.MixturePolicy([0.5, 0.6])
+
+
+def test_a_killed_ppo_stage_resumes_where_its_state_was_saved(quick_generals_run, tmp_path, monkeypatch):
+    run_dir = tmp_path / "run"
+    shutil.copytree(quick_generals_run, run_dir)
+    monkeypatch.setattr(evaluate, "RESUME_EVERY", 2)
+    args = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--until", "csp_1",
+            "--iterations", "5", "--force"]
+    calls = []
+    original = ppo.train
+
+    def killed_after_three(*a, on_iteration=None, **k):   # the run is killed during iteration 4
+        def hook(row, net, optimizer):
+            if row["iteration"] == 4:
+                raise KeyboardInterrupt
+            return on_iteration(row, net, optimizer)
+        calls.append(k["start_iteration"])
+        return original(*a, on_iteration=hook, **k)
+    monkeypatch.setattr(ppo, "train", killed_after_three)
+    assert csp.main(args) == 130
+    assert (run_dir / "csp_0.state.pt").is_file()   # saved after iteration 2 (every 2, not the last)
+    shutil.copy(run_dir / "csp_0.state.pt", tmp_path / "saved.state.pt")
+    monkeypatch.setattr(ppo, "train", original)
+    resumed = []
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: resumed.append(k["start_iteration"]) or original(*a, **k))
+    assert csp.main(args) == 0
+    assert calls == [0] and resumed[0] == 2
+    assert not (run_dir / "csp_0.state.pt").exists()
+    log = (run_dir / "logs" / "csp_0.csv").read_text().splitlines()
+    assert [int(line.split(",")[0]) for line in log[1:]] == [1, 2, 3, 4, 5]
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["stages"]["csp_0"]["samples"] == 5 * 8 * 16 * 2
+    # a resume state saved under other flags (here 5 iterations, not 6) is not used
+    shutil.copy(tmp_path / "saved.state.pt", run_dir / "csp_0.state.pt")
+    resumed.clear()
+    assert csp.main(args[:-2] + ["6", "--force"]) == 0
+    assert resumed[0] == 0 and not (run_dir / "csp_0.state.pt").exists()
+
+
+def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(quick_generals_run, run_dir)
+    args = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--force",
+            "--hasp-opponent", "pool", "--hasp-interval", "4"]
+    assert hasp.main(args) == 0
+    meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
+    assert metadata["interval"] == 4 and metadata["config"]["hasp_opponent"] == "pool"
+    assert metadata["samples"] == 2 * 8 * 16   # one seat learns: 8 games x 16 decisions per iteration
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["stages"]["hasp_0"]["key"]["hasp_interval"] == 4
+    # the paper's settings keep the key they had before the levers existed, so older runs stay up to date
+    paper = evaluate.stage_key(evaluate.GeneralsConfig(), hasp.HASP_FIELDS)
+    assert not {"hasp_interval", "hasp_opponent", "meta_layers"} & set(paper) and "hasp_ent_coef" in paper
