@@ -222,6 +222,12 @@ class GeneralsConfig(StageFlags):
                            f"({', '.join(GENERALS_SECTIONS)}; table3 and tsne need the whole chain): two commands "
                            "on one run directory may build different sections side by side", "run")
     eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation", minimum=2)
+    references: bool = option(False, "hasp.py: Table 4's reference rows too: each sub-policy alone, the best of them "
+                                     "per opponent, Random-Ens with one pick per game, and the LP route (the Nash "
+                                     "mixture of the sub-policies' payoff matrix, one sub-policy drawn per game); "
+                                     "kept by the run once asked for", "evaluation")
+    nash_games: int = option(200, "games per pair of sub-policies in the payoff matrix of the LP route",
+                             "evaluation", minimum=2)
     hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation", minimum=2)
     probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures", minimum=2)
     tsne_points: int = option(8, "t-SNE points per sub-policy (probe states split into groups)", "figures", minimum=2)
@@ -229,7 +235,7 @@ class GeneralsConfig(StageFlags):
 
     QUICK = dict(max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2, bc_epochs=1, n_envs=8,
                  n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
-                 hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
+                 hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, nash_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
 
     def budget(self, name: str) -> int:
         """A training budget after --scale: iterations, demo_games or demo_random_games."""
@@ -241,7 +247,7 @@ CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
 # Flags that say how and where a command runs, or how many games an evaluation plays (a smaller
 # evaluation never replaces a larger one), not what the run is: never compared with the manifest.
 RUNTIME_FIELDS = ("run_dir", "quick", "force", "device", "threads", "progress", "precision", "compile", "eval_only",
-                  "until", "only", "eval_games", "hasp_eval_games", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
+                  "until", "only", "eval_games", "hasp_eval_games", "nash_games", "references", "probe_states", "tsne_points", "tsne_games", "gif_ticks")
 
 
 def flag(name: str) -> str:

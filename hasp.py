@@ -255,8 +255,45 @@ def hasp_policies(run: Run, subs: list[str]) -> list[str]:
     return names
 
 
-def evaluate_table4(run: Run, hasp: list[str]) -> dict:
-    """Every agent of Table 4 against every held-out agent and FloBot, on the same seeded maps."""
+def nash_mixture(run: Run, subs: list[str]) -> str:
+    """The LP route of section 3.3 on generals: the empirical payoff matrix between the sub-policies
+    (2 * score - 1 of row against column on the evaluation maps: antisymmetric, zero-sum), its Nash
+    mixture by solve_nash, saved as hasp_nash.pt: a MixturePolicy that draws one sub-policy per game."""
+    cfg, n = run.cfg, len(subs)
+    payoff = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            result = run.evaluate(f"{subs[i].removesuffix('.pt')} vs {subs[j].removesuffix('.pt')}", subs[i], subs[j],
+                                  cfg.nash_games, cfg.seed + 1)
+            payoff[i, j], payoff[j, i] = 2 * result["score"] - 1, 1 - 2 * result["score"]
+    mixture, value = solve_nash(payoff)
+
+    def build() -> dict:
+        ppo.save_checkpoint(run.path("hasp_nash.pt"), ppo.MixturePolicy(mixture.tolist()), dict(
+            interval=0, payoff=payoff.tolist(), game_value=value, games_per_pair=cfg.nash_games,
+            sub_policies=list(subs), sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
+        return dict(files=["hasp_nash.pt"], mixture=mixture.tolist(), game_value=value)
+    record = run.stage("hasp_nash", dict(games_per_pair=cfg.nash_games, seed=cfg.seed + 1), subs, build)
+    print("  Nash mixture over the sub-policies: " + " ".join(f"{w:.2f}" for w in record["mixture"])
+          + f" (game value {record['game_value']:+.3f})")
+    return "hasp_nash.pt"
+
+
+def best_per_opponent(evaluations: dict, agents: list[str], opponents: list[str]) -> dict:
+    """What a perfect per-game pick among ``agents`` would get: for each opponent the agent with
+    the highest mean reward against it, and the min over opponents of those rewards."""
+    rows = {}
+    for o in opponents:
+        best = max(agents, key=lambda a: evaluations[a][o]["mean_reward"])
+        rows[o] = dict(agent=best, reward=evaluations[best][o]["mean_reward"], score=evaluations[best][o]["score"])
+    rows["min"] = dict(reward=min(rows[o]["reward"] for o in opponents))
+    return rows
+
+
+def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
+    """Every agent of Table 4 against every held-out agent and FloBot, on the same seeded maps;
+    with --references also each sub-policy alone, the best of them per opponent, Random-Ens with one
+    pick per game and the LP route (HASP-Nash)."""
     cfg = run.cfg
     opponents = {**run.members("heldout", "python csp.py --game generals"), "FloBot": "flobot"}
 
@@ -269,10 +306,18 @@ def evaluate_table4(run: Run, hasp: list[str]) -> dict:
     selfplay = {f"Self-Play seed {k}": name
                 for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))}
     evaluations.update(against_all(selfplay))
-    agents.update(selfplay)
-    methods = {m: [a for a in agents if a.startswith(m)] for m in ("HASP", "Random-Ens", "Self-Play")}
+    methods = {"HASP": [a for a in agents if a.startswith("HASP seed")], "Random-Ens": ["Random-Ens"],
+               "Self-Play": list(selfplay)}
     table5 = {o: np.mean([evaluations[a][o]["choices"] for a in methods["HASP"]], axis=0).tolist() for o in opponents}
-    return dict(table4=evaluate.table4(evaluations, methods), table5=table5)
+    out = dict(table4=evaluate.table4(evaluations, methods), table5=table5)
+    if cfg.references or "references" in run.results().get("hasp", {}):  # once asked for, kept
+        alone = {f.removesuffix(".pt"): f for f in subs}
+        extra = {**alone, "Random-Ens per game": "random-ens-game", "HASP-Nash": nash_mixture(run, subs)}
+        evaluations.update(against_all(extra))
+        out["references"] = evaluate.table4(evaluations, {name: [name] for name in extra})
+        out["best_sub_policy"] = best_per_opponent(evaluations, list(alone), list(opponents))
+        out["nash_choices"] = {o: evaluations["HASP-Nash"][o]["choices"] for o in opponents}
+    return out
 
 
 def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
@@ -291,7 +336,7 @@ def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
 def run_generals(run: Run) -> None:
     subs = run.members("sub_policies", "python csp.py --game generals")
     hasp = hasp_policies(run, subs)
-    results = evaluate_table4(run, hasp)
+    results = evaluate_table4(run, hasp, subs)
     stages = run.manifest["stages"]
     # HASP's budget: every sub-policy's PPO samples plus its own (mean over seeds), beside the baseline's
     results["hasp_total_samples"] = (sum(stages[s.removesuffix(".pt")]["samples"] for s in subs)

@@ -271,6 +271,7 @@ def phase2_tables(csp: dict, hasp: dict) -> list[str]:
     t5 = markdown_table(["sub-policy"] + [f"csp_{i}" for i in range(len(freq))],
                         [["ours"] + [f"{p:.2f}" for p in freq]])
     flo = table4["HASP"]["FloBot"]
+    references = reference_tables(hasp, opponents) if "references" in hasp else []
     return ["### Table 3: reward of an agent trained against csp_1-3 together, and of the best sub-policy",
             "Reward = the paper's (+1 win, -1 loss, -0.005 per other tick), mean over games; the paper's columns "
             "are its sub-policies 1-3.", t3,
@@ -281,9 +282,27 @@ def phase2_tables(csp: dict, hasp: dict) -> list[str]:
             "Win rates, pooled over seeds, with 95% Wilson intervals:", wins,
             f"**HASP against FloBot: {100 * flo['win_rate']:.1f}% wins (95% CI {100 * flo['win_ci'][0]:.1f}-"
             f"{100 * flo['win_ci'][1]:.1f}%, {flo['games']} games); paper: {100 * PAPER_FLOBOT_WIN_RATE:.0f}%.**",
+            *references,
             "### Table 5: how often HASP picks each sub-policy against `expand_left`",
             "Share of ticks, mean over HASP seeds. The paper's six sub-policies: "
             + " ".join(f"{p:.2f}" for p in PAPER_TABLE5) + ".", t5]
+
+
+def reference_tables(hasp: dict, opponents: list[str]) -> list[str]:
+    """Table 4's reference rows (hasp.py --references): each sub-policy alone, the best of them per
+    opponent (a perfect per-game pick), Random-Ens with one pick per game, and the LP route."""
+    refs, best = hasp["references"], hasp["best_sub_policy"]
+    rows = [[name] + [f"{signed(r[o]['reward'])} ({100 * r[o]['win_rate']:.0f}%)" for o in opponents]
+            + [signed(r["min"]["reward"])] for name, r in refs.items()]
+    rows.append(["best sub-policy per opponent"] + [f"{signed(best[o]['reward'])} ({best[o]['agent']})"
+                                                    for o in opponents] + [signed(best["min"]["reward"])])
+    games = next(iter(refs.values()))[opponents[0]]["games"]
+    nash = hasp["nash_choices"][opponents[0]]
+    return ["### Table 4's reference rows",
+            f"Mean reward (win rate) per opponent, {games} games per cell on the same maps as Table 4. HASP-Nash: "
+            "the Nash mixture of the sub-policies' empirical payoff matrix (the paper's LP route), one sub-policy "
+            "drawn per game: " + " ".join(f"{p:.2f}" for p in nash) + " of the ticks against "
+            f"`{opponents[0]}`.", markdown_table(["reward (win rate)"] + opponents + ["min"], rows)]
 
 
 def curve_and_times(results: dict, manifest: dict) -> list[str]:
