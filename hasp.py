@@ -24,19 +24,22 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.optimize import linprog
 
+import csp
 import evaluate
 import generals_env
 import ppo
 import rps_env
-from evaluate import Run
+from evaluate import Run, option
 
 
 def solve_nash(payoff: np.ndarray) -> tuple[np.ndarray, float]:
@@ -353,9 +356,194 @@ def run_generals(run: Run) -> None:
     print(run.report("hasp_vs_flobot.gif", "results.json", "evaluations.json", "manifest.json"))
 
 
+# =========================================================================== the HASP benchmark
+#
+# The high-level policy trained over a finished run's frozen sub-policies with given settings,
+# scored at sample milestones against the run's held-out agents and FloBot on the run's Table 4
+# maps (python hasp.py bench). Table 4's reference rows of that run (hasp.py --references) are
+# the bar: each sub-policy alone, the best per opponent, Random-Ens, the LP route, Self-Play.
+
+# how the benchmark runs and what it scores: may change when a run resumes
+BENCH_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "eval_samples",
+                        "eval_games")
+
+
+@dataclass
+class HASPBenchConfig:
+    """Every flag of ``python hasp.py bench``."""
+    run_dir: str = option("runs/hasp_bench/paper_s0", "this arm and seed's folder: bench.json, resume.pt (while "
+                                                      "unfinished), hasp.pt, logs/train.csv", "run")
+    sub_run: str = option("runs/generals_1m_value", "the finished run whose sub-policies HASP picks from and "
+                                                    "whose held-out agents and FloBot score it", "run")
+    device: str = option("cpu", "cpu or cuda", "run")
+    threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1)
+    precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
+                            choices=["auto", *ppo.PRECISIONS])
+    compile: str = option("off", "torch.compile the high-level network in training (on, off, auto)", "run",
+                          choices=list(ppo.COMPILE_CHOICES))
+    progress: bool = option(True, "show a progress bar", "run")
+    seed: int = option(0, "seeds torch, the network and the training maps (stream 2000 + seed, never the "
+                          "evaluation's)", "run", minimum=0)
+    samples: int = option(500_000, "training budget in ticks played by HASP's learning seats (with a pick "
+                                   "every k ticks, k ticks per decision), the same for every interval", "budget",
+                          minimum=1)
+    eval_samples: str = option("0,500000,2000000,5000000", "tick counts at which HASP is saved and scored", "budget")
+    eval_games: int = option(200, "games per opponent per score (seats alternated)", "budget", minimum=2)
+    eval_seed: int = option(1, "seed of the evaluation maps (the sub-run's Table 4 maps: its --seed + 1)", "budget",
+                            minimum=0)
+    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
+    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
+    gamma: float = option(0.995, "discount per tick", "game", above=0, maximum=1)
+    observation: str = option("memory", "the planes the networks read (the sub-run's)", "game",
+                              choices=["classic", "memory"])
+    hasp_opponent: str = option("self", "self (both seats play HASP, Algorithm 1) or pool (seat 1: each game one "
+                                        "of the frozen sub-policies or HASP's latest self)", "hasp",
+                                choices=["self", "pool"])
+    hasp_interval: int = option(1, "ticks each pick lasts (the paper: 1)", "hasp", minimum=1)
+    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice", "hasp")
+    hasp_update_epochs: int = option(4, "PPO passes over each rollout", "hasp", minimum=1)
+    meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
+    meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
+                              minimum=1)
+    n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
+    n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1)
+    lr: float = option(3e-4, "Adam learning rate", "hasp", above=0)
+
+
+class HASPBench:
+    """One folder of the HASP benchmark: bench.json (the settings' key, the scores at each
+    milestone, ``final``), resume.pt (the network, Adam's state, the per-iteration history and the
+    clock: all a rerun needs to resume; removed once finished), hasp.pt (the latest scored policy,
+    playable by evaluate.py) and logs/train.csv."""
+
+    def __init__(self, cfg: HASPBenchConfig):
+        self.cfg, self.dir = cfg, Path(cfg.run_dir)
+        sub_run = Path(cfg.sub_run)
+        if not (sub_run / "manifest.json").is_file():
+            raise FileNotFoundError(f"--sub-run {sub_run}: no such run directory (no manifest.json)")
+        members = evaluate.read_json(sub_run / "manifest.json", "run manifest").get("members", {})
+        if "sub_policies" not in members or "heldout" not in members:
+            raise FileNotFoundError(f"--sub-run {sub_run} has no sub-policies or held-out agents; run csp.py first")
+        self.subs = [sub_run / f for f in members["sub_policies"]]
+        self.opponents = {**{name: str(sub_run / f) for name, f in members["heldout"].items()}, "FloBot": "flobot"}
+        self.precision = ppo.resolve_precision(cfg.precision, cfg.device)
+        self.compiled = ppo.resolve_compile(cfg.compile, cfg.device)
+        (self.dir / "logs").mkdir(parents=True, exist_ok=True)
+        ppo.remove_stale_temp_files(self.dir)
+        self.record_path, self.state_path = self.dir / "bench.json", self.dir / "resume.pt"
+        self.key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in BENCH_RUNTIME_FIELDS}
+        self.key["sub_policy_sha256"] = [ppo.file_digest(f) for f in self.subs]
+        self.record = (evaluate.read_json(self.record_path, "HASP benchmark record") if self.record_path.exists()
+                       else dict(key=self.key, points=[]))
+        changed = [k for k in self.key if self.record["key"].get(k) != self.key[k]]
+        if changed:
+            raise ValueError(f"{self.dir} was trained with other settings or sub-policies ({', '.join(changed)}); "
+                             f"use another --run-dir")
+        self.marks = csp.milestones(cfg.eval_samples, "--eval-samples")
+        seats = 2 if cfg.hasp_opponent == "self" else 1
+        self.ticks_per_iteration = cfg.n_envs * cfg.n_steps * seats * cfg.hasp_interval
+        self.iterations = -(-cfg.samples // self.ticks_per_iteration)
+        self.state = ppo.load_plain(self.state_path, "HASP benchmark state") if self.state_path.exists() else None
+        self.clock = csp.LearnerClock(*((self.state["train_seconds"], self.state["cpu_seconds"]) if self.state
+                                        else (0.0, 0.0)))
+        self.scored = {p["ticks"] for p in self.record["points"]}
+
+    def save_policy(self, meta: torch.nn.Module, ticks: int) -> Path:
+        """hasp.pt: the policy as a HASP checkpoint, its sub-policies named relative to this folder."""
+        path = self.dir / "hasp.pt"
+        ppo.save_checkpoint(path, meta, dict(
+            bench=self.key, ticks=ticks, interval=self.cfg.hasp_interval, cpu_seconds=self.clock.cpu,
+            sub_policies=[os.path.relpath(f, self.dir) for f in self.subs],
+            sub_policy_sha256=self.key["sub_policy_sha256"]))
+        return path
+
+    def score(self, meta: torch.nn.Module, ticks: int) -> None:
+        """Save the policy and score it against every held-out agent and FloBot."""
+        cfg, path = self.cfg, self.save_policy(meta, ticks)
+        against = {}
+        for name, spec in self.opponents.items():
+            result = evaluate.match(str(path), spec, cfg.eval_games, cfg.eval_seed, cfg.max_ticks, cfg.step_penalty,
+                                    cfg.device, precision=self.precision)
+            against[name] = {k: result[k] for k in ("games", "wins", "draws", "losses", "score", "score_ci",
+                                                    "win_rate", "win_ci", "mean_reward", "reward_ci", "mean_ticks",
+                                                    "choices")}
+            print(f"  {ticks:>9,} ticks vs {name}: {evaluate.describe(result)}")
+        point = dict(ticks=ticks, decisions=ticks // cfg.hasp_interval, train_seconds=self.clock.wall,
+                     cpu_seconds=self.clock.cpu, precision=self.precision, against=against,
+                     min_reward=min(r["mean_reward"] for r in against.values()),
+                     min_score=min(r["score"] for r in against.values()))
+        self.record["points"] = sorted([p for p in self.record["points"] if p["ticks"] != ticks] + [point],
+                                       key=lambda p: p["ticks"])
+        self.scored.add(ticks)
+        evaluate.write_json(self.record_path, self.record)
+
+    def after_iteration(self, history: list[dict], net: torch.nn.Module, optimizer: torch.optim.Optimizer) -> bool:
+        """hasp_training's hook: log, save the state now and then, score at the milestones."""
+        self.clock.tick()
+        ticks = len(history) * self.ticks_per_iteration
+        ppo.write_csv(self.dir / "logs" / "train.csv", [dict(row, ticks=(i + 1) * self.ticks_per_iteration)
+                                                         for i, row in enumerate(history)])
+        passed = [m for m in self.marks if ticks - self.ticks_per_iteration < m <= ticks]
+        if passed or len(history) % evaluate.RESUME_EVERY == 0:
+            ppo.atomic_write(self.state_path, lambda f: torch.save(dict(
+                net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
+                train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu), f))
+        if passed and ticks not in self.scored:
+            self.score(copy.deepcopy(net).cpu(), ticks)
+        self.clock.resume()  # the evaluation's time is not training time
+        return False
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        if 0 in self.marks and 0 not in self.scored:
+            torch.manual_seed(2000 + cfg.seed)
+            engine_channels = generals_env.N_MEMORY_CHANNELS if cfg.observation == "memory" else generals_env.N_CHANNELS
+            self.score(ppo.MetaPolicy(engine_channels, len(self.subs), cfg.meta_channels, cfg.meta_layers), 0)
+        done = len(self.state["history"]) if self.state else 0
+        if done < self.iterations:
+            if self.state:
+                print(f"resuming {self.dir} at iteration {done} of {self.iterations}")
+            run_cfg = dataclasses.replace(cfg, precision=self.precision, compile="on" if self.compiled else "off")
+            self.clock.resume()
+            meta, _, history = hasp_training(run_cfg, self.subs, 2000 + cfg.seed, self.iterations,
+                                             f"hasp bench {self.dir.name}", self.state, self.after_iteration)
+            ticks = len(history) * self.ticks_per_iteration
+            if ticks not in self.scored:
+                self.score(meta, ticks)
+        self.record["final"] = self.record["points"][-1]
+        evaluate.write_json(self.record_path, self.record)
+        self.state_path.unlink(missing_ok=True)  # finished: the resume state has done its job
+        return self.record
+
+
+def bench_main(argv: list[str]) -> int:
+    cfg = ppo.parse_config(HASPBenchConfig, argv, "The HASP benchmark: the high-level policy trained over a run's "
+                                                  "frozen sub-policies, scored at tick milestones against the run's "
+                                                  "held-out agents and FloBot.")
+    evaluate.stop_on_sigterm()
+    try:
+        evaluate.validate(cfg)
+        torch.set_num_threads(cfg.threads)
+        generals_env.set_threads(cfg.threads)
+        final = HASPBench(cfg).run()["final"]
+    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: the state saved last is complete; rerun the same command to resume", file=sys.stderr)
+        return 130
+    print(f"{cfg.run_dir}: {final['ticks']:,} ticks, {final['cpu_seconds'] / 60:.1f} CPU min, min reward "
+          f"{final['min_reward']:+.3f}, " + ", ".join(f"{o} {100 * r['score']:.1f}%" for o, r in final["against"].items()))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:
+        return bench_main(argv[1:])
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
-                               "HASP high-level policy and the evaluation against the test players.",
+                               "HASP high-level policy and the evaluation against the test players "
+                               "(python hasp.py bench --help: the HASP benchmark).",
                                help_groups=("run", "game", "hasp", "evaluation", "figures"))
 
 

@@ -203,3 +203,42 @@ def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_
     # the paper's settings keep the key they had before the levers existed, so older runs stay up to date
     paper = evaluate.stage_key(evaluate.GeneralsConfig(), hasp.HASP_FIELDS)
     assert not {"hasp_interval", "hasp_opponent", "meta_layers"} & set(paper) and "hasp_ent_coef" in paper
+
+
+def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_generals_run, tmp_path, capsys,
+                                                                          monkeypatch):
+    """`hasp.py bench` at tiny budgets: scored at 0 and each milestone against every held-out agent and
+    FloBot; a killed run resumes from its resume.pt, which is gone once the budget is spent."""
+    arm = tmp_path / "pool_k4_s0"
+    flags = ["bench", "--sub-run", str(quick_generals_run), "--run-dir", str(arm), "--hasp-opponent", "pool",
+             "--hasp-interval", "4", "--n-envs", "4", "--n-steps", "4", "--max-ticks", "60", "--eval-games", "2",
+             "--eval-samples", "0,128", "--samples", "256", "--no-progress", "--precision", "fp32"]
+    monkeypatch.setattr(evaluate, "RESUME_EVERY", 1)
+    original = ppo.train
+
+    def killed_in_iteration_3(*a, on_iteration=None, **k):
+        def hook(row, net, optimizer):
+            if row["iteration"] == 3:
+                raise KeyboardInterrupt
+            return on_iteration(row, net, optimizer)
+        return original(*a, on_iteration=hook, **k)
+    monkeypatch.setattr(ppo, "train", killed_in_iteration_3)
+    assert hasp.main(flags) == 130
+    assert ppo.load_plain(arm / "resume.pt", "HASP benchmark state")["history"][-1]["iteration"] == 2
+    monkeypatch.setattr(ppo, "train", original)
+    assert hasp.main(flags) == 0
+    assert "resuming" in capsys.readouterr().out and not (arm / "resume.pt").exists()
+    record = json.loads((arm / "bench.json").read_text())
+    assert [p["ticks"] for p in record["points"]] == [0, 128, 256]   # 4 games x 4 decisions x 4 ticks per iteration
+    assert [p["decisions"] for p in record["points"]] == [0, 32, 64]
+    final = record["final"]
+    assert set(final["against"]) == {"expand_left", "expand_right", "expand_more", "FloBot"}
+    assert final["min_reward"] == min(r["mean_reward"] for r in final["against"].values())
+    assert np.isclose(sum(final["against"]["FloBot"]["choices"]), 1.0)
+    _, metadata = ppo.load_checkpoint(arm / "hasp.pt", expected_class="MetaPolicy")
+    assert metadata["interval"] == 4 and metadata["ticks"] == 256
+    assert evaluate.agent_factory(str(arm / "hasp.pt"))(2, np.array([[0], [1]])).interval == 4
+    assert hasp.main(flags + ["--hasp-interval", "2"]) == 1   # not the same arm
+    assert "hasp_interval" in capsys.readouterr().err
+    assert hasp.main(["bench", "--sub-run", str(tmp_path / "nowhere"), "--run-dir", str(arm)]) == 1
+    assert "no such run directory" in capsys.readouterr().err
