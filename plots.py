@@ -696,8 +696,118 @@ def plot_levers(path: Path, arms: dict[str, list[dict]], samples: int = 1_000_00
     return True
 
 
+def read_hasp_bench(root: Path) -> dict[str, list[dict]]:
+    """The finished runs of ``hasp.py bench`` under ``root``, by arm: each subdirectory ``<arm>_s<k>``
+    with a bench.json holding its ``final`` point."""
+    arms: dict[str, list[dict]] = {}
+    for d in sorted(p for p in root.iterdir() if (p / "bench.json").is_file()):
+        arm, sep, seed = d.name.rpartition("_s")
+        record = evaluate.read_json(d / "bench.json", "HASP benchmark record")
+        if sep and seed.isdigit() and "final" in record:
+            key = {k: v for k, v in record["key"].items() if k not in ("seed", "sub_policy_sha256")}
+            arms.setdefault(arm, []).append(dict(seed=int(seed), key=key, points=record["points"],
+                                                 final=record["final"]))
+    return arms
+
+
+def picks_spread(point: dict) -> float:
+    """How much HASP's picks depend on the opponent: the largest difference, over sub-policies, between
+    the shares of ticks it gave one sub-policy against two opponents (0: the same picks against all)."""
+    shares = np.array([r["choices"] for r in point["against"].values()])
+    return float((shares.max(axis=0) - shares.min(axis=0)).max())
+
+
+def hasp_bench_table(arms: dict[str, list[dict]]) -> str:
+    """One row per arm: what sets it apart, its final budget, win rate and reward against each
+    opponent and the min reward over them (mean +- sd over seeds), how far its picks depend on the
+    opponent, and its training CPU minutes."""
+    keys = {arm: runs[0]["key"] for arm, runs in arms.items()}
+    names = [k for k in dict.fromkeys(k for key in keys.values() for k in key)
+             if len({repr(key.get(k)) for key in keys.values()}) > 1 and k != "samples"]
+    opponents = list(next(iter(arms.values()))[0]["final"]["against"])
+    rows = []
+    for arm, runs in arms.items():
+        finals = [r["final"] for r in sorted(runs, key=lambda r: r["seed"])]
+        rows.append([arm, ", ".join(f"{k}={keys[arm].get(k)}" for k in names) or "-", len(runs),
+                     f"{finals[0]['ticks'] / 1e6:.2f}M"]
+                    + [f"{mean_sd([f['against'][o]['win_rate'] for f in finals])} / "
+                       f"{mean_sd([f['against'][o]['mean_reward'] for f in finals], 2, 1.0)}" for o in opponents]
+                    + [mean_sd([f["min_reward"] for f in finals], 2, 1.0),
+                       mean_sd([picks_spread(f) for f in finals]),
+                       f"{np.mean([f['cpu_seconds'] for f in finals]) / 60:.1f}"])
+    return markdown_table(["arm", "settings", "seeds", "ticks"] + [f"{o}: win % / reward" for o in opponents]
+                          + ["min reward", "picks' spread over opponents, pts", "CPU min"], rows)
+
+
+def hasp_reference_table(sub_run: Path, opponents: list[str]) -> str:
+    """The bar the benchmark's arms are measured against: Table 4's rows of the sub-run (HASP with the
+    paper's settings, Random-Ens, Self-Play) and its reference rows (hasp.py --references)."""
+    hasp = evaluate.read_json(sub_run / "results.json", "results file").get("hasp", {})
+    if "references" not in hasp:
+        return f"({sub_run} has no reference rows: run python hasp.py --game generals --run-dir {sub_run} --references)"
+    rows = []
+    for name, r in {**hasp["table4"], **hasp["references"]}.items():
+        rows.append([name, r[opponents[0]]["games_per_agent"]]
+                    + [f"{100 * r[o]['win_rate']:.1f} / {signed(r[o]['reward'])}" for o in opponents]
+                    + [signed(r["min"]["reward"])])
+    best = hasp["best_sub_policy"]
+    rows.append(["best sub-policy per opponent", "-"] + [f"{best[o]['agent']}: {signed(best[o]['reward'])}"
+                                                         for o in opponents] + [signed(best["min"]["reward"])])
+    return markdown_table(["reference", "games"] + [f"{o}: win % / reward" for o in opponents] + ["min reward"], rows)
+
+
+def plot_hasp_bench(path: Path, arms: dict[str, list[dict]]) -> None:
+    """Min reward over the opponents and win rate against FloBot at each scored tick count: each
+    seed's points, one colour per arm."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for arm, runs in arms.items():
+        color = None
+        for r in runs:
+            ticks = [p["ticks"] for p in r["points"]]
+            for ax, ys in ((axes[0], [p["min_reward"] for p in r["points"]]),
+                           (axes[1], [100 * p["against"]["FloBot"]["win_rate"] for p in r["points"]])):
+                line, = ax.plot(ticks, ys, marker="o", markersize=3, linewidth=0.8, alpha=0.6, color=color,
+                                label=f"{arm} ({len(runs)} seeds)" if r is runs[0] and ax is axes[0] else None)
+                color = line.get_color()
+    axes[0].set_ylabel("min reward over the held-out agents and FloBot")
+    axes[1].set_ylabel("wins against FloBot, %")
+    for ax in axes:
+        ax.set_xlabel("HASP training ticks")
+        ax.xaxis.set_major_formatter(EngFormatter())
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("The HASP benchmark: the high-level policy over frozen sub-policies (each line one seed)", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+
+
+def run_hasp_bench(root: Path, arms: dict[str, list[dict]], before: dict) -> None:
+    sub_runs = {r["key"]["sub_run"] for runs in arms.values() for r in runs}
+    if len(sub_runs) != 1:
+        raise ValueError(f"{root}: the arms were trained over different sub-runs ({', '.join(sorted(sub_runs))})")
+    sub_run = Path(sub_runs.pop())
+    opponents = list(next(iter(arms.values()))[0]["final"]["against"])
+    text = "\n\n".join([
+        f"### The HASP benchmark: the high-level policy over the frozen sub-policies of `{sub_run}`",
+        "Each run: `hasp.py bench --run-dir DIR/<arm>_s<k> --seed k` with the settings named; scored against the "
+        "run's held-out agents and FloBot on its Table 4 maps, seats alternated; win % / mean reward (the paper's) "
+        "as mean +- sd over seeds; the min reward is Table 4's min column. The picks' spread: how far the shares of "
+        "ticks HASP gives its sub-policies differ between opponents (0: it plays every opponent alike).",
+        hasp_bench_table(arms),
+        f"The bar: `{sub_run}`'s own Table 4 rows and reference rows, on the same maps:",
+        hasp_reference_table(sub_run, opponents)]) + "\n"
+    plot_hasp_bench(root / "curves.png", arms)
+    ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+    print(text)
+    print(evaluate.report(root, ["tables.md", "curves.png"], before))
+
+
 def run_ablation(root: Path) -> None:
     before = evaluate.snapshot(root)
+    hasp_arms = read_hasp_bench(root)
+    if hasp_arms:
+        run_hasp_bench(root, hasp_arms, before)
+        return
     learner_arms = read_learner_runs(root)
     if learner_arms:
         against = scored_against(learner_arms)
@@ -742,7 +852,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["ablation"]:
         if len(argv) != 2 or not Path(argv[1]).is_dir():
             print("usage: python plots.py ablation DIR  (DIR holds <arm>_s<seed>/ runs of csp.py --until csp_1, "
-                  "--until bc, or csp.py learn)",
+                  "--until bc, csp.py learn or hasp.py bench)",
                   file=sys.stderr)
             return 2
         try:
