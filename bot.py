@@ -235,6 +235,9 @@ def move_of(action: int, height: int, width: int) -> tuple[int, int, bool] | Non
 # =========================================================================== the client
 
 
+MAX_REPLAY_BYTES = 8 * 2 ** 20  # the largest replay file POST /replay accepts (real ones are under 1 MB)
+
+
 @dataclass
 class BotConfig:
     agent: str
@@ -494,7 +497,7 @@ class LocalServer:
         import socketio
         from aiohttp import web
         self.sio = socketio.AsyncServer(async_mode="aiohttp", cors_allowed_origins="*")
-        app = web.Application(client_max_size=64 * 2 ** 20)   # replays sent to /replay
+        app = web.Application(client_max_size=MAX_REPLAY_BYTES)   # replays sent to /replay
         app.router.add_get("/", self._page)
         app.router.add_post("/replay", self._replay)
         self.sio.attach(app)
@@ -528,7 +531,12 @@ class LocalServer:
     async def _replay(self, request):
         """POST a replay file's bytes (?name=FILE, whose extension gives the format): its timeline as JSON."""
         from aiohttp import web
-        name, data = request.query.get("name", "replay.gioreplay"), await request.read()
+        name = request.query.get("name", "replay.gioreplay")
+        try:
+            data = await request.read()
+        except web.HTTPRequestEntityTooLarge:
+            return web.json_response(dict(error=f"{name}: larger than {MAX_REPLAY_BYTES // 2 ** 20} MB, far beyond "
+                                                f"any real replay"), status=413)
         try:
             timeline = await asyncio.get_running_loop().run_in_executor(None, replay_timeline, name, data)
         except ValueError as error:
@@ -836,6 +844,14 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"joining game {cfg.game_id}: watch it at http://bot.generals.io/games/{cfg.game_id}")
             asyncio.run(client.run())
         elif args.command == "serve":
+            if args.tick_seconds < 0:
+                raise ValueError(f"--tick-seconds must be >= 0, got {args.tick_seconds}")
+            if args.max_ticks < 1:
+                raise ValueError(f"--max-ticks must be at least 1, got {args.max_ticks}")
+            try:  # an unknown preset fails here, not when the first game starts
+                generals_env.make_map_spec(args.preset, None, None, np.random.default_rng(0))
+            except ValueError as e:
+                raise ValueError(f"--preset {args.preset}: {e}") from None
             evaluate.stop_on_sigterm()
             log = lambda line: print(line, flush=True)  # noqa: E731
             try:

@@ -373,15 +373,20 @@ class Run:
         self.before = snapshot(self.dir)  # what the files were when the command began, for report()
 
     @classmethod
-    def open(cls, config_cls, game: str, given: dict) -> "Run":
+    def open(cls, config_cls, game: str, given: dict, existing: bool = False) -> "Run":
         """The run for the flags ``given`` on the command line: flags not given come from the run's
         manifest (then --quick, then the defaults); a given flag that differs from the manifest
-        stops here, naming it, unless --force."""
+        stops here, naming it, unless --force. ``existing``: the command reads a run (hasp.py,
+        plots.py), so one without a manifest is refused rather than made."""
         preset = dict(config_cls.QUICK) if given.get("quick") else {}
         if given.get("quick") and "run_dir" not in given:
             preset["run_dir"] = f"runs/quick/{game}"
         asked = {**preset, **given}  # --quick's budgets count as asked for
         run_dir = Path(asked.get("run_dir", config_cls.run_dir))
+        if existing and not (run_dir / "manifest.json").is_file():
+            what = "no such run directory" if not run_dir.exists() else "not a run directory (no manifest.json)"
+            raise FileNotFoundError(f"--run-dir {run_dir}: {what}; make the run first with python csp.py --game "
+                                    f"{game} --run-dir {run_dir}")
         recorded = {}
         if (run_dir / "manifest.json").exists():
             recorded = read_json(run_dir / "manifest.json", "run manifest").get("config", {})
@@ -597,7 +602,8 @@ def stop_on_sigterm() -> None:
 
 
 def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], None]], description: str,
-               help_groups: Sequence[str] = ("run", "game", "training", "hasp", "evaluation", "figures")) -> int:
+               help_groups: Sequence[str] = ("run", "game", "training", "hasp", "evaluation", "figures"),
+               existing: bool = False) -> int:
     """Entry point of csp.py, hasp.py and plots.py.
 
     ``--help`` lists the flags of ``help_groups`` (those the script reads), for the game given or each game.
@@ -631,7 +637,7 @@ def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], Non
     stop_on_sigterm()
     try:
         for g in games:
-            stages[g](Run.open(CONFIGS[g], g, vars(parsed[g][0])))
+            stages[g](Run.open(CONFIGS[g], g, vars(parsed[g][0]), existing))
     except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -1216,7 +1222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"its moves {result['move_accuracy']:.1%} of {result['moves']}")
         else:
             given = {"run_dir": args.run_dir, "device": args.device}
-            run = Run.open(GeneralsConfig, "generals", given)
+            run = Run.open(GeneralsConfig, "generals", given, existing=True)
             points = budget_curve(run, args.games)
             run.write_results("budget_curve", points)
             keys = ("policy", "samples", "games", "wins", "draws", "losses", "score")

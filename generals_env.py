@@ -1304,11 +1304,18 @@ MODIFIER_NAMES = ("Leapfrog", "CityState", "MistyVeil", "CrystalClear", "SilentW
 FEATURE_SLOTS = {16: "swamps", 19: "lights", 22: "observatories", 23: "lookouts", 24: "deserts"}
 
 
-def lz_decompress(units) -> str:
+# lz-string's output can grow with the square of its input (a few KB of back-references spell
+# hundreds of millions of characters): real replays decompress to well under a million
+MAX_REPLAY_CHARS = 8 * 2 ** 20
+
+
+def lz_decompress(units, max_chars: int = MAX_REPLAY_CHARS) -> str:
     """lz-string's ``decompress`` over 16-bit code units (a sequence of ints): the inverse of
     ``compress``, which ``compressToUint8Array`` writes as big-endian byte pairs. Raises
-    ValueError on data that is not a complete lz-string stream."""
+    ValueError on data that is not a complete lz-string stream, or that would decompress to more
+    than ``max_chars`` characters (its memory stays within a small multiple of that)."""
     units = list(units)
+    total = 0
     length, reset, position, index = len(units), 32768, 32768, 1
     value = units[0] if units else 0
 
@@ -1351,6 +1358,9 @@ def lz_decompress(units) -> str:
         else:
             raise ValueError("corrupt lz-string stream")
         result.append(entry)
+        total += len(entry)
+        if total > max_chars:
+            raise ValueError(f"decompresses to more than {max_chars:,} characters, far beyond any real replay")
         dictionary[size], size, enlarge_in = w + entry[0], size + 1, enlarge_in - 1
         w = entry
         if enlarge_in == 0:

@@ -544,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",
-                               help_groups=("run", "game", "hasp", "evaluation", "figures"))
+                               help_groups=("run", "game", "hasp", "evaluation", "figures"), existing=True)
 
 
 if __name__ == "__main__":

@@ -862,7 +862,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.",
-                               help_groups=("run", "figures"))
+                               help_groups=("run", "figures"), existing=True)
 
 
 if __name__ == "__main__":

@@ -347,3 +347,47 @@ def test_the_server_shows_the_page_and_plays_posted_replays(tmp_path):
         with pytest.raises(urllib.error.HTTPError) as error:
             urllib.request.urlopen(bad)
         assert error.value.code == 400 and "x.gior" in json_module.loads(error.value.read())["error"]
+        huge = urllib.request.Request(server.url + "/replay?name=big.gioreplay", data=b" " * (bot.MAX_REPLAY_BYTES + 1))
+        with pytest.raises(urllib.error.HTTPError) as error:
+            urllib.request.urlopen(huge)
+        assert error.value.code == 413 and "far beyond any real replay" in json_module.loads(error.value.read())["error"]
+        bomb = urllib.request.Request(server.url + "/replay?name=bomb.gior", data=lz_bomb(20_000))
+        with pytest.raises(urllib.error.HTTPError) as error:   # 37 KB that would spell 200M characters
+            urllib.request.urlopen(bomb)
+        assert error.value.code == 400 and "far beyond any real replay" in json_module.loads(error.value.read())["error"]
+
+
+def lz_bomb(n_codes: int) -> bytes:
+    """An lz-string stream of 'a' and then ``n_codes`` back-references, each to the entry being
+    made (w + w[0]): entry k is k + 1 characters, so the text is about n_codes^2 / 2 characters."""
+    fields = [(0, 2), (ord("a"), 8)]          # an 8-bit literal
+    size, enlarge_in, n_bits = 4, 4, 3        # the decoder's state after it (generals_env.lz_decompress)
+    for _ in range(n_codes):
+        fields.append((size, n_bits))
+        size, enlarge_in = size + 1, enlarge_in - 1
+        if enlarge_in == 0:
+            enlarge_in, n_bits = 2 ** n_bits, n_bits + 1
+    fields.append((2, n_bits))                # end of stream
+    bits = [(value >> power) & 1 for value, n in fields for power in range(n)]
+    bits += [0] * (-len(bits) % 16)
+    units = [int("".join(map(str, bits[i:i + 16])), 2) for i in range(0, len(bits), 16)]
+    return b"".join(u.to_bytes(2, "big") for u in units)
+
+
+def test_a_replay_that_decompresses_beyond_any_real_one_is_refused(tmp_path):
+    def units(data: bytes) -> list[int]:
+        return [data[i] << 8 | data[i + 1] for i in range(0, len(data), 2)]
+    assert generals_env.lz_decompress(units(lz_bomb(3))) == "a" + "aa" + "aaa" + "aaaa"   # a well-formed stream
+    with pytest.raises(ValueError, match="more than 5 characters"):
+        generals_env.lz_decompress(units(lz_bomb(3)), max_chars=5)
+    with pytest.raises(ValueError, match="bomb.gior: not a readable .gior.*far beyond any real replay"):
+        generals_env.load_replay(tmp_path / "bomb.gior", data=lz_bomb(20_000))
+
+
+
+@pytest.mark.parametrize("flags,words", [(["--preset", "foo"], "--preset foo: unknown map preset"),
+                                         (["--tick-seconds", "-1"], "--tick-seconds must be >= 0"),
+                                         (["--max-ticks", "0"], "--max-ticks must be at least 1")])
+def test_serve_refuses_a_bad_flag_at_start_up_by_its_name(flags, words, capsys):
+    assert bot.main(["serve", "--port", "0", *flags]) == 1
+    assert words in capsys.readouterr().err

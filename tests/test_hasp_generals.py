@@ -133,4 +133,9 @@ def test_hasp_uses_exactly_the_manifests_sub_policies(quick_generals_run, tmp_pa
 
 def test_missing_artefacts_give_a_clear_error(tmp_path, capsys):
     assert hasp.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 1
-    assert "run python csp.py --game generals first" in capsys.readouterr().err
+    assert "not a run directory (no manifest.json); make the run first with python csp.py" in capsys.readouterr().err
+    for main in (hasp.main, plots.main):   # a wrong --run-dir is named, and no folder is made
+        assert main(["--game", "generals", "--run-dir", str(tmp_path / "nowhere")]) == 1
+        assert "--run-dir" in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
+    assert evaluate.main(["curve", "--run-dir", str(tmp_path / "nowhere")]) == 1
+    assert "no such run directory" in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
