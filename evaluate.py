@@ -916,8 +916,13 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     generals_env.make_map_spec(preset, None, None, np.random.default_rng(0))  # an unknown preset fails here
     if gif is not None and not Path(gif).resolve().parent.is_dir():
         raise ValueError(f"--gif {gif}: folder {Path(gif).resolve().parent} does not exist")
-    if replays is not None and Path(replays).exists() and not Path(replays).is_dir():
-        raise ValueError(f"--replays {replays}: not a folder")
+    if replays is not None:  # a folder it cannot write fails here, before the first game
+        try:
+            Path(replays).mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ValueError(f"--replays {replays}: cannot make that folder ({error.strerror or error})") from None
+        if not os.access(replays, os.W_OK):
+            raise ValueError(f"--replays {replays}: that folder is not writable")
     make_a, make_b = agent_factory(a, device, seed, precision), agent_factory(b, device, seed, precision)
     torch.manual_seed(seed)
     rewards, scores, lengths, choices = np.zeros(games), np.zeros(games), np.zeros(games, dtype=np.int64), None

@@ -1399,6 +1399,9 @@ def load_replay(path, data: bytes | None = None) -> Replay:
             data["generalTrades"] = slots[27] if len(slots) > 27 and slots[27] else []
         else:
             data = json.loads(data.decode("utf-8"))
+        for side in ("mapWidth", "mapHeight"):
+            if not isinstance(data[side], int) or data[side] < 1:
+                raise ValueError(f"{side} must be a positive whole number, got {data[side]!r}")
         moves = [(m["index"], m["start"], m["end"], int(m["is50"]), m["turn"])
                  if isinstance(m, dict) else tuple(int(x) for x in m[:5]) for m in data["moves"]]
         afks = [(a["index"], a["turn"]) if isinstance(a, dict) else (int(a[0]), int(a[1]))
@@ -1679,8 +1682,9 @@ def _make_gym_env_class():
 
         `opponent(obs, action_mask) -> action` receives seat 1's observation (C, H, W) and mask
         (n_actions,) and returns an action index; the default passes every tick. The info dict
-        carries "action_mask" for the agent, and ``action_masks()`` returns it (the method
-        sb3-contrib's MaskablePPO asks for). Reward: +1 win, -1 loss, 0 otherwise. ``memory``:
+        carries "action_mask" for the agent, int8 as Gymnasium's ``action_space.sample(mask=...)``
+        takes it, and ``action_masks()`` returns it as bool (the method sb3-contrib's MaskablePPO
+        asks for). Reward: +1 win, -1 loss, 0 otherwise. ``memory``:
         observations with the memory planes too (N_MEMORY_CHANNELS planes)."""
 
         metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
@@ -1703,7 +1707,7 @@ def _make_gym_env_class():
                 self.env = GeneralsEnv(1, autoreset=False, seed=seed, **self.env_kwargs)
             obs, info = self.env.reset(seed=None)
             self._last = (obs, info)
-            return obs[0, 0], {"action_mask": info["action_mask"][0, 0]}
+            return obs[0, 0], {"action_mask": info["action_mask"][0, 0].astype(np.int8)}
 
         def step(self, action):
             obs, info = self._last
@@ -1713,7 +1717,7 @@ def _make_gym_env_class():
                 np.array([[int(action), theirs]]))
             self._last = (obs, info)
             return (obs[0, 0], float(reward[0, 0]), bool(terminated[0]), bool(truncated[0]),
-                    {"action_mask": info["action_mask"][0, 0], "winner": int(info["winner"][0])})
+                    {"action_mask": info["action_mask"][0, 0].astype(np.int8), "winner": int(info["winner"][0])})
 
         def action_masks(self) -> np.ndarray:
             """(n_actions,) bool: the agent's legal actions now."""
@@ -1914,10 +1918,12 @@ def main(argv=None):
             parser.error("replay needs a FILE (.gior or .gioreplay)")
         try:
             replay = load_replay(args.file)
-            print(describe_replay(replay, play_replay(replay)))
+            print(describe_replay(replay, play_replay(replay)), flush=True)
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1
+        except BrokenPipeError:  # the reader of a pipe (| head) stopped early: what it read is whole
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if args.command == "bench":
         bench(seconds=args.seconds, seed=args.seed)

@@ -850,10 +850,13 @@ def run_ablation(root: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["ablation"]:
+        usage = ("usage: python plots.py ablation DIR\n\nThe tables (DIR/tables.md) and curves of an ablation: DIR "
+                 "holds <arm>_s<seed>/ runs of csp.py --until csp_1, csp.py --until bc, csp.py learn or hasp.py bench.")
+        if argv[1:2] in (["-h"], ["--help"]):
+            print(usage)
+            return 0
         if len(argv) != 2 or not Path(argv[1]).is_dir():
-            print("usage: python plots.py ablation DIR  (DIR holds <arm>_s<seed>/ runs of csp.py --until csp_1, "
-                  "--until bc, csp.py learn or hasp.py bench)",
-                  file=sys.stderr)
+            print(usage if len(argv) != 2 else f"error: {argv[1]}: no such folder", file=sys.stderr)
             return 2
         try:
             run_ablation(Path(argv[1]))

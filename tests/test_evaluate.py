@@ -203,7 +203,7 @@ def test_each_script_helps_with_the_flags_it_reads(capsys):
     capsys.readouterr()
 
 
-def test_match_saves_every_game_as_a_replay_that_plays_back_to_its_result(tmp_path, capsys):
+def test_match_saves_every_game_as_a_replay_that_plays_back_to_its_result(tmp_path, capsys, monkeypatch):
     folder = tmp_path / "replays"
     assert evaluate.main(["match", "flobot", "random", "--games", "4", "--seed", "5", "--replays", str(folder),
                           "--json"]) == 0
@@ -220,5 +220,9 @@ def test_match_saves_every_game_as_a_replay_that_plays_back_to_its_result(tmp_pa
         wins += result["winner"] == seat_a
     assert wins == out["wins"] > 0
     (tmp_path / "a_file").write_text("")
-    assert evaluate.main(["match", "flobot", "random", "--games", "2", "--replays", str(tmp_path / "a_file")]) == 1
-    assert "not a folder" in capsys.readouterr().err
+    played = []   # a folder that cannot be made is refused before the first game, naming the flag
+    monkeypatch.setattr(evaluate, "play", lambda *a, **k: played.append(1))
+    for bad in (tmp_path / "a_file", tmp_path / "a_file" / "below"):
+        assert evaluate.main(["match", "flobot", "random", "--games", "2", "--replays", str(bad)]) == 1
+        assert "--replays" in capsys.readouterr().err
+    assert played == []

@@ -955,6 +955,20 @@ def test_gymnasium_env_checker():
     assert truncated or terminated
 
 
+def test_gymnasium_samples_with_the_info_mask_and_only_legal_actions():
+    env = ge.GeneralsGymEnv(height=6, width=6, max_ticks=50)
+    obs, info = env.reset(seed=4)
+    assert info["action_mask"].dtype == np.int8 and env.action_masks().dtype == bool
+    env.action_space.seed(0)
+    for _ in range(30):
+        action = env.action_space.sample(mask=info["action_mask"])
+        assert info["action_mask"][action] == 1 and env.action_masks()[action]
+        obs, reward, terminated, truncated, info = env.step(action)
+        assert info["action_mask"].dtype == np.int8
+        if terminated or truncated:
+            break
+
+
 def test_gymnasium_make_by_id_and_the_checker_is_clean(tmp_path):
     """In a fresh interpreter: gymnasium first, then the id names this module; check_env with its
     render check, every warning an error."""
@@ -1124,6 +1138,20 @@ def test_replay_command_prints_the_result(capsys, tmp_path):
     (tmp_path / "bad.gioreplay").write_text("hello")
     assert ge.main(["replay", str(tmp_path / "bad.gioreplay")]) == 1
     assert capsys.readouterr().err.count("\n") == 1
+    negative = json.loads((REPLAYS / "5XKpkibKU.gioreplay").read_text())
+    negative["mapWidth"] = -5
+    (tmp_path / "negative.gioreplay").write_text(json.dumps(negative))
+    assert ge.main(["replay", str(tmp_path / "negative.gioreplay")]) == 1
+    assert "negative.gioreplay: not a readable .gioreplay (JSON) replay (mapWidth must be a positive" in \
+        capsys.readouterr().err
+
+
+def test_replay_command_into_a_pipe_that_closes_early_ends_quietly():
+    import subprocess
+    import sys
+    done = subprocess.run(f"{sys.executable} generals_env.py replay {REPLAYS / '5XKpkibKU.gioreplay'} | true",
+                          shell=True, capture_output=True, text=True, cwd=Path(ge.__file__).parent)
+    assert done.returncode == 0 and done.stderr == ""
 
 
 def test_replays_with_modifiers_or_new_tiles_are_refused_by_name():

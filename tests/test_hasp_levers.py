@@ -247,3 +247,11 @@ def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_g
     table = (tmp_path / "tables.md").read_text()
     assert "| pool_k4 | - | 1 | 0.00M |" in table and "has no reference rows" in table
     assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+def test_plots_ablation_help_and_a_wrong_folder(capsys, tmp_path):
+    import plots
+    assert plots.main(["ablation", "--help"]) == 0
+    assert "hasp.py bench" in capsys.readouterr().out
+    assert plots.main(["ablation", str(tmp_path / "nope")]) == 2
+    assert "no such folder" in capsys.readouterr().err
