@@ -30,7 +30,7 @@ pytestmark = pytest.mark.skipif(
     webdriver is None or not (CHROMIUM and DRIVER),
     reason="no headless browser: apt-get install chromium chromium-driver && pip install selenium")
 SHOTS = os.environ.get("GENERALS_SCREENSHOTS")
-V16_REPLAY = Path(__file__).resolve().parents[2] / "shared" / "replays" / "v15plus" / "s8BsB7Tfg.gior"
+V16_REPLAY = Path(__file__).resolve().parent / "data" / "replays" / "v15plus" / "s8BsB7Tfg.gior"
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +115,6 @@ def test_a_saved_game_watched_tick_by_tick_shows_the_engine_s_board(browser, tmp
         assert text(browser, "tick") == paused
 
 
-@pytest.mark.skipif(not V16_REPLAY.is_file(), reason="the version 16 developer replay is not present")
 def test_the_official_version_16_replay_with_its_trade_in_the_page(browser):
     by_tick, result = engine_scores(V16_REPLAY)
     with bot.LocalServer() as server:

@@ -226,3 +226,21 @@ def test_match_saves_every_game_as_a_replay_that_plays_back_to_its_result(tmp_pa
         assert evaluate.main(["match", "flobot", "random", "--games", "2", "--replays", str(bad)]) == 1
         assert "--replays" in capsys.readouterr().err
     assert played == []
+
+
+def test_table4_on_a_hand_built_case():
+    """Two seeds of one method, two opponents: rewards averaged over seeds, win rates pooled over
+    their games, and the min the mean over seeds of each seed's own worst opponent (not the worst
+    of the means)."""
+    def result(reward, wins, games=10):
+        return dict(mean_reward=reward, wins=wins, games=games)
+    evaluations = {"A seed 0": {"x": result(-0.2, 6), "y": result(-0.8, 2)},
+                   "A seed 1": {"x": result(-0.6, 4), "y": result(0.0, 5)},
+                   "B": {"x": result(0.5, 9), "y": result(-1.0, 0)}}
+    table = evaluate.table4(evaluations, {"A": ["A seed 0", "A seed 1"], "B": ["B"]})
+    assert table["A"]["x"]["reward"] == pytest.approx(-0.4) and table["A"]["x"]["reward_spread"] == pytest.approx(0.2)
+    assert table["A"]["x"]["win_rate"] == pytest.approx(10 / 20) and table["A"]["y"]["win_rate"] == pytest.approx(7 / 20)
+    assert table["A"]["x"]["games"] == 20 and table["A"]["x"]["games_per_agent"] == 10 and table["A"]["x"]["seeds"] == 2
+    # seed 0's worst is y (-0.8), seed 1's is x (-0.6): min = -0.7, while the worst mean (y: -0.4) would be -0.4
+    assert table["A"]["min"]["reward"] == pytest.approx(-0.7) and table["A"]["min"]["reward_spread"] == pytest.approx(0.1)
+    assert table["B"]["min"]["reward"] == pytest.approx(-1.0) and table["B"]["y"]["win_ci"] == list(evaluate.wilson(0, 10))

@@ -1166,7 +1166,7 @@ def test_replays_with_modifiers_or_new_tiles_are_refused_by_name():
 
 # Real games under the current server's rules. Their source states no licence, so they are not
 # copied into this repository; the test runs where the developer set beside it is present.
-V15_REPLAYS = Path(__file__).resolve().parents[2] / "shared" / "replays" / "v15plus"
+V15_REPLAYS = Path(__file__).resolve().parent / "data" / "replays" / "v15plus"
 V15_OUTCOMES = {  # from that folder's README: executed moves, final tick, winner, kills, land, army
     "MyNuwrc4g": (1054, 337, 2, [(2, 3, 162), (0, 1, 222), (4, 0, 248), (5, 4, 249), (2, 5, 336)],
                   [0, 0, 312, 0, 0, 0], [0, 0, 793, 0, 0, 0]),
@@ -1177,7 +1177,6 @@ V15_OUTCOMES = {  # from that folder's README: executed moves, final tick, winne
 }
 
 
-@pytest.mark.skipif(not V15_REPLAYS.is_dir(), reason="the version 15-16 developer replays are not present")
 @pytest.mark.parametrize("name", sorted(V15_OUTCOMES))
 def test_version_15_and_16_replays_play_back_under_the_move_resolver(name):
     replay = ge.load_replay(V15_REPLAYS / f"{name}.gior")
@@ -1189,7 +1188,6 @@ def test_version_15_and_16_replays_play_back_under_the_move_resolver(name):
     assert result["general_trades"] == replay.general_trades
 
 
-@pytest.mark.skipif(not V15_REPLAYS.is_dir(), reason="the version 15-16 developer replays are not present")
 def test_the_official_version_16_regression_replay_with_a_general_trade():
     """s8BsB7Tfg: players 2 and 6 trade generals at tick 137 and both play on (2 kills 6 at 153);
     player 3 quits at 197; the official test's tile counts at tick 50 (the counter the moves

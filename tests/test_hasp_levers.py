@@ -255,3 +255,19 @@ def test_plots_ablation_help_and_a_wrong_folder(capsys, tmp_path):
     assert "hasp.py bench" in capsys.readouterr().out
     assert plots.main(["ablation", str(tmp_path / "nope")]) == 2
     assert "no such folder" in capsys.readouterr().err
+
+
+def test_best_sub_policy_per_opponent_on_a_hand_built_case():
+    evaluations = {"csp_0": {"x": dict(mean_reward=-0.2, score=0.6), "y": dict(mean_reward=-0.9, score=0.3)},
+                   "csp_1": {"x": dict(mean_reward=-0.5, score=0.5), "y": dict(mean_reward=-0.3, score=0.55)}}
+    best = hasp.best_per_opponent(evaluations, ["csp_0", "csp_1"], ["x", "y"])
+    assert best["x"]["agent"] == "csp_0" and best["y"]["agent"] == "csp_1"
+    assert best["min"]["reward"] == -0.3   # a perfect per-game pick: -0.2 and -0.3, where either alone has -0.9 or -0.5
+
+
+def test_the_lp_route_mixes_a_cycle_of_counters_evenly():
+    """Three sub-policies where each beats the one before it (a rock-paper-scissors cycle, as a
+    counter chain makes): the Nash mixture of their payoff matrix is uniform."""
+    payoff = np.array([[0.0, -0.4, 0.4], [0.4, 0.0, -0.4], [-0.4, 0.4, 0.0]])
+    mixture, value = hasp.solve_nash(payoff)
+    assert np.allclose(mixture, 1 / 3, atol=1e-6) and abs(value) < 1e-9
