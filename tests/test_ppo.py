@@ -487,6 +487,17 @@ def test_flops_per_sample_counts_every_layer_by_hand():
     assert ppo.flops_per_sample(net, torch.zeros(2, 5, H, W)) == expected
 
 
+@pytest.mark.parametrize("trunk", ["plain", "board", "unet"])
+def test_flops_per_sample_agrees_with_torchs_flop_counter(trunk):
+    """torch's own count of the matmul and convolution FLOPs of the same forward pass, an independent
+    reference (it counts 2 per multiply-add, as flops_per_sample does)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    net, obs = ppo.ConvPolicy(5, channels=8, n_shared=2, n_head=1, trunk=trunk), torch.zeros(3, 5, 12, 12)
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        ppo.policy_step(net, obs)
+    assert ppo.flops_per_sample(net, obs) == pytest.approx(counter.get_total_flops() / len(obs))
+
+
 def test_bench_times_the_network_it_is_asked_for():
     """`ppo.py bench --channels/--n-head` time that network: its FLOPs per sample follow the width
     and head depth (the counted forward pass of ConvPolicy), and the run reports its speeds."""

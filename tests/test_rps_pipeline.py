@@ -1,5 +1,6 @@
 """csp.py -> hasp.py -> plots.py for --game rps, and the stage layer every stage shares: run
 directories, manifests, flags, devices, interrupts."""
+import itertools
 import json
 import os
 import time
@@ -65,7 +66,7 @@ def test_rps_pipeline_end_to_end(tmp_path):
     for agent in results["agents"].values():
         table = rps_env.PolicyTable.from_json(agent["policy_table"])  # validates shapes and sums
         assert list(agent["winrate"]) == ["R", "P", "S", "repeat", "c", "c2", "c3", "c4"]
-        assert agent["exploitability"] == pytest.approx(rps_env.exploitability(table))
+        assert agent["exploitability"] == pytest.approx(best_pure_reply(table))
     # HASP's exploitability is at most that of its best sub-policy mixture: no sub-policy beats it
     hasp_table = rps_env.PolicyTable.from_json(results["agents"]["HASP"]["policy_table"])
     for sub in results["sub_policies"]:
@@ -134,10 +135,11 @@ def test_flags_work_with_or_without_game_and_help_lists_them(capsys):
 
 
 def test_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys):
-    assert hasp.main(["--game", "rps", "--run-dir", str(tmp_path)]) == 1
-    assert "run python csp.py --game rps first" in capsys.readouterr().err
-    assert plots.main(["--game", "rps", "--run-dir", str(tmp_path)]) == 1
-    assert "run python hasp.py --game rps first" in capsys.readouterr().err
+    for main in (hasp.main, plots.main):   # they read a run: one that is not there is not made
+        assert main(["--game", "rps", "--run-dir", str(tmp_path)]) == 1
+        assert "not a run directory (no manifest.json); make the run first with python csp.py --game rps" in \
+            capsys.readouterr().err
+        assert not (tmp_path / "manifest.json").exists()
     (tmp_path / "manifest.json").write_text("{not json")
     assert hasp.main(["--game", "rps", "--run-dir", str(tmp_path)]) == 1
     assert "manifest.json is not valid JSON" in capsys.readouterr().err
@@ -192,3 +194,17 @@ def test_a_smaller_measurement_stage_never_replaces_a_larger_one(tmp_path):
     assert builds == [10, 20] and record["games"] == 20
     run.stage("measure", dict(games=5, seed=2), [], lambda: build(5), at_least="games")  # another seed: measured
     assert builds == [10, 20, 5]
+
+
+def best_pure_reply(table: rps_env.PolicyTable) -> float:
+    """Exploitability by brute force: the best expected reward over every pure two-turn reply (a
+    first move x, then a second move for each of the opponent's first moves: 3 x 27 replies; the
+    other histories are never reached), each scored by the exact expected_reward."""
+    best = -1.0
+    for x in range(3):
+        for second in itertools.product(range(3), repeat=3):
+            turn2 = np.full((3, 3, 3), 1 / 3)
+            turn2[x] = np.eye(3)[list(second)]
+            best = max(best, rps_env.expected_reward(rps_env.PolicyTable(np.eye(3)[x], turn2), table))
+    return best
+
