@@ -4,9 +4,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import evaluate
 import generals_env
+import ppo
 
 RUN = "runs/generals"
 
@@ -91,6 +93,23 @@ def test_gif_says_who_is_who_and_who_won(tmp_path, capsys):
     recorder = Capture(evaluate.maps(1, 0, 0, 30), "flobot", "idle", None)
     recorder.save(tmp_path / "x.gif", {"winner": evaluate.np.array([-1])})
     assert frames == ["red: flobot\nblue: idle\na draw at the tick cap"]
+
+
+def test_greedy_spec_plays_the_masked_argmax_of_its_network(tmp_path):
+    torch.manual_seed(0)
+    net = ppo.ConvPolicy(generals_env.N_CHANNELS, channels=8, n_shared=1, n_head=1)
+    ppo.save_checkpoint(tmp_path / "net.pt", net, {})
+    env = generals_env.GeneralsEnv(6, seed=3)
+    obs, info = env.reset()
+    for _ in range(25):   # armies to move: several legal actions per board
+        obs, _, _, _, info = env.step(np.full((6, 2), env.pass_action))
+    seats = np.array([[0], [1], [0], [1], [0], [1]])
+    actions = evaluate.agent_factory(f"greedy:{tmp_path / 'net.pt'}")(6, seats).act(env, obs, info["action_mask"])
+    rows = np.arange(6)
+    with torch.no_grad():
+        logits = net(torch.as_tensor(obs[rows, seats[:, 0]]))[0]
+    mask = torch.as_tensor(info["action_mask"][rows, seats[:, 0]])
+    assert actions[:, 0].tolist() == logits.masked_fill(~mask, -torch.inf).argmax(-1).tolist()
 
 
 def test_greedy_spec_plays_the_most_likely_action():
