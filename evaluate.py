@@ -97,7 +97,7 @@ class RPSConfig(StageFlags):
 # at these values, so those runs stay up to date (csp.stage_key), and a run whose manifest does not
 # record one had it at this value, whatever the default is now (Run.open).
 LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4, "hasp_interval": 1, "hasp_opponent": "self",
-                "meta_layers": 2}
+                "meta_layers": 2, "meta_trunk": "none"}
 
 
 def stage_key(cfg, fields: Sequence[str], **extra) -> dict:
@@ -208,6 +208,9 @@ class GeneralsConfig(StageFlags):
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
     meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
                               minimum=1)
+    meta_trunk: str = option("none", "the high-level network's first layers: none (its own convs alone) or clone "
+                                     "(below them the FloBot clone's shared layers, copied from the run's bc.pt and "
+                                     "trained on)", "hasp", choices=["none", "clone"])
     hasp_interval: int = option(1, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
                                    "high-level policy trains on one decision per pick, with gamma ** interval",
                                 "hasp", minimum=1)

@@ -173,7 +173,7 @@ class HASPEnv:
 
 HASP_FIELDS = ("seed", "max_ticks", "step_penalty", "gamma", "n_envs", "n_steps", "lr", "hasp_iterations",
                "hasp_update_epochs", "hasp_ent_coef", "meta_channels", "observation", "hasp_interval",
-               "hasp_opponent", "meta_layers")
+               "hasp_opponent", "meta_layers", "meta_trunk")
 
 
 def opponent_pool(bank: ppo.SubPolicyBank, meta: torch.nn.Module, n_envs: int, interval: int, seed: int,
@@ -187,9 +187,18 @@ def opponent_pool(bank: ppo.SubPolicyBank, meta: torch.nn.Module, n_envs: int, i
     return ppo.PoolAgent(members, [1 / len(members)] * len(members), n_envs, 1, seed=seed), latest
 
 
-def hasp_training(cfg, subs: list[Path], seed: int, iterations: int, log_desc: str, state: dict | None = None,
-                  on_iteration=None) -> tuple[torch.nn.Module, ppo.PPOConfig, list[dict]]:
-    """A fresh high-level policy trained by PPO over the frozen sub-policies ``subs`` (paths),
+def new_meta_policy(cfg, n_channels: int, n_options: int, clone: Path) -> ppo.MetaPolicy:
+    """A fresh high-level network with cfg's size, on the FloBot clone's shared layers with --meta-trunk clone."""
+    if cfg.meta_trunk == "clone":
+        return ppo.MetaPolicy.from_clone(ppo.load_checkpoint(clone, "ConvPolicy")[0], n_options, cfg.meta_channels,
+                                         cfg.meta_layers)
+    return ppo.MetaPolicy(n_channels, n_options, channels=cfg.meta_channels, n_layers=cfg.meta_layers)
+
+
+def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int, log_desc: str,
+                  state: dict | None = None, on_iteration=None) -> tuple[torch.nn.Module, ppo.PPOConfig, list[dict]]:
+    """A fresh high-level policy trained by PPO over the frozen sub-policies ``subs`` (paths; ``clone``:
+    the run's FloBot clone, whose shared layers it starts on with --meta-trunk clone),
     with the settings of ``cfg`` (a GeneralsConfig or HASPBenchConfig): against itself in both
     seats (Algorithm 1) or a pool, a pick every ``hasp_interval`` ticks. ``state``: a resume
     state (net, optimizer, history) to go on from; ``on_iteration(history, net, optimizer)`` runs
@@ -198,7 +207,7 @@ def hasp_training(cfg, subs: list[Path], seed: int, iterations: int, log_desc: s
     torch.manual_seed(seed)
     engine = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed,
                                       memory=cfg.observation == "memory")
-    meta = ppo.MetaPolicy(engine.n_channels, len(subs), channels=cfg.meta_channels, n_layers=cfg.meta_layers)
+    meta = new_meta_policy(cfg, engine.n_channels, len(subs), clone)
     history, optimizer_state = [], None
     if state is not None:
         meta.load_state_dict(state["net"])
@@ -230,7 +239,7 @@ def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
     state, started = run.load_resume(), time.perf_counter()
     done_seconds = 0.0 if state is None else state["seconds"]
     meta, ppo_cfg, history = hasp_training(
-        cfg, [run.path(f) for f in subs], seed, cfg.hasp_iterations, f"hasp_{k}", state,
+        cfg, [run.path(f) for f in subs], run.path("bc.pt"), seed, cfg.hasp_iterations, f"hasp_{k}", state,
         lambda history, net, optimizer: run.save_progress(run.path(f"logs/hasp_{k}.csv"), history, net, optimizer,
                                                           cfg.hasp_iterations,
                                                           done_seconds + time.perf_counter() - started))
@@ -366,6 +375,8 @@ def run_generals(run: Run) -> None:
 # how the benchmark runs and what it scores: may change when a run resumes
 BENCH_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "eval_samples",
                         "eval_games")
+# settings added after the first benchmark runs, at the value those runs had: left out of a key at it
+BENCH_LATER_FIELDS = {"meta_trunk": "none"}
 
 
 @dataclass
@@ -405,6 +416,8 @@ class HASPBenchConfig:
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
     meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
                               minimum=1)
+    meta_trunk: str = option("none", "none, or clone: below the high-level network's convs the sub-run's FloBot "
+                                     "clone's shared layers (its bc.pt), trained on", "hasp", choices=["none", "clone"])
     n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
     n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1)
     lr: float = option(3e-4, "Adam learning rate", "hasp", above=0)
@@ -424,14 +437,15 @@ class HASPBench:
         members = evaluate.read_json(sub_run / "manifest.json", "run manifest").get("members", {})
         if "sub_policies" not in members or "heldout" not in members:
             raise FileNotFoundError(f"--sub-run {sub_run} has no sub-policies or held-out agents; run csp.py first")
-        self.subs = [sub_run / f for f in members["sub_policies"]]
+        self.subs, self.clone = [sub_run / f for f in members["sub_policies"]], sub_run / members.get("bc", "bc.pt")
         self.opponents = {**{name: str(sub_run / f) for name, f in members["heldout"].items()}, "FloBot": "flobot"}
         self.precision = ppo.resolve_precision(cfg.precision, cfg.device)
         self.compiled = ppo.resolve_compile(cfg.compile, cfg.device)
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
         ppo.remove_stale_temp_files(self.dir)
         self.record_path, self.state_path = self.dir / "bench.json", self.dir / "resume.pt"
-        self.key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in BENCH_RUNTIME_FIELDS}
+        self.key = {k: v for k, v in dataclasses.asdict(cfg).items()
+                    if k not in BENCH_RUNTIME_FIELDS and BENCH_LATER_FIELDS.get(k, ...) != v}
         self.key["sub_policy_sha256"] = [ppo.file_digest(f) for f in self.subs]
         self.record = (evaluate.read_json(self.record_path, "HASP benchmark record") if self.record_path.exists()
                        else dict(key=self.key, points=[]))
@@ -498,14 +512,14 @@ class HASPBench:
         if 0 in self.marks and 0 not in self.scored:
             torch.manual_seed(2000 + cfg.seed)
             engine_channels = generals_env.N_MEMORY_CHANNELS if cfg.observation == "memory" else generals_env.N_CHANNELS
-            self.score(ppo.MetaPolicy(engine_channels, len(self.subs), cfg.meta_channels, cfg.meta_layers), 0)
+            self.score(new_meta_policy(cfg, engine_channels, len(self.subs), self.clone), 0)
         done = len(self.state["history"]) if self.state else 0
         if done < self.iterations:
             if self.state:
                 print(f"resuming {self.dir} at iteration {done} of {self.iterations}")
             run_cfg = dataclasses.replace(cfg, precision=self.precision, compile="on" if self.compiled else "off")
             self.clock.resume()
-            meta, _, history = hasp_training(run_cfg, self.subs, 2000 + cfg.seed, self.iterations,
+            meta, _, history = hasp_training(run_cfg, self.subs, self.clone, 2000 + cfg.seed, self.iterations,
                                              f"hasp bench {self.dir.name}", self.state, self.after_iteration)
             ticks = len(history) * self.ticks_per_iteration
             if ticks not in self.scored:

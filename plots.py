@@ -38,6 +38,7 @@ from matplotlib.ticker import EngFormatter
 from sklearn.manifold import TSNE
 
 import evaluate
+import hasp
 import ppo
 import rps_env
 from evaluate import Run
@@ -704,7 +705,8 @@ def read_hasp_bench(root: Path) -> dict[str, list[dict]]:
         arm, sep, seed = d.name.rpartition("_s")
         record = evaluate.read_json(d / "bench.json", "HASP benchmark record")
         if sep and seed.isdigit() and "final" in record:
-            key = {k: v for k, v in record["key"].items() if k not in ("seed", "sub_policy_sha256")}
+            key = {**hasp.BENCH_LATER_FIELDS, **{k: v for k, v in record["key"].items()
+                                                 if k not in ("seed", "sub_policy_sha256")}}
             arms.setdefault(arm, []).append(dict(seed=int(seed), key=key, points=record["points"],
                                                  final=record["final"]))
     return arms

@@ -265,22 +265,44 @@ class MetaPolicy(nn.Module):
     """HASP's high-level policy for generals: which sub-policy plays this tick.
 
     A small conv net over the same observation planes, pooled globally, so it works on any
-    board size. forward(obs (B, C, H, W) int16) -> logits (B, n_options), value (B,).
+    board size. With ``n_shared`` > 0 its convs sit on ``n_shared`` 3x3 conv layers of
+    ``shared_channels`` shaped as a plain ConvPolicy's shared layers, so that they can start as a
+    copy of a trained one's (``from_clone``): it then sees what the FloBot clone learned to see,
+    over a wider field. forward(obs (B, C, H, W) int16) -> logits (B, n_options), value (B,).
     """
 
-    def __init__(self, in_channels: int, n_options: int, channels: int = 16, n_layers: int = 2):
+    def __init__(self, in_channels: int, n_options: int, channels: int = 16, n_layers: int = 2,
+                 shared_channels: int = 0, n_shared: int = 0):
         super().__init__()
         self.kwargs = dict(in_channels=in_channels, n_options=n_options, channels=channels, n_layers=n_layers)
+        if n_shared:  # checkpoints without shared layers keep the kwargs they always had
+            self.kwargs.update(shared_channels=shared_channels, n_shared=n_shared)
+        shared = []
+        for i in range(n_shared):
+            shared += [layer_init(nn.Conv2d(in_channels if i == 0 else shared_channels, shared_channels, 3, padding=1)),
+                       nn.ReLU()]
+        self.shared = nn.Sequential(*shared)
         layers = []
         for i in range(n_layers):
-            layers += [layer_init(nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1)), nn.ReLU()]
+            first = (shared_channels if n_shared else in_channels) if i == 0 else channels
+            layers += [layer_init(nn.Conv2d(first, channels, 3, padding=1)), nn.ReLU()]
         self.trunk = nn.Sequential(*layers)
         self.policy = layer_init(nn.Linear(2 * channels, n_options), std=0.01)
         self.value = nn.Sequential(layer_init(nn.Linear(2 * channels, channels)), nn.ReLU(),
                                    layer_init(nn.Linear(channels, 1), std=1.0))
 
+    @classmethod
+    def from_clone(cls, clone: "ConvPolicy", n_options: int, channels: int = 16, n_layers: int = 2) -> "MetaPolicy":
+        """A MetaPolicy whose shared layers start as a copy of ``clone``'s (a plain-trunk ConvPolicy)."""
+        if clone.kwargs.get("trunk", "plain") != "plain":
+            raise ValueError(f"a high-level policy can start from a plain-trunk clone, not a {clone.kwargs['trunk']!r} one")
+        meta = cls(clone.kwargs["in_channels"], n_options, channels, n_layers, clone.kwargs["channels"],
+                   clone.kwargs["n_shared"])
+        meta.shared.load_state_dict(clone.shared.state_dict())
+        return meta
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.trunk(torch.log1p(obs[:, :self.kwargs["in_channels"]].float().clamp(min=0)))
+        h = self.trunk(self.shared(torch.log1p(obs[:, :self.kwargs["in_channels"]].float().clamp(min=0))))
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
         return self.policy(pooled).float(), self.value(pooled).squeeze(-1).float()
 

@@ -271,3 +271,18 @@ def test_the_lp_route_mixes_a_cycle_of_counters_evenly():
     payoff = np.array([[0.0, -0.4, 0.4], [0.4, 0.0, -0.4], [-0.4, 0.4, 0.0]])
     mixture, value = hasp.solve_nash(payoff)
     assert np.allclose(mixture, 1 / 3, atol=1e-6) and abs(value) < 1e-9
+
+
+def test_a_high_level_policy_on_the_clones_shared_layers_sees_what_the_clone_sees():
+    torch.manual_seed(0)
+    clone = ppo.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8, n_shared=3, n_head=1)
+    meta = ppo.MetaPolicy.from_clone(clone, 5, channels=6, n_layers=1)
+    obs = torch.as_tensor(ge.GeneralsEnv(3, seed=0, memory=True).reset()[0][:, 0])
+    assert torch.equal(meta.shared(torch.log1p(obs.float().clamp(min=0))), clone.features(obs))
+    logits, value = meta(obs)
+    assert logits.shape == (3, 5) and value.shape == (3,)
+    rebuilt = ppo.MetaPolicy(**meta.kwargs)   # a checkpoint rebuilds it from its kwargs
+    assert rebuilt.load_state_dict(meta.state_dict()) is not None
+    assert "shared_channels" not in ppo.MetaPolicy(ge.N_CHANNELS, 4).kwargs   # older checkpoints' kwargs unchanged
+    with pytest.raises(ValueError, match="plain-trunk"):
+        ppo.MetaPolicy.from_clone(ppo.ConvPolicy(ge.N_CHANNELS, channels=8, trunk="board"), 5)
