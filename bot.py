@@ -235,6 +235,12 @@ def move_of(action: int, height: int, width: int) -> tuple[int, int, bool] | Non
 # =========================================================================== the client
 
 
+def tick_and_turn(tick: int) -> str:
+    """A tick count as the page and generals.io show it: the bot API's ``turn`` counts ticks
+    (half-turns), and the "Turn" the game shows is the tick count halved (docs/generals_rules.md)."""
+    return f"tick {tick} (turn {tick // 2})"
+
+
 MAX_REPLAY_BYTES = 8 * 2 ** 20  # the largest replay file POST /replay accepts (real ones are under 1 MB)
 
 
@@ -327,7 +333,8 @@ class BotClient:
                 await self.sio.emit("set_username", (self.cfg.user_id, self.cfg.username))
             for g in range(self.cfg.games):
                 results.append(await self._play_one())
-                self.log(f"game {g + 1}/{self.cfg.games}: {results[-1]['result']} after {results[-1]['turns']} turns")
+                self.log(f"game {g + 1}/{self.cfg.games}: {results[-1]['result']} at "
+                         f"{tick_and_turn(results[-1]['turns'])}")
                 await self.sio.emit("leave_game")
         except BaseException:
             if self.sio.connected:
@@ -693,10 +700,10 @@ class LocalServer:
                 if what == generals_env.CAPTURE:
                     await self.sio.emit("game_lost", dict(killer=int(killer)), to=players[victim].sid)
                     players[victim].alive = False
+            await self._send_updates(game_id, env, players)   # the last tick's too: clients count every tick
             if terminated[0] or truncated[0]:
                 winner = int(info["winner"][0])
                 break
-            await self._send_updates(game_id, env, players)
         for p, player in enumerate(players):
             if p == winner:
                 await self.sio.emit("game_won", to=player.sid)
@@ -704,7 +711,7 @@ class LocalServer:
                 await self.sio.emit("game_lost", dict(killer=winner if winner >= 0 else None, draw=winner < 0),
                                     to=player.sid)
         self.results.append(dict(game_id=game_id, winner=winner, turns=int(env.tick[0]), players=names))
-        self.log(f"game {game_id} ended at turn {int(env.tick[0])}: "
+        self.log(f"game {game_id} ended at {tick_and_turn(int(env.tick[0]))}: "
                  f"{'a draw' if winner < 0 else names[winner] + ' won'}")
         room = self.rooms.pop(game_id)
         for sid in room["players"]:

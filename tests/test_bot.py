@@ -154,12 +154,14 @@ def test_two_clients_play_a_full_game_and_see_the_engines_views():
         (game,) = server.results
     assert [len(r) for r in results] == [1, 1]
     outcomes = sorted(r[0]["result"] for r in results)
+    by_seat = {client.player: r[0] for client, r in zip(clients, results)}
     if game["winner"] < 0:
         assert outcomes == ["draw", "draw"] and game["turns"] == 300
+        assert [r["turns"] for r in by_seat.values()] == [300, 300]   # the last tick's update reached both
     else:
-        by_seat = {client.player: r[0] for client, r in zip(clients, results)}
         assert outcomes == ["lost", "won"] and by_seat[game["winner"]]["result"] == "won"
         assert by_seat[1 - game["winner"]]["killer"] == game["winner"]
+        assert by_seat[game["winner"]]["turns"] == game["turns"]   # client and server count the same ticks
     assert sorted(client.player for client in clients) == [0, 1]
     for client in clients:
         sent = server.views[("room", client.player)]
@@ -287,7 +289,7 @@ def test_the_server_logs_joins_starts_and_results():
         play_clients(cfgs)
     assert any("u0 joined room room" in line for line in lines)
     assert any("game room started" in line and "u0" in line and "u1" in line for line in lines)
-    assert any("game room ended at turn 40: a draw" in line for line in lines)
+    assert any("game room ended at tick 40 (turn 20): a draw" in line for line in lines)
 
 
 def test_serve_stops_cleanly_on_sigterm(tmp_path):
