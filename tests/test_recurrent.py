@@ -180,6 +180,6 @@ def test_pipeline_clones_and_trains_a_recurrent_policy(tmp_path):
     assert 0 < results["bc"]["imitation"]["accuracy"] <= 1 and len(results["chain"]) == 1
     key = json.loads((tmp_path / "manifest.json").read_text())["stages"]["bc"]["key"]
     assert key["core"] == "gru"
-    assert "core" not in csp.stage_key(evaluate.GeneralsConfig(), csp.BC_FIELDS)  # older runs stay up to date
+    assert "core" not in evaluate.stage_key(evaluate.GeneralsConfig(), csp.BC_FIELDS)  # older runs stay up to date
     out = evaluate.imitation(str(tmp_path / "bc.pt"), games=2, seed=5, max_ticks=60)
     assert out["samples"] > 0 and 0 <= out["accuracy"] <= 1
