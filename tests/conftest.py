@@ -23,3 +23,10 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+def pytest_collection_modifyitems(items):
+    """Tests on the --quick pipeline's artefacts are slow: the fixture alone trains a whole run."""
+    for item in items:
+        if "quick_generals_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)

@@ -26,9 +26,9 @@ try:
 except ImportError:
     webdriver = None
 
-pytestmark = pytest.mark.skipif(
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     webdriver is None or not (CHROMIUM and DRIVER),
-    reason="no headless browser: apt-get install chromium chromium-driver && pip install selenium")
+    reason="no headless browser: apt-get install chromium chromium-driver && pip install selenium")]
 SHOTS = os.environ.get("GENERALS_SCREENSHOTS")
 V16_REPLAY = Path(__file__).resolve().parent / "data" / "replays" / "v15plus" / "s8BsB7Tfg.gior"
 

@@ -669,7 +669,8 @@ def engine_events(info, e):
 
 
 @pytest.mark.parametrize("rules", ge.RULES)
-@pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7), (16, 9)])
+@pytest.mark.parametrize("n_players, side", [(2, 4), (2, 6), (3, 5), (4, 6), (8, 7),
+                                             pytest.param(16, 9, marks=pytest.mark.slow)])
 def test_fast_engine_matches_reference_on_random_trajectories(n_players, side, rules):
     """Thousands of random ticks (mostly legal moves, some illegal ones) from crowded random
     boards where captures, ties, city fights and general kills happen often; under both move
@@ -679,7 +680,7 @@ def test_fast_engine_matches_reference_on_random_trajectories(n_players, side, r
     assert n_players > 2 or outcomes["terminated"] > 0
 
 
-@pytest.mark.parametrize("n_players, side", [(2, 4), (3, 5), (8, 7), (16, 9)])
+@pytest.mark.parametrize("n_players, side", [(2, 4), (3, 5), (8, 7), pytest.param(16, 9, marks=pytest.mark.slow)])
 def test_trades_and_capture_chains_match_reference(n_players, side):
     """The move resolver on boards where players mostly attack each other's generals: general
     trades (rules 6.3) and, from 3 players, several captures in one tick, one captor captured later

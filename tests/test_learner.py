@@ -178,6 +178,7 @@ def test_compile_auto_follows_the_machine_and_on_without_a_compiler_is_refused(m
     assert full.cfg.compile == "on"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("opponent", ["idle", "random"])
 def test_ppo_from_scratch_learns_to_win_a_small_generals_game(opponent):
     """CleanRL-style smoke run with a stated answer: a random ConvPolicy starts near a draw (score

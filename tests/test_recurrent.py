@@ -124,6 +124,7 @@ def test_game_streams_lay_every_game_out_whole_and_in_order():
             assert len(game) == int((sequences == sequences[game[0]]).sum())  # whole
 
 
+@pytest.mark.slow
 def test_imitate_learns_what_only_a_memory_can_know():
     """The expert's action at each tick is the bit shown one tick earlier, which the board no longer
     shows: a feedforward clone is left at chance, the recurrent clone learns it."""
