@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from scipy.optimize import linprog
 
-import csp
+import learner
 import evaluate
 import generals_env
 import ppo
@@ -453,12 +453,12 @@ class HASPBench:
         if changed:
             raise ValueError(f"{self.dir} was trained with other settings or sub-policies ({', '.join(changed)}); "
                              f"use another --run-dir")
-        self.marks = csp.milestones(cfg.eval_samples, "--eval-samples")
+        self.marks = learner.milestones(cfg.eval_samples, "--eval-samples")
         seats = 2 if cfg.hasp_opponent == "self" else 1
         self.ticks_per_iteration = cfg.n_envs * cfg.n_steps * seats * cfg.hasp_interval
         self.iterations = -(-cfg.samples // self.ticks_per_iteration)
         self.state = ppo.load_plain(self.state_path, "HASP benchmark state") if self.state_path.exists() else None
-        self.clock = csp.LearnerClock(*((self.state["train_seconds"], self.state["cpu_seconds"]) if self.state
+        self.clock = learner.LearnerClock(*((self.state["train_seconds"], self.state["cpu_seconds"]) if self.state
                                         else (0.0, 0.0)))
         self.scored = {p["ticks"] for p in self.record["points"]}
 

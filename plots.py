@@ -563,7 +563,7 @@ def read_learner_runs(root: Path) -> dict[str, list[dict]]:
         record = evaluate.read_json(d / "learner.json", "learner record")
         if not sep or not seed.isdigit() or "final" not in record or not (d / "logs/train.csv").is_file():
             continue  # not a learner run, or still training
-        # samples per iteration: every game's learner seats (both in self-play, csp.SELF_PLAY_SEATS)
+        # samples per iteration: every game's learner seats (both in self-play, learner.SELF_PLAY_SEATS)
         seats = 2 if record["key"].get("opponent") == "self" else 1
         batch = record["key"]["n_envs"] * record["key"]["n_steps"] * seats
         marks = [float(x) for x in record["config"]["eval_samples"].split(",") if x.strip()]

@@ -3,7 +3,7 @@
     pip install -r requirements.txt -r bench/requirements.txt
     python bench/maskable_ppo.py --run-dir runs/learner/sb3_e1mb8_s0 --ppo-seed 0
 
-The same learner benchmark as ``python csp.py learn`` (its flags, its files, its scores): PPO from
+The same learner benchmark as ``python learner.py`` (its flags, its files, its scores): PPO from
 the committed FloBot clone, trained directly against FloBot with the same reward (the paper's,
 plus the potential-based shaping), the same network (the clone's ConvPolicy is MaskablePPO's actor
 and critic), the same rollout (32 games x 64 ticks), epochs, minibatches, learning rate, clipping,
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import csp  # noqa: E402
+import learner  # noqa: E402
 import evaluate  # noqa: E402
 import flobot  # noqa: E402
 import generals_env  # noqa: E402
@@ -45,7 +45,7 @@ class FloBotGame(generals_env.GeneralsGymEnv):
     """One game against FloBot in seat 1, memory planes on, trained on the learner benchmark's reward;
     the tick cap ends the game as a draw (terminal, as in ppo.train: nothing is bootstrapped past it)."""
 
-    def __init__(self, cfg: csp.LearnerConfig):
+    def __init__(self, cfg: learner.LearnerConfig):
         super().__init__(max_ticks=cfg.max_ticks, memory=True)
         self.cfg = cfg
 
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     if MaskablePPO is None:
         print("error: this cross-check needs sb3-contrib: pip install -r bench/requirements.txt", file=sys.stderr)
         return 1
-    cfg = ppo.parse_config(csp.LearnerConfig, argv, "The learner benchmark with sb3-contrib's MaskablePPO.")
+    cfg = ppo.parse_config(learner.LearnerConfig, argv, "The learner benchmark with sb3-contrib's MaskablePPO.")
     if (cfg.kl_coef or cfg.critic_warmup or cfg.adv_keep < 1 or cfg.ema_decay or cfg.lr_warmup or cfg.norm_returns
             or cfg.stop_samples):
         print("error: the cross-check runs none of ppo.train's own levers (--kl-coef, --critic-warmup, --adv-keep, "
@@ -119,11 +119,11 @@ def main(argv=None) -> int:
     generals_env.set_threads(cfg.threads)
     torch.manual_seed(cfg.ppo_seed)
     precision = ppo.resolve_precision(cfg.precision, cfg.device)  # of the scoring games, as csp.py learn's
-    key = dict(csp.learner_key(cfg), implementation="sb3-contrib MaskablePPO")
+    key = dict(learner.learner_key(cfg), implementation="sb3-contrib MaskablePPO")
     record = dict(key=key, config=dataclasses.asdict(cfg), points=[])
-    marks = csp.milestones(cfg.eval_samples, "--eval-samples")
-    minute_marks = csp.milestones(cfg.eval_minutes, "--eval-minutes")
-    clock, history = csp.LearnerClock(), []
+    marks = learner.milestones(cfg.eval_samples, "--eval-samples")
+    minute_marks = learner.milestones(cfg.eval_minutes, "--eval-minutes")
+    clock, history = learner.LearnerClock(), []
 
     env = DummyVecEnv([lambda: FloBotGame(cfg) for _ in range(cfg.n_envs)])
     env.seed(1000 + cfg.ppo_seed)

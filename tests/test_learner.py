@@ -12,6 +12,7 @@ import torch.nn as nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import csp  # noqa: E402
+import learner  # noqa: E402
 import evaluate  # noqa: E402
 import flobot  # noqa: E402
 import generals_env  # noqa: E402
@@ -270,23 +271,23 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     common = dict(start=str(start), n_envs=4, n_steps=8, max_ticks=30, eval_games=4, eval_samples="0",
                   eval_minutes="", anneal_lr=False, progress=False, precision="fp32", compile="off", samples=128)
-    both = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "self_s0"), opponent="self",
+    both = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "self_s0"), opponent="self",
                                             **dict(common, eval_samples="0,70")))
     record = both.train()
     assert [r["samples"] for r in both.history] == [64, 128]
     assert [p["samples"] for p in record["points"]] == [0, 128] and record["key"]["opponent"] == "self"
     assert all(p["games"] == 4 for p in record["points"])   # scored against FloBot
-    one = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "one_s0"), opponent="self-one-seat", **common))
+    one = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "one_s0"), opponent="self-one-seat", **common))
     one.train()
     assert [r["samples"] for r in one.history] == [32, 64, 96, 128]
     trained, copied = one.net.state_dict(), one.opponent_net.state_dict()
     assert all(torch.equal(trained[k], copied[k]) for k in trained)   # seat 1 played the latest policy
     assert not all(torch.equal(trained[k], v) for k, v in ppo.load_checkpoint(start)[0].state_dict().items())
-    flobot_arm = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "flobot_s0"), **common))
+    flobot_arm = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "flobot_s0"), **common))
     assert "opponent" not in flobot_arm.key and "shaping_terms" not in flobot_arm.key  # the defaults keep the key
-    land = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "land_s0"), shaping_terms="land", **common))
+    land = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "land_s0"), shaping_terms="land", **common))
     assert land.key["shaping_terms"] == "land" and land.reward_fn.terms == ("land",)   # of runs made before the flags
-    frozen = csp.LearnerRun(csp.LearnerConfig(run_dir=str(tmp_path / "frozen_s0"), opponent=str(start),
+    frozen = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "frozen_s0"), opponent=str(start),
                                               eval_opponent=str(start), **common))
     record = frozen.train()   # against a frozen checkpoint in seat 1, scored against it
     assert [r["samples"] for r in frozen.history] == [32, 64, 96, 128] and len(frozen.opponent_agents) == 1

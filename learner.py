@@ -1,0 +1,328 @@
+"""The learner benchmark: a diagnostic of PPO itself, reported apart from the paper's results.
+
+    python learner.py --run-dir runs/learner/default_s0 --ppo-seed 0     # (or: python csp.py learn ...)
+    python plots.py ablation runs/learner                                 # its tables and curves
+
+The paper's agents never train against FloBot. Here PPO starts from a checkpoint (the committed
+clone) and trains directly against FloBot (or any agent spec, or itself); the policy is saved and
+scored against FloBot on evaluation maps at fixed sample counts and CPU minutes, so arms (PPO
+settings) compare per sample and per CPU-hour. Each run directory resumes from its state.pt.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+import evaluate
+import generals_env
+import ppo
+from evaluate import option
+
+LEARNER_PPO_FIELDS = ("n_steps", "update_epochs", "n_minibatches", "lr", "anneal_lr", "lr_warmup", "clip_coef",
+                      "clip_vloss", "ent_coef", "vf_coef", "gamma", "gae_lambda", "max_grad_norm", "critic_warmup",
+                      "kl_coef", "adv_keep", "ema_decay", "value_lr_scale")
+# the self-play opponents of the learner -> its seats (samples per game tick: one per learner seat);
+# any other --opponent is an agent spec of evaluate.py (flobot, a checkpoint, ...) in seat 1
+SELF_PLAY_SEATS = {"self": (0, 1), "self-one-seat": (0,)}
+# how the benchmark runs, how long and what it scores: may change when a run resumes
+LEARNER_RUNTIME_FIELDS = ("run_dir", "device", "threads", "precision", "compile", "progress", "stop_samples",
+                          "minutes", "eval_samples", "eval_minutes", "eval_games", "save_every")
+
+
+@dataclass
+class LearnerConfig:
+    """Every flag of ``python learner.py`` (also ``python csp.py learn``)."""
+    run_dir: str = option("runs/learner/default_s0", "run directory: learner.json, state.pt, policy_<samples>.pt, "
+                                                     "logs/train.csv", "run")
+    start: str = option("runs/generals/bc.pt", "the ConvPolicy checkpoint PPO starts from", "run")
+    device: str = option("cpu", "cpu or cuda", "run")
+    threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1)
+    precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
+                            choices=["auto", *ppo.PRECISIONS])
+    compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
+                                  "compiler is at hand); 1.5x the samples per CPU second in bf16 with AMX, its "
+                                  "half minute of compiling counted", "run", choices=list(ppo.COMPILE_CHOICES))
+    progress: bool = option(True, "show a progress bar", "run")
+    ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
+                           "run", minimum=0)
+    opponent: str = option("flobot", "whom PPO trains against: an agent spec of evaluate.py in seat 1 (flobot, a "
+                                     "checkpoint, ...), self (self-play, both seats' trajectories as data) or "
+                                     "self-one-seat (the same games, seat 1 played by a copy of the policy "
+                                     "refreshed every iteration, only seat 0's trajectories as data)", "run")
+    eval_opponent: str = option("flobot", "the agent spec every milestone is scored against", "run")
+    samples: int = option(4_000_000, "training budget in samples (an annealed learning rate reaches 0 there)",
+                          "budget", minimum=1)
+    stop_samples: int = option(0, "stop training after this many samples, the learning rate's schedule still "
+                                  "that of --samples (0: stop at --samples); a rerun with more goes on", "budget",
+                               minimum=0)
+    minutes: float = option(60.0, "training budget in CPU minutes of this process, evaluations excluded; training "
+                                  "stops at whichever budget ends first", "budget", above=0)
+    eval_samples: str = option("0,250000,500000,1000000,2000000,4000000",
+                               "sample counts at which the policy is saved and scored", "budget")
+    eval_minutes: str = option("15,30,45,60", "training CPU minutes at which the policy is saved and scored",
+                               "budget")
+    eval_games: int = option(200, "games against FloBot per score (seats alternated)", "budget", minimum=2)
+    eval_seed: int = option(7, "seed of the evaluation maps", "budget", minimum=0)
+    save_every: int = option(20, "iterations between saves of the resumable state", "budget", minimum=1)
+    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
+    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
+    shaping: float = option(1.0, "weight of the potential-based shaping (evaluate.GeneralsReward; 0: off)", "game",
+                            minimum=0)
+    shaping_terms: str = option("army,land,cities", "the potential's terms the shaping uses, comma-separated "
+                                                    "(evaluate.POTENTIAL_TERMS, each at its own weight)", "game")
+    n_envs: int = option(32, "games per rollout step", "ppo", minimum=1)
+    n_steps: int = option(64, "rollout steps per game", "ppo", minimum=1)
+    update_epochs: int = option(2, "passes over each rollout", "ppo", minimum=1)
+    n_minibatches: int = option(4, "minibatches per pass", "ppo", minimum=1)
+    lr: float = option(3e-4, "Adam learning rate", "ppo", above=0)
+    anneal_lr: bool = option(True, "anneal the learning rate linearly to 0 at --samples", "ppo")
+    lr_warmup: int = option(0, "iterations of linear learning-rate warm-up", "ppo", minimum=0)
+    clip_coef: float = option(0.2, "surrogate (and value) clipping", "ppo", above=0)
+    clip_vloss: bool = option(True, "clip the value loss like the policy", "ppo")
+    target_kl: float = option(0.0, "stop an update's epochs early above this approximate KL (0: never)", "ppo",
+                              minimum=0)
+    ent_coef: float = option(0.003, "entropy bonus", "ppo")
+    vf_coef: float = option(0.5, "value loss weight", "ppo", minimum=0)
+    gamma: float = option(0.995, "discount", "ppo", above=0, maximum=1)
+    gae_lambda: float = option(0.95, "GAE lambda", "ppo", minimum=0, maximum=1)
+    max_grad_norm: float = option(0.5, "gradient norm clip", "ppo", above=0)
+    critic_warmup: int = option(0, "first iterations that fit only the critic's own layers", "ppo", minimum=0)
+    kl_coef: float = option(0.0, "weight of KL(policy || the start checkpoint) (0: off)", "ppo", minimum=0)
+    adv_keep: float = option(1.0, "share of each minibatch, by largest |advantage|, in the policy loss", "ppo",
+                             above=0, maximum=1)
+    ema_decay: float = option(0.0, "the saved and scored policy is an EMA of the weights, this decay per step "
+                                   "(0: the weights themselves)", "ppo", minimum=0, maximum=0.9999)
+    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr", "ppo",
+                                   above=0)
+    norm_returns: bool = option(False, "divide the training reward by a running std of the discounted return "
+                                       "(return normalisation, ppo.ReturnScale)", "ppo")
+
+
+def milestones(text: str, flag_name: str) -> list[float]:
+    try:
+        return sorted(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"{flag_name} must be comma-separated numbers, got {text!r}") from None
+
+
+def learner_key(cfg: LearnerConfig) -> dict:
+    """The fields that make a learner run what it is (a resumed run must not change them)."""
+    key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LEARNER_RUNTIME_FIELDS}
+    key["start_digest"] = ppo.file_digest(cfg.start)
+    if not cfg.anneal_lr:
+        key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
+    for later, default in (("norm_returns", False), ("value_lr_scale", 1.0), ("opponent", "flobot"),
+                           ("eval_opponent", "flobot"), ("shaping_terms", "army,land,cities")):
+        if key[later] == default:
+            key.pop(later)  # a later flag: runs made before it, without it, keep their key
+    for name in ("opponent", "eval_opponent"):  # an opponent checkpoint is what it holds, not its path
+        spec = getattr(cfg, name).removeprefix("greedy:")
+        if Path(spec).is_file():
+            key[f"{name}_digest"] = ppo.file_digest(spec)
+    return key
+
+
+def learner_seats(cfg: LearnerConfig) -> tuple[int, ...]:
+    """The seats PPO plays (and trains on): both in self-play, else seat 0."""
+    return SELF_PLAY_SEATS.get(cfg.opponent, (0,))
+
+
+def learner_batch(cfg: LearnerConfig) -> int:
+    """Samples per PPO iteration: every learner seat of every game, each rollout step."""
+    return cfg.n_envs * cfg.n_steps * len(learner_seats(cfg))
+
+
+def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
+    batch = learner_batch(cfg)
+    return ppo.PPOConfig(seed=1000 + cfg.ppo_seed, device=cfg.device, iterations=-(-cfg.samples // batch),
+                         target_kl=cfg.target_kl or None, precision=precision, compile=compiled,
+                         **{k: getattr(cfg, k) for k in LEARNER_PPO_FIELDS})
+
+
+class LearnerClock:
+    """Training seconds (wall and this process's CPU) accumulated across resumes, evaluations excluded."""
+
+    def __init__(self, wall: float = 0.0, cpu: float = 0.0):
+        self.wall, self.cpu = wall, cpu
+        self.resume()
+
+    def resume(self) -> None:
+        self.last_wall, self.last_cpu = time.perf_counter(), time.process_time()
+
+    def tick(self) -> None:
+        self.wall += time.perf_counter() - self.last_wall
+        self.cpu += time.process_time() - self.last_cpu
+        self.resume()
+
+
+class LearnerRun:
+    """One run directory of the learner benchmark: learner.json (the settings' key, a score against
+    FloBot at each milestone, ``final``), state.pt (weights, Adam's state, the EMA, the return scale,
+    iteration, the per-iteration history and the clock: all a rerun needs to resume),
+    policy_<samples>.pt at each milestone and logs/train.csv."""
+
+    def __init__(self, cfg: LearnerConfig):
+        self.cfg, self.dir = cfg, Path(cfg.run_dir)
+        (self.dir / "logs").mkdir(parents=True, exist_ok=True)
+        ppo.remove_stale_temp_files(self.dir)
+        self.precision = ppo.resolve_precision(cfg.precision, cfg.device)
+        self.compiled = ppo.resolve_compile(cfg.compile, cfg.device)
+        self.record_path, self.state_path = self.dir / "learner.json", self.dir / "state.pt"
+        self.key = learner_key(cfg)
+        self.record = (evaluate.read_json(self.record_path, "learner record") if self.record_path.exists()
+                       else dict(key=self.key, points=[]))
+        changed = [k for k in self.key if self.record["key"].get(k) != self.key[k]]
+        if changed:
+            raise ValueError(f"{self.dir} was trained with other settings ("
+                             f"{', '.join(evaluate.flag(k) for k in changed)}: "
+                             f"{', '.join(repr(self.record['key'].get(k)) for k in changed)}); use another --run-dir")
+        self.record["config"] = dataclasses.asdict(cfg)
+        self.net = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0]
+        self.ema = copy.deepcopy(self.net) if cfg.ema_decay else None
+        self.ppo_cfg = learner_ppo_config(cfg, self.precision, self.compiled)
+        reward = evaluate.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma,
+                                         terms=cfg.shaping_terms)
+        self.reward_fn = ppo.ReturnScale(reward, cfg.gamma) if cfg.norm_returns else reward
+        self.history, self.optimizer_state, self.iteration, self.clock = [], None, 0, LearnerClock()
+        if self.state_path.exists():
+            state = ppo.load_plain(self.state_path, "learner state")
+            self.net.load_state_dict(state["net"])
+            if self.ema is not None:
+                self.ema.load_state_dict(state["ema"])
+            self.optimizer_state, self.iteration, self.history = state["optimizer"], state["iteration"], state["history"]
+            self.clock = LearnerClock(state["train_seconds"], state["cpu_seconds"])
+            if cfg.norm_returns:
+                self.reward_fn.load_state_dict(state["return_scale"])
+            print(f"resuming {self.dir} at iteration {self.iteration} "
+                  f"({self.iteration * learner_batch(cfg):,} samples, {self.clock.cpu / 60:.1f} CPU minutes)")
+        self.opponent_net = copy.deepcopy(self.net) if cfg.opponent == "self-one-seat" else None
+        self.opponent_agents = self.opponents()   # a wrong --opponent or --eval-opponent fails here, not later
+        evaluate.agent_factory(cfg.eval_opponent, cfg.device, cfg.eval_seed, self.precision)
+        self.sample_marks = milestones(cfg.eval_samples, "--eval-samples")
+        self.minute_marks = milestones(cfg.eval_minutes, "--eval-minutes")
+        self.scored = {p["samples"] for p in self.record["points"]}
+
+    def opponents(self) -> list[ppo.Agent]:
+        """The agents in the seats the learner does not play (none in self-play)."""
+        cfg = self.cfg
+        if cfg.opponent == "self":
+            return []
+        if cfg.opponent == "self-one-seat":
+            return [ppo.PolicyAgent(self.opponent_net, cfg.n_envs, 1, cfg.device, precision=self.precision)]
+        make = evaluate.agent_factory(cfg.opponent, cfg.device, self.ppo_cfg.seed, self.precision)
+        if make.channels not in (0, generals_env.N_MEMORY_CHANNELS):
+            raise ValueError(f"--opponent {cfg.opponent} reads {make.channels} planes; the learner's games give "
+                             f"the {generals_env.N_MEMORY_CHANNELS} memory planes")
+        return [make(cfg.n_envs, 1)]
+
+    @property
+    def policy(self) -> nn.Module:
+        """What is saved and scored: the EMA of the weights where there is one."""
+        return self.net if self.ema is None else self.ema
+
+    def finished(self) -> bool:
+        budget = min(self.cfg.samples, self.cfg.stop_samples or self.cfg.samples)
+        return bool(self.history) and (self.history[-1]["samples"] >= budget
+                                       or self.clock.cpu >= self.cfg.minutes * 60)
+
+    def score(self, samples: int, minute_mark: float | None = None) -> None:
+        """Save the policy as policy_<samples>.pt and score it against --eval-opponent on the evaluation maps."""
+        cfg, name = self.cfg, f"policy_{samples}.pt"
+        ppo.save_checkpoint(self.dir / name, self.policy, dict(learner=self.key, samples=samples,
+                                                               cpu_seconds=self.clock.cpu))
+        result = evaluate.match(str(self.dir / name), cfg.eval_opponent, cfg.eval_games, cfg.eval_seed, cfg.max_ticks,
+                                cfg.step_penalty, cfg.device, precision=self.precision)
+        self.record["points"] = sorted([p for p in self.record["points"] if p["samples"] != samples] + [dict(
+            samples=samples, minute_mark=minute_mark, policy=name, train_seconds=self.clock.wall,
+            cpu_seconds=self.clock.cpu, precision=self.precision, compiled=self.compiled,
+            **{k: result[k] for k in ("games", "wins", "draws", "losses", "score", "win_rate", "win_ci")})],
+            key=lambda p: p["samples"])
+        self.scored.add(samples)
+        evaluate.write_json(self.record_path, self.record)
+        print(f"  {samples:>9,} samples, {self.clock.cpu / 60:5.1f} CPU min: {evaluate.describe(result)}")
+
+    def save_state(self, optimizer: torch.optim.Optimizer) -> None:
+        ppo.atomic_write(self.state_path, lambda f: torch.save(dict(
+            net=self.net.state_dict(), ema=None if self.ema is None else self.ema.state_dict(),
+            optimizer=optimizer.state_dict(), iteration=self.iteration, history=self.history,
+            train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu,
+            return_scale=self.reward_fn.state_dict() if self.cfg.norm_returns else None), f))
+
+    def after_iteration(self, row: dict, net: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
+        """ppo.train's hook: log, save the state now and then, score at the milestones; True ends training."""
+        self.clock.tick()
+        before = self.history[-1]["cpu_seconds"] if self.history else 0.0
+        self.iteration = row["iteration"]
+        self.history.append(dict(row, train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu))
+        ppo.write_csv(self.dir / "logs" / "train.csv", self.history)
+        if self.opponent_net is not None:
+            self.opponent_net.load_state_dict(net.state_dict())  # seat 1 plays the latest policy
+        batch = learner_batch(self.cfg)
+        passed = [m for m in self.sample_marks if row["samples"] - batch < m <= row["samples"]]
+        minutes = [m for m in self.minute_marks if before < m * 60 <= self.clock.cpu]
+        done = self.finished()
+        if done or passed or minutes or self.iteration % self.cfg.save_every == 0:
+            self.save_state(optimizer)
+        if (done or passed or minutes) and row["samples"] not in self.scored:
+            self.score(row["samples"], minutes[-1] if minutes else None)
+        self.clock.resume()  # the evaluation's time is not training time
+        return done
+
+    def train(self) -> dict:
+        """Score the start, train to the budget (resuming where the state left off), score the end."""
+        cfg = self.cfg
+        if 0 in self.sample_marks and 0 not in self.scored:
+            self.score(0)
+        if not self.finished():
+            env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=self.ppo_cfg.seed, memory=True)
+            reference = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
+            self.clock.resume()
+            ppo.train(env, self.net, self.ppo_cfg, learner_seats=learner_seats(cfg),
+                      opponents=self.opponent_agents, reward_fn=self.reward_fn, reference=reference,
+                      desc=f"learn {self.dir.name}", progress=cfg.progress,
+                      start_iteration=self.iteration, optimizer_state=self.optimizer_state, ema_net=self.ema,
+                      on_iteration=self.after_iteration)
+        if self.history and self.history[-1]["samples"] not in self.scored:
+            self.score(self.history[-1]["samples"])
+        self.record["final"] = self.record["points"][-1]
+        evaluate.write_json(self.record_path, self.record)
+        return self.record
+
+
+def learner_bench(cfg: LearnerConfig) -> dict:
+    """Train, resumably, and score at the milestones; returns learner.json's content."""
+    torch.set_num_threads(cfg.threads)
+    generals_env.set_threads(cfg.threads)
+    return LearnerRun(cfg).train()
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = ppo.parse_config(LearnerConfig, sys.argv[1:] if argv is None else argv, "The learner benchmark: PPO from a checkpoint trained directly "
+                                                "against FloBot, scored against FloBot on evaluation maps at fixed "
+                                                "sample counts and CPU minutes (a diagnostic, not a paper result).")
+    evaluate.stop_on_sigterm()
+    try:
+        evaluate.validate(cfg)
+        record = learner_bench(cfg)
+    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: the state saved last is complete; rerun the same command to resume", file=sys.stderr)
+        return 130
+    final = record["final"]
+    print(f"{cfg.run_dir}: {final['samples']:,} samples, {final['cpu_seconds'] / 60:.1f} CPU min, "
+          f"{final['wins']}/{final['games']} wins against "
+          f"{'FloBot' if cfg.eval_opponent == 'flobot' else cfg.eval_opponent} ({final['win_rate']:.1%})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
