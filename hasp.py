@@ -514,7 +514,8 @@ class HASPBench:
             engine_channels = generals_env.N_MEMORY_CHANNELS if cfg.observation == "memory" else generals_env.N_CHANNELS
             self.score(new_meta_policy(cfg, engine_channels, len(self.subs), self.clone), 0)
         done = len(self.state["history"]) if self.state else 0
-        if done < self.iterations:
+        finished = "final" in self.record and self.record["final"]["ticks"] >= self.iterations * self.ticks_per_iteration
+        if not finished and done < self.iterations:
             if self.state:
                 print(f"resuming {self.dir} at iteration {done} of {self.iterations}")
             run_cfg = dataclasses.replace(cfg, precision=self.precision, compile="on" if self.compiled else "off")

@@ -228,6 +228,10 @@ def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_g
     monkeypatch.setattr(ppo, "train", original)
     assert hasp.main(flags) == 0
     assert "resuming" in capsys.readouterr().out and not (arm / "resume.pt").exists()
+    trained = []   # a finished run is not trained again
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
+    assert hasp.main(flags) == 0 and trained == []
+    monkeypatch.setattr(ppo, "train", original)
     record = json.loads((arm / "bench.json").read_text())
     assert [p["ticks"] for p in record["points"]] == [0, 128, 256]   # 4 games x 4 decisions x 4 ticks per iteration
     assert [p["decisions"] for p in record["points"]] == [0, 32, 64]
