@@ -2,7 +2,7 @@
 
     python evaluate.py match A B --games N --seed S [--max-ticks T] [--gif PATH] [--json]
     python evaluate.py imitation CKPT --games N --seed S [--json]
-    python evaluate.py curve [--run-dir runs/generals] [--games 200] [--json]
+    python evaluate.py curve --run-dir RUN_DIR [--games 200] [--json]
 
 An agent spec is ``flobot``, ``random``, ``idle``, the path of any trained generals checkpoint
 (a ConvPolicy such as ``runs/generals/csp_3.pt``, or a HASP high-level policy such as
@@ -1197,7 +1197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="FloBot's opponent in the scored games: FloBot (both seats scored) or the random mover "
                         "(default: flobot)")
     c = commands.add_parser("curve", help="the FloBot budget curve of a run, into its results.json")
-    c.add_argument("--run-dir", default="runs/generals", help="a generals run directory (default: runs/generals)")
+    c.add_argument("--run-dir", required=True, help="a generals run directory; its missing points are played and "
+                   "stored in its evaluations.json and results.json (named explicitly: it may be a committed run)")
     for sub, games in ((m, 200), (i, 100), (c, 200)):
         sub.add_argument("--games", type=int, default=games, help=f"games (default: {games})")
         sub.add_argument("--json", action="store_true", help="print one JSON object")
