@@ -392,8 +392,16 @@ def held_out_agents(run: Run) -> dict:
     each expands (the share of its land in each half of the board)."""
     cfg = run.cfg
     for name, region in HELD_OUT.items():
+        file = f"heldout_{name}.pt"
+        if cfg.heldout_from:   # the same test agents as another run: the same bytes, so its evaluations compare
+            source = Path(cfg.heldout_from) / file
+            if not source.is_file():
+                raise FileNotFoundError(f"--heldout-from {cfg.heldout_from}: it has no {file}")
+            run.stage(f"heldout_{name}", dict(heldout_from=ppo.file_digest(source)), [],
+                      lambda: copy_file(str(source), run.path(file)))
+            continue
         run.stage(f"heldout_{name}", evaluate.stage_key(cfg, PPO_FIELDS), ["bc.pt"], lambda: train_generals_policy(
-            run, f"heldout_{name}.pt", "bc.pt", cfg.seed + 100 + evaluate.REGIONS.index(region),
+            run, file, "bc.pt", cfg.seed + 100 + evaluate.REGIONS.index(region),
             f"{name}: self-play + achievement", region=region))
     run.set_members(heldout={name: f"heldout_{name}.pt" for name in HELD_OUT})
     land = {}

@@ -78,6 +78,8 @@ class RPSConfig(StageFlags):
     threads: int = option(1, "CPU threads of torch and the simulator (1 is fastest for these tiny nets)", "run", minimum=1)
     seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training")
     n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
+    heldout_from: str = option("", "take the held-out agents from this run directory instead of training them (the "
+                                   "same files), so that runs of other budgets meet the same test agents", "training")
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
     iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training", minimum=1)
     n_envs: int = option(128, "games per rollout step", "training", minimum=1)
@@ -97,7 +99,7 @@ class RPSConfig(StageFlags):
 # at these values, so those runs stay up to date (csp.stage_key), and a run whose manifest does not
 # record one had it at this value, whatever the default is now (Run.open).
 LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4, "hasp_interval": 1, "hasp_opponent": "self",
-                "meta_layers": 2, "meta_trunk": "none"}
+                "meta_layers": 2, "meta_trunk": "none", "heldout_from": ""}
 
 
 def stage_key(cfg, fields: Sequence[str], **extra) -> dict:
@@ -196,6 +198,8 @@ class GeneralsConfig(StageFlags):
     seed_policy: str = option("", "take csp_0 from this checkpoint instead of training it, so that every arm of an "
                                   "ablation of the later generations meets the same csp_0 (default: trained)",
                               "training")
+    heldout_from: str = option("", "take the held-out agents from this run directory instead of training them (the "
+                                   "same files), so that runs of other budgets meet the same test agents", "training")
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
     selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training",
                                        minimum=0, maximum=1)

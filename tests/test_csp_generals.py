@@ -356,3 +356,18 @@ def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_gen
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(bad), "--until", "csp_1",
                      "--seed-policy", str(tmp_path / "missing.pt"), "--force"]) == 1
     assert "--seed-policy" in capsys.readouterr().err
+
+
+def test_heldout_from_takes_another_runs_test_agents_as_they_are(quick_generals_run, tmp_path):
+    run_dir = tmp_path / "other"
+    flags = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir),
+             "--heldout-from", str(quick_generals_run)]
+    assert csp.main(flags + ["--until", "bc"]) == 0
+    assert csp.main(flags + ["--only", "heldout"]) == 0
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    for name in csp.HELD_OUT:
+        file = f"heldout_{name}.pt"
+        assert (run_dir / file).read_bytes() == (quick_generals_run / file).read_bytes()
+        assert manifest["stages"][f"heldout_{name}"]["samples"] == 0   # copied, not trained
+    assert manifest["members"]["heldout"] == {name: f"heldout_{name}.pt" for name in csp.HELD_OUT}
+    assert csp.main(flags[:-1] + [str(tmp_path / "nowhere"), "--only", "heldout", "--force"]) == 1
