@@ -581,6 +581,9 @@ class LocalServer:
         if not isinstance(game_id, str) or not game_id:
             await self.sio.emit("gio_error", "join_private needs (custom_game_id, user_id)", to=sid)
             return
+        if self._busy(sid, game_id):
+            await self.sio.emit("gio_error", "join_private: you are already in another room or the 1v1 queue", to=sid)
+            return
         room = self.rooms.setdefault(game_id, dict(players={}, force=set(), running=False))
         if room["running"]:
             await self.sio.emit("gio_error", f"game {game_id} has already started", to=sid)
@@ -592,13 +595,23 @@ class LocalServer:
 
     async def _set_force_start(self, sid, queue_id=None, do_force=True, *rest):
         room = self.rooms.get(self.sid_room.get(sid, ""))
-        if room is None or room["running"]:
+        if room is None:
+            await self.sio.emit("gio_error", "set_force_start: join a room first (join_private)", to=sid)
+            return
+        if room["running"]:
             return
         (room["force"].add if do_force else room["force"].discard)(sid)
         if len(room["players"]) >= 2 and room["force"] >= set(room["players"]):
             self._start_game(self.sid_room[sid])
 
+    def _busy(self, sid, game_id: str | None = None) -> bool:
+        """Whether ``sid`` is queued for 1v1 or in a room other than ``game_id``."""
+        return any(s == sid for s, _ in self.queue_1v1) or self.sid_room.get(sid, game_id) != game_id
+
     async def _join_1v1(self, sid, user_id=None, *rest):
+        if self._busy(sid):
+            await self.sio.emit("gio_error", "join_1v1: you are already in a room or the 1v1 queue", to=sid)
+            return
         self.queue_1v1.append((sid, str(user_id)))
         self.log(f"{user_id} joined the 1v1 queue ({len(self.queue_1v1)} waiting)")
         if len(self.queue_1v1) >= 2:
@@ -613,9 +626,17 @@ class LocalServer:
     # -- in game --------------------------------------------------------------------------------
     async def _attack(self, sid, start=None, end=None, is50=False, attack_index=None, *rest):
         player = self._player(sid)
-        if player is not None:
-            player.sent = attack_index if isinstance(attack_index, int) else player.sent + 1
-            player.queue.append((start, end, is50, player.sent))
+        if player is None:
+            await self.sio.emit("gio_error", "attack: you are in no game", to=sid)
+            return
+        if not all(isinstance(x, int) and not isinstance(x, bool) for x in (start, end)):
+            await self.sio.emit("gio_error", f"attack needs (start, end, is50) with tile indices, got {start!r}, "
+                                             f"{end!r}", to=sid)
+            return
+        # a move off the board or between tiles that are not neighbours is popped and dropped when its
+        # turn comes, as on the real server (generals_env.pop_valid_move)
+        player.sent = attack_index if isinstance(attack_index, int) else player.sent + 1
+        player.queue.append((start, end, is50, player.sent))
 
     async def _clear_moves(self, sid, *args):
         player = self._player(sid)

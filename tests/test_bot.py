@@ -393,3 +393,40 @@ def test_a_replay_that_decompresses_beyond_any_real_one_is_refused(tmp_path):
 def test_serve_refuses_a_bad_flag_at_start_up_by_its_name(flags, words, capsys):
     assert bot.main(["serve", "--port", "0", *flags]) == 1
     assert words in capsys.readouterr().err
+
+
+def test_random_bad_events_get_gio_error_and_other_games_go_on():
+    """A client sends 300 random events (unknown rooms, wrong types, missing arguments, moves off
+    the board, events out of order) while two bots play a game: the server answers the bad ones
+    with gio_error, and the bots' game ends as it would have."""
+    import socketio
+    rng = np.random.default_rng(0)
+    names = ["join_private", "set_force_start", "join_1v1", "attack", "clear_moves", "surrender", "leave_game",
+             "add_agent", "set_username", "no_such_event"]
+    values = [None, 0, -5, 10 ** 9, 3.5, True, "", "x", "room", [], [1, 2], {}, {"a": 1}]
+    with bot.LocalServer(tick_seconds=0.005, max_ticks=80) as server:
+        errors = []
+
+        async def fuzz():
+            client = socketio.AsyncClient()
+            client.on("gio_error", lambda message: errors.append(message))
+            await client.connect(server.url)
+            for _ in range(300):
+                args = [values[i] for i in rng.integers(len(values), size=int(rng.integers(0, 5)))]
+                await client.emit(str(rng.choice(names)), tuple(args))
+            await client.emit("attack", (0, 1, False))   # in no game: an error whatever came before
+            await asyncio.sleep(0.5)
+            await client.disconnect()
+
+        async def everything():
+            cfgs = [bot.BotConfig("random", server=server.url, user_id=f"u{i}", game_id="fair", max_game_seconds=60)
+                    for i in range(2)]
+            clients = [bot.BotClient(cfg, log=lambda _: None) for cfg in cfgs]
+            return await asyncio.gather(fuzz(), *(c.run() for c in clients), return_exceptions=True)
+        outcome = asyncio.run(everything())
+        assert not any(isinstance(r, BaseException) for r in outcome), outcome
+        fair = [g for g in server.results if g["game_id"] == "fair"]
+        assert len(fair) == 1 and fair[0]["turns"] <= 80
+        assert len(errors) >= 20 and "attack: you are in no game" in errors[-1]
+        import urllib.request
+        assert b"<title>" in urllib.request.urlopen(server.url + "/").read()   # still serving
