@@ -4,6 +4,7 @@ by key presses against an agent, its shown result against the server's.
 
 Set GENERALS_SCREENSHOTS=DIR to save a screenshot of each into DIR (the README's pictures)."""
 import os
+import time
 import shutil
 from collections import deque
 from pathlib import Path
@@ -130,13 +131,61 @@ def test_the_official_version_16_replay_with_its_trade_in_the_page(browser):
         assert text(browser, "result") == f"EklipZ won at tick {result['final_tick']}"
 
 
-def test_a_bad_file_gets_the_reason_in_the_page(browser, tmp_path):
+def test_a_bad_file_gets_the_reason_in_the_page_and_clears_the_board(browser, tmp_path):
+    evaluate.match("flobot", "random", 1, seed=11, replays=tmp_path)
     bad = tmp_path / "bad.gioreplay"
     bad.write_text("{not json")
     with bot.LocalServer() as server:
-        browser.get(server.url)
+        open_replay(browser, server, tmp_path / "11_0000.gioreplay")
         browser.find_element(By.ID, "replay-file").send_keys(str(bad))
         WebDriverWait(browser, 10).until(lambda d: "not JSON" in text(d, "status"))
+        assert not browser.find_elements(By.CSS_SELECTOR, "#board .tile") and not shown_scores(browser)
+        assert text(browser, "tick") == "-"
+
+
+def test_of_replays_picked_in_quick_succession_the_last_one_is_shown(browser, tmp_path):
+    """The first pick's answer is held back until the second's has arrived: the page still shows
+    the second."""
+    evaluate.match("flobot", "random", 2, seed=11, replays=tmp_path)
+    first, second = tmp_path / "11_0000.gioreplay", tmp_path / "11_0001.gioreplay"
+    with bot.LocalServer() as server:
+        browser.get(server.url)
+        browser.execute_script("""
+            const realFetch = window.fetch, held = [];
+            window.fetch = async (url, options) => {
+              const answer = realFetch(url, options);
+              if (url.includes("11_0000")) { await new Promise((go) => held.push(go)); }
+              else { answer.then(() => setTimeout(() => held.forEach((go) => go()), 300)); }
+              return answer;
+            };""")
+        picker = browser.find_element(By.ID, "replay-file")
+        picker.send_keys(str(first))
+        picker.send_keys(str(second))
+        WebDriverWait(browser, 20).until(lambda d: "11_0001" in text(d, "status"))
+        time.sleep(1.0)   # the held answer to the first pick has come back by now
+        assert "11_0001" in text(browser, "status") and text(browser, "tick") == "0"
+
+
+def test_the_watch_tab_never_shows_the_live_game(browser):
+    with bot.LocalServer(tick_seconds=0.05, max_ticks=400) as server:
+        browser.get(server.url)
+        browser.find_element(By.ID, "tab-play").click()
+        agent = browser.find_element(By.ID, "agent")
+        agent.clear()
+        agent.send_keys("no_such_agent")   # a bad spec: its error, and no board under it
+        browser.find_element(By.ID, "start").click()
+        WebDriverWait(browser, 20).until(lambda d: "no_such_agent" in text(d, "status"))
+        assert not browser.find_elements(By.CSS_SELECTOR, "#board .tile")
+        agent.clear()
+        agent.send_keys("random")
+        browser.find_element(By.ID, "start").click()
+        WebDriverWait(browser, 30).until(lambda d: int(text(d, "tick")) > 5 if text(d, "tick") != "-" else False)
+        browser.find_element(By.ID, "tab-watch").click()   # no replay open: an empty board, whatever ticks pass
+        time.sleep(0.5)
+        assert not browser.find_elements(By.CSS_SELECTOR, "#board .tile") and text(browser, "tick") == "-"
+        browser.find_element(By.ID, "tab-play").click()    # and the game is still there, ticks on
+        WebDriverWait(browser, 10).until(lambda d: browser.find_elements(By.CSS_SELECTOR, "#board .tile"))
+        assert int(text(browser, "tick")) > 5
 
 
 def path_to(env, start, goal):
