@@ -510,7 +510,8 @@ def main(argv: list[str] | None = None) -> int:
         return learner.main(argv[1:])
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "Counter Self-Play sub-policies and the self-play baseline.",
-                               help_groups=("run", "game", "training", "evaluation", "figures"))
+                               help_groups=("run", "game", "training", "evaluation", "figures"),
+                               subcommands={"learn --help": "the learner benchmark (learner.py): PPO trained against FloBot itself"})
 
 
 if __name__ == "__main__":

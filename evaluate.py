@@ -610,7 +610,7 @@ def stop_on_sigterm() -> None:
 
 def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], None]], description: str,
                help_groups: Sequence[str] = ("run", "game", "training", "hasp", "evaluation", "figures"),
-               existing: bool = False) -> int:
+               existing: bool = False, subcommands: dict[str, str] | None = None) -> int:
     """Entry point of csp.py, hasp.py and plots.py.
 
     ``--help`` lists the flags of ``help_groups`` (those the script reads), for the game given or each game.
@@ -630,10 +630,16 @@ def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], Non
         parser.prog = f"{Path(sys.argv[0]).name} --game {g}"
         parser.usage = "%(prog)s [FLAGS]"  # the flags are listed below, by group
     if any(a in ("-h", "--help") for a in rest):
-        print(f"{description}\nWithout --game, every game runs in turn ({', '.join(stages)}).\n")
-        for parser in parsers.values():
-            parser.print_help()
-            print()
+        script = Path(sys.argv[0]).name
+        if not known.game:   # one screen: what the script does and where each game's flags are
+            print(f"usage: {script} [--game {{{','.join(stages)}}}] [FLAGS]\n\n{description}\nWithout --game, "
+                  f"every game runs in turn ({', '.join(stages)}), each with the flags it knows.\n")
+            for name, what in (subcommands or {}).items():
+                print(f"  {script} {name:<14} {what}")
+            print("\nEach game's flags: " + ", ".join(f"{script} --game {g} --help" for g in stages))
+            return 0
+        print(description + "\n")
+        parsers[known.game].print_help()
         return 0
     parsed = {g: parsers[g].parse_known_args(rest) for g in games}
     unknown = set.intersection(*(set(a for a in extra if a.startswith("-")) for _, extra in parsed.values()))

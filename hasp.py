@@ -559,7 +559,8 @@ def main(argv: list[str] | None = None) -> int:
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",
-                               help_groups=("run", "game", "hasp", "evaluation", "figures"), existing=True)
+                               help_groups=("run", "game", "hasp", "evaluation", "figures"), existing=True,
+                               subcommands={"bench --help": "the HASP benchmark: the high-level policy over a run's frozen sub-policies"})
 
 
 if __name__ == "__main__":

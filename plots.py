@@ -867,7 +867,8 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.",
-                               help_groups=("run", "figures"), existing=True)
+                               help_groups=("run", "figures"), existing=True,
+                               subcommands={"ablation DIR": "the tables and curves of an ablation folder (csp.py --until, learner.py, hasp.py bench)"})
 
 
 if __name__ == "__main__":

@@ -216,7 +216,7 @@ def test_each_script_helps_with_the_flags_it_reads(capsys):
     assert "--hasp-seeds" in helps["hasp"] and "--demo-games" not in helps["hasp"]
     assert "--tsne-points" in helps["plots"] and "--iterations" not in helps["plots"]
     assert "--hasp-seeds" not in helps["plots"] and "--run-dir" in helps["plots"]
-    seed_policy = helps["csp"][helps["csp"].index("--seed-policy"):].split("--selfplay-seeds")[0]
+    seed_policy = helps["csp"][helps["csp"].index("--seed-policy"):].split("--heldout-from")[0]
     assert seed_policy.count("(default:") == 1
     assert plots.main(["--game", "generals", "--iterations", "5", "--help"]) == 0  # a hidden flag is still accepted
     capsys.readouterr()

@@ -127,9 +127,12 @@ def test_flags_work_with_or_without_game_and_help_lists_them(capsys):
     stages = {game: (lambda run, game=game: seen.setdefault(game, run.cfg)) for game in ("rps", "generals")}
     assert evaluate.stage_main(["--eval-only", "--hasp-seeds", "2", "--run-dir", "/nonexistent/x"], stages, "d") == 0
     assert seen["generals"].eval_only and seen["generals"].hasp_seeds == 2 and seen["rps"].run_dir == "/nonexistent/x"
-    assert evaluate.stage_main(["--help"], stages, "d") == 0
+    assert evaluate.stage_main(["--help"], stages, "d", subcommands={"learn": "the learner"}) == 0
+    out = capsys.readouterr().out   # without --game: one screen, the subcommands and where the flags are
+    assert len(out.splitlines()) < 15 and "learn" in out and "--game generals --help" in out
+    assert evaluate.stage_main(["--game", "generals", "--help"], stages, "d") == 0
     out = capsys.readouterr().out
-    assert "--hasp-seeds INT" in out and "HASP training runs (default: 3)" in out and "--tsne-games" in out
+    assert "--hasp-seeds INT" in out and "HASP training runs (default: 3)" in out and "--tsne-games" not in out
     with pytest.raises(SystemExit):
         evaluate.stage_main(["--game", "rps", "--eval-only"], stages, "d")  # a generals flag given to rps
 
