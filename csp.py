@@ -194,7 +194,8 @@ BC_FIELDS = DEMO_FIELDS + ("channels", "n_shared", "n_head", "trunk", "core", "b
                            "bc_window", "bc_patience", "dagger_rounds", "dagger_games", "dagger_epochs")
 PPO_FIELDS = BC_FIELDS + ("n_envs", "n_steps", "iterations", "update_epochs", "n_minibatches", "lr", "ent_coef",
                           "achievement_coef", "anneal_lr", "gae_lambda", "critic_warmup", "kl_coef", "shaping",
-                          "ppo_seed")
+                          "ppo_seed", "clip_coef", "clip_vloss", "vf_coef", "max_grad_norm", "target_kl", "lr_warmup",
+                          "adv_keep", "value_lr_scale")
 SELFPLAY_FIELDS = PPO_FIELDS + ("n_subpolicies", "selfplay_bc_weight")
 
 
@@ -268,12 +269,8 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     cfg = run.cfg
     net = ppo.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
     iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
-    ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.update_epochs, n_minibatches=cfg.n_minibatches, lr=cfg.lr,
-                            anneal_lr=cfg.anneal_lr,
-                            ent_coef=cfg.ent_coef, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                            critic_warmup=cfg.critic_warmup, kl_coef=cfg.kl_coef,
-                            precision=cfg.precision, compile=cfg.compile == "on")
+    ppo_cfg = ppo.config_from(cfg, seed=seed, iterations=iterations, target_kl=cfg.target_kl or None,
+                              compile=cfg.compile == "on")
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = evaluate.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,

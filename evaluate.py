@@ -99,7 +99,9 @@ class RPSConfig(StageFlags):
 # at these values, so those runs stay up to date (csp.stage_key), and a run whose manifest does not
 # record one had it at this value, whatever the default is now (Run.open).
 LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4, "hasp_interval": 1, "hasp_opponent": "self",
-                "meta_layers": 2, "meta_trunk": "none", "heldout_from": ""}
+                "meta_layers": 2, "meta_trunk": "none", "heldout_from": "", "clip_coef": 0.2, "clip_vloss": True,
+                "vf_coef": 0.5, "max_grad_norm": 0.5, "target_kl": 0.0, "lr_warmup": 0, "adv_keep": 1.0,
+                "value_lr_scale": 1.0}
 
 
 def stage_key(cfg, fields: Sequence[str], **extra) -> dict:
@@ -184,6 +186,17 @@ class GeneralsConfig(StageFlags):
     gae_lambda: float = option(0.95, "PPO's GAE lambda", "training", minimum=0, maximum=1)
     critic_warmup: int = option(0, "first PPO iterations of each policy that fit only the critic's own layers "
                                    "(the cloned policy untouched)", "training", minimum=0)
+    clip_coef: float = option(0.2, "PPO's surrogate (and value) clipping", "training", above=0)
+    clip_vloss: bool = option(True, "clip PPO's value loss like the policy (--no-clip-vloss: unclipped)", "training")
+    vf_coef: float = option(0.5, "PPO's value loss weight", "training", minimum=0)
+    max_grad_norm: float = option(0.5, "PPO's gradient norm clip", "training", above=0)
+    target_kl: float = option(0.0, "stop a PPO update's epochs early above this approximate KL (0: never)",
+                              "training", minimum=0)
+    lr_warmup: int = option(0, "PPO iterations of linear learning-rate warm-up (0: none)", "training", minimum=0)
+    adv_keep: float = option(1.0, "share of each PPO minibatch, by largest |advantage|, in the policy loss",
+                             "training", above=0, maximum=1)
+    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr (the "
+                                        "learner benchmark: 3x learnt no more)", "training", above=0)
     kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
                                  "that keeps the clone's skills (0: off)", "training", minimum=0)
     shaping: float = option(1.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "

@@ -141,9 +141,8 @@ def learner_batch(cfg: LearnerConfig) -> int:
 
 def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
     batch = learner_batch(cfg)
-    return ppo.PPOConfig(seed=1000 + cfg.ppo_seed, device=cfg.device, iterations=-(-cfg.samples // batch),
-                         target_kl=cfg.target_kl or None, precision=precision, compile=compiled,
-                         **{k: getattr(cfg, k) for k in LEARNER_PPO_FIELDS})
+    return ppo.config_from(cfg, seed=1000 + cfg.ppo_seed, iterations=-(-cfg.samples // batch),
+                           target_kl=cfg.target_kl or None, precision=precision, compile=compiled)
 
 
 class LearnerClock:

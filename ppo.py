@@ -635,6 +635,13 @@ class PPOConfig:
                                                          "feedforward network's rollout and update passes)"})
 
 
+def config_from(cfg, **given) -> PPOConfig:
+    """The PPOConfig of a stage: every PPOConfig field that the stage's config ``cfg`` has under the
+    same name (its flags), then ``given`` (what the stage derives: seeds, budgets, precision)."""
+    names = {f.name for f in dataclasses.fields(PPOConfig)}
+    return PPOConfig(**{**{k: v for k, v in dataclasses.asdict(cfg).items() if k in names}, **given})
+
+
 def value_parameters(net: nn.Module) -> list[nn.Parameter]:
     """The critic's own parameters: those of top-level modules named value* or critic*."""
     return [p for name, p in net.named_parameters() if name.split(".")[0].startswith(("value", "critic"))]

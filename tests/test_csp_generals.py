@@ -371,3 +371,14 @@ def test_heldout_from_takes_another_runs_test_agents_as_they_are(quick_generals_
         assert manifest["stages"][f"heldout_{name}"]["samples"] == 0   # copied, not trained
     assert manifest["members"]["heldout"] == {name: f"heldout_{name}.pt" for name in csp.HELD_OUT}
     assert csp.main(flags[:-1] + [str(tmp_path / "nowhere"), "--only", "heldout", "--force"]) == 1
+
+
+def test_every_ppo_lever_reaches_the_pipeline_and_keys_stay_as_they_were_at_its_default():
+    cfg = evaluate.GeneralsConfig(clip_coef=0.1, value_lr_scale=3.0, lr_warmup=5, adv_keep=0.5, target_kl=0.02)
+    ppo_cfg = ppo.config_from(cfg, seed=7, iterations=3)
+    assert (ppo_cfg.clip_coef, ppo_cfg.value_lr_scale, ppo_cfg.lr_warmup, ppo_cfg.adv_keep) == (0.1, 3.0, 5, 0.5)
+    assert ppo_cfg.seed == 7 and ppo_cfg.iterations == 3 and ppo_cfg.n_minibatches == cfg.n_minibatches
+    key = evaluate.stage_key(cfg, csp.PPO_FIELDS)
+    assert key["clip_coef"] == 0.1 and key["value_lr_scale"] == 3.0
+    default = evaluate.stage_key(evaluate.GeneralsConfig(), csp.PPO_FIELDS)
+    assert not {"clip_coef", "value_lr_scale", "lr_warmup", "adv_keep", "target_kl", "vf_coef"} & set(default)
