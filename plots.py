@@ -25,6 +25,7 @@ does (sub-policy k = ``csp_{k-1}.pt``), generals tables and figures call them ``
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import sys
 from pathlib import Path
@@ -724,8 +725,11 @@ def hasp_bench_table(arms: dict[str, list[dict]]) -> str:
     opponent and the min reward over them (mean +- sd over seeds), how far its picks depend on the
     opponent, and its training CPU minutes."""
     keys = {arm: runs[0]["key"] for arm, runs in arms.items()}
-    names = [k for k in dict.fromkeys(k for key in keys.values() for k in key)
-             if len({repr(key.get(k)) for key in keys.values()}) > 1 and k != "samples"]
+    defaults = dataclasses.asdict(hasp.HASPBenchConfig())
+    # what sets each arm apart: the settings that differ between arms or from the benchmark's defaults
+    names = [k for k in dict.fromkeys(k for key in keys.values() for k in key) if k not in ("samples", "sub_run")
+             and (len({repr(key.get(k)) for key in keys.values()}) > 1 or any(key.get(k) != defaults.get(k)
+                                                                               for key in keys.values()))]
     opponents = list(next(iter(arms.values()))[0]["final"]["against"])
     rows = []
     for arm, runs in arms.items():
