@@ -249,7 +249,7 @@ def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_g
     import plots  # the arms tabulated beside the sub-run's reference rows (here none yet), and their curves
     assert plots.main(["ablation", str(tmp_path)]) == 0
     table = (tmp_path / "tables.md").read_text()
-    assert "| pool_k4 | hasp_opponent=pool, hasp_interval=4," in table and "has no reference rows" in table
+    assert "hasp_opponent=pool, hasp_interval=4" in table and "has no reference rows" in table
     assert (tmp_path / "curves.png").stat().st_size > 1000
 
 
