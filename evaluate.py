@@ -78,8 +78,6 @@ class RPSConfig(StageFlags):
     threads: int = option(1, "CPU threads of torch and the simulator (1 is fastest for these tiny nets)", "run", minimum=1)
     seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training")
     n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
-    heldout_from: str = option("", "take the held-out agents from this run directory instead of training them (the "
-                                   "same files), so that runs of other budgets meet the same test agents", "training")
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
     iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training", minimum=1)
     n_envs: int = option(128, "games per rollout step", "training", minimum=1)
@@ -671,6 +669,27 @@ def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], Non
         print("interrupted: every file saved so far is complete; rerun the same command to resume",
               file=sys.stderr)
         return 130
+    return 0
+
+
+def benchmark_main(config_cls, argv: Sequence[str] | None, description: str, run: Callable[[object], str]) -> int:
+    """Entry point of a resumable benchmark (learner.py, hasp.py bench): its flags, checked, then
+    ``run(cfg)`` on --threads threads, whose summary line is printed. A user's mistake prints one
+    line and returns 1; Ctrl-C one line and 130 (what was saved is whole: a rerun resumes)."""
+    cfg = ppo.parse_config(config_cls, sys.argv[1:] if argv is None else argv, description)
+    stop_on_sigterm()
+    try:
+        validate(cfg)
+        torch.set_num_threads(cfg.threads)
+        generals_env.set_threads(cfg.threads)
+        summary = run(cfg)
+    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: the state saved last is complete; rerun the same command to resume", file=sys.stderr)
+        return 130
+    print(summary)
     return 0
 
 

@@ -531,31 +531,19 @@ class HASPBench:
         return self.record
 
 
-def bench_main(argv: list[str]) -> int:
-    cfg = ppo.parse_config(HASPBenchConfig, argv, "The HASP benchmark: the high-level policy trained over a run's "
-                                                  "frozen sub-policies, scored at tick milestones against the run's "
-                                                  "held-out agents and FloBot.")
-    evaluate.stop_on_sigterm()
-    try:
-        evaluate.validate(cfg)
-        torch.set_num_threads(cfg.threads)
-        generals_env.set_threads(cfg.threads)
-        final = HASPBench(cfg).run()["final"]
-    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("interrupted: the state saved last is complete; rerun the same command to resume", file=sys.stderr)
-        return 130
-    print(f"{cfg.run_dir}: {final['ticks']:,} ticks, {final['cpu_seconds'] / 60:.1f} CPU min, min reward "
-          f"{final['min_reward']:+.3f}, " + ", ".join(f"{o} {100 * r['score']:.1f}%" for o, r in final["against"].items()))
-    return 0
+def bench_summary(cfg: HASPBenchConfig) -> str:
+    final = HASPBench(cfg).run()["final"]
+    return (f"{cfg.run_dir}: {final['ticks']:,} ticks, {final['cpu_seconds'] / 60:.1f} CPU min, min reward "
+            f"{final['min_reward']:+.3f}, " + ", ".join(f"{o} {100 * r['score']:.1f}%"
+                                                      for o, r in final["against"].items()))
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:
-        return bench_main(argv[1:])
+        return evaluate.benchmark_main(HASPBenchConfig, argv[1:], "The HASP benchmark: the high-level policy "
+                                       "trained over a run's frozen sub-policies, scored at tick milestones against "
+                                       "the run's held-out agents and FloBot.", bench_summary)
     return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",

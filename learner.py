@@ -295,32 +295,18 @@ class LearnerRun:
         return self.record
 
 
-def learner_bench(cfg: LearnerConfig) -> dict:
-    """Train, resumably, and score at the milestones; returns learner.json's content."""
-    torch.set_num_threads(cfg.threads)
-    generals_env.set_threads(cfg.threads)
-    return LearnerRun(cfg).train()
+def summary(cfg: LearnerConfig) -> str:
+    """Train, resumably, and score at the milestones -> the final point in one line."""
+    final = LearnerRun(cfg).train()["final"]
+    return (f"{cfg.run_dir}: {final['samples']:,} samples, {final['cpu_seconds'] / 60:.1f} CPU min, "
+            f"{final['wins']}/{final['games']} wins against "
+            f"{'FloBot' if cfg.eval_opponent == 'flobot' else cfg.eval_opponent} ({final['win_rate']:.1%})")
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = ppo.parse_config(LearnerConfig, sys.argv[1:] if argv is None else argv, "The learner benchmark: PPO from a checkpoint trained directly "
-                                                "against FloBot, scored against FloBot on evaluation maps at fixed "
-                                                "sample counts and CPU minutes (a diagnostic, not a paper result).")
-    evaluate.stop_on_sigterm()
-    try:
-        evaluate.validate(cfg)
-        record = learner_bench(cfg)
-    except (FileNotFoundError, ppo.CheckpointError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("interrupted: the state saved last is complete; rerun the same command to resume", file=sys.stderr)
-        return 130
-    final = record["final"]
-    print(f"{cfg.run_dir}: {final['samples']:,} samples, {final['cpu_seconds'] / 60:.1f} CPU min, "
-          f"{final['wins']}/{final['games']} wins against "
-          f"{'FloBot' if cfg.eval_opponent == 'flobot' else cfg.eval_opponent} ({final['win_rate']:.1%})")
-    return 0
+    return evaluate.benchmark_main(LearnerConfig, argv, "The learner benchmark: PPO from a checkpoint trained "
+                                   "directly against FloBot, scored against FloBot on evaluation maps at fixed "
+                                   "sample counts and CPU minutes (a diagnostic, not a paper result).", summary)
 
 
 if __name__ == "__main__":
