@@ -9,7 +9,7 @@ plus the potential-based shaping), the same network (the clone's ConvPolicy is M
 and critic), the same rollout (32 games x 64 ticks), epochs, minibatches, learning rate, clipping,
 entropy and value weights, and scored against FloBot on the same evaluation maps at the same
 milestones, into a learner.json that ``plots.py ablation`` reads beside ppo.train's runs. The
-environment is the project's Gymnasium wrapper (``generals_env.GeneralsGymEnv``), one game per
+environment is the project's Gymnasium wrapper (``gym_env.GeneralsGymEnv``), one game per
 copy, in stable-baselines3's DummyVecEnv. What differs is MaskablePPO's own: its value loss is
 unclipped (``clip_range_vf=None``, its default) where ppo.train clips it, and it steps the games
 one by one where ppo.train steps the batch at once, and it trains in fp32 (its scoring games use
@@ -26,10 +26,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import learner  # noqa: E402
 import evaluate  # noqa: E402
 import flobot  # noqa: E402
 import generals_env  # noqa: E402
+import gym_env  # noqa: E402
+import learner  # noqa: E402
 import ppo  # noqa: E402
 
 try:
@@ -41,7 +42,7 @@ except ImportError:
     MaskablePPO = None
 
 
-class FloBotGame(generals_env.GeneralsGymEnv):
+class FloBotGame(gym_env.GeneralsGymEnv):
     """One game against FloBot in seat 1, memory planes on, trained on the learner benchmark's reward;
     the tick cap ends the game as a draw (terminal, as in ppo.train: nothing is bootstrapped past it)."""
 

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 import generals_env as ge
+import gym_env
+import pettingzoo_env
 from generals_env import (CITY, DOWN, GENERAL, LEFT, MOUNTAIN, NEUTRAL, PLAIN, RIGHT, UP,
                           GeneralsEnv, encode_action)
 
@@ -942,7 +944,7 @@ def test_unknown_preset_raises():
 
 def test_gymnasium_env_checker():
     from gymnasium.utils.env_checker import check_env
-    env = ge.GeneralsGymEnv(height=6, width=6, max_ticks=50)
+    env = gym_env.GeneralsGymEnv(height=6, width=6, max_ticks=50)
     check_env(env, skip_render_check=True)
     obs, info = env.reset(seed=3)
     mover = np.random.default_rng(0)
@@ -957,7 +959,7 @@ def test_gymnasium_env_checker():
 
 
 def test_gymnasium_samples_with_the_info_mask_and_only_legal_actions():
-    env = ge.GeneralsGymEnv(height=6, width=6, max_ticks=50)
+    env = gym_env.GeneralsGymEnv(height=6, width=6, max_ticks=50)
     obs, info = env.reset(seed=4)
     assert info["action_mask"].dtype == np.int8 and env.action_masks().dtype == bool
     env.action_space.seed(0)
@@ -971,14 +973,14 @@ def test_gymnasium_samples_with_the_info_mask_and_only_legal_actions():
 
 
 def test_gymnasium_make_by_id_and_the_checker_is_clean(tmp_path):
-    """In a fresh interpreter: gymnasium first, then the id names this module; check_env with its
+    """In a fresh interpreter: gymnasium first, then the id names gym_env; check_env with its
     render check, every warning an error."""
     import subprocess
     import sys
     script = ("import warnings; warnings.simplefilter('error')\n"
               "import gymnasium\n"
               "from gymnasium.utils.env_checker import check_env\n"
-              "env = gymnasium.make('generals_env:Generals-v0', height=6, width=6, max_ticks=50, "
+              "env = gymnasium.make('gym_env:Generals-v0', height=6, width=6, max_ticks=50, "
               "render_mode='rgb_array')\n"
               "check_env(env.unwrapped)\n"
               "print(env.spec.id, env.reset(seed=1)[0].shape, env.render().shape)\n")
@@ -991,7 +993,7 @@ def test_gymnasium_make_by_id_and_the_checker_is_clean(tmp_path):
 @pytest.mark.parametrize("n_players, rules", [(2, "classic"), (3, "v15")])
 def test_pettingzoo_parallel_api(n_players, rules):
     from pettingzoo.test import parallel_api_test
-    env = ge.GeneralsParallelEnv(n_players=n_players, height=7, width=7, max_ticks=300, rules=rules,
+    env = pettingzoo_env.GeneralsParallelEnv(n_players=n_players, height=7, width=7, max_ticks=300, rules=rules,
                                  render_mode="rgb_array")
     parallel_api_test(env, num_cycles=400)
     observations, infos = env.reset(seed=4)
@@ -1014,7 +1016,7 @@ def test_pettingzoo_parallel_api(n_players, rules):
 
 def test_pettingzoo_players_leave_when_their_general_falls():
     """Three players; A takes B's general: B gets -1 and is terminated, the others play on."""
-    env = ge.GeneralsParallelEnv(n_players=3, height=2, width=3, max_ticks=100)
+    env = pettingzoo_env.GeneralsParallelEnv(n_players=3, height=2, width=3, max_ticks=100)
     env.reset(seed=0)
     kind, owner, army = board(["A1G A9 B1G", "C1G . ."])
     env.env.set_state(kind[None], owner[None], army[None], np.array([2]))
@@ -1026,7 +1028,7 @@ def test_pettingzoo_players_leave_when_their_general_falls():
 
 def test_gymnasium_env_with_memory_planes_and_action_masks():
     from gymnasium.utils.env_checker import check_env
-    env = ge.GeneralsGymEnv(height=6, width=6, max_ticks=50, memory=True)
+    env = gym_env.GeneralsGymEnv(height=6, width=6, max_ticks=50, memory=True)
     check_env(env, skip_render_check=True)
     obs, info = env.reset(seed=3)
     assert obs.shape == (ge.N_MEMORY_CHANNELS, 6, 6) and env.observation_space.contains(obs)
