@@ -94,9 +94,10 @@ class RPSConfig(StageFlags):
 
 
 # Stage-key fields added after runs were made, at the values those runs had: a key leaves them out
-# at these values, so those runs stay up to date (csp.stage_key), and a run whose manifest does not
+# at these values, so those runs stay up to date (stage_key), and a run whose manifest does not
 # record one had it at this value, whatever the default is now (Run.open).
-LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4, "hasp_interval": 1, "hasp_opponent": "self",
+FIRST_LATER_FIELDS = {"core": "none", "bc_window": 32, "n_minibatches": 4}   # the first of them (tables list these first)
+LATER_FIELDS = {**FIRST_LATER_FIELDS, "hasp_interval": 1, "hasp_opponent": "self",
                 "meta_layers": 2, "meta_trunk": "none", "heldout_from": "", "clip_coef": 0.2, "clip_vloss": True,
                 "vf_coef": 0.5, "max_grad_norm": 0.5, "target_kl": 0.0, "lr_warmup": 0, "adv_keep": 1.0,
                 "value_lr_scale": 1.0}

@@ -464,7 +464,10 @@ def read_ablation(root: Path) -> dict[str, list[dict]]:
 def arm_flags(arms: dict[str, list[dict]]) -> dict[str, str]:
     """Per arm, the settings its stage was trained with (the manifest's stage key) that differ
     from the arm named default, or, without one, from the other arms (seeds aside)."""
-    keys = {arm: {**evaluate.LATER_FIELDS, **runs[0]["key"]} for arm, runs in arms.items()}
+    # a field added after an arm ran is at the value it had then (evaluate.LATER_FIELDS)
+    keys = {arm: {**evaluate.FIRST_LATER_FIELDS, **runs[0]["key"],
+                  **{k: v for k, v in evaluate.LATER_FIELDS.items() if k not in runs[0]["key"]}}
+            for arm, runs in arms.items()}
     names = [k for k in dict.fromkeys(k for key in keys.values() for k in key) if k not in ("ppo_seed", "seed_policy")]
     if "default" in keys:
         base = keys["default"]
