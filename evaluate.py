@@ -341,8 +341,16 @@ def write_json(path: Path, data: dict, tolerance: float = 0.0) -> bool:
 
 
 def snapshot(folder: Path) -> dict[str, str]:
-    """{file name: SHA-256} of the files directly in ``folder`` (none if it does not exist)."""
-    return {p.name: ppo.file_digest(p) for p in Path(folder).glob("*") if p.is_file()} if Path(folder).is_dir() else {}
+    """{file name: SHA-256} of the files directly in ``folder`` (none if it does not exist). The temp
+    files of another command's atomic writes (``.<name>.*.tmp``) come and go: they are left out."""
+    digests = {}
+    for p in Path(folder).glob("*") if Path(folder).is_dir() else ():
+        try:
+            if p.is_file() and not p.name.startswith("."):
+                digests[p.name] = ppo.file_digest(p)
+        except FileNotFoundError:   # replaced or removed by another command while this one looked
+            pass
+    return digests
 
 
 def report(folder: Path, names: Sequence[str], before: dict[str, str]) -> str:
