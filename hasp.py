@@ -267,29 +267,31 @@ def hasp_policies(run: Run, subs: list[str]) -> list[str]:
     return names
 
 
-def nash_mixture(run: Run, subs: list[str]) -> tuple[str, np.ndarray]:
-    """The LP route of section 3.3 on generals: the empirical payoff matrix between the sub-policies
-    (2 * score - 1 of row against column on the evaluation maps: antisymmetric, zero-sum), its Nash
-    mixture by solve_nash, saved as hasp_nash.pt: a MixturePolicy that draws one sub-policy per game.
-    -> (hasp_nash.pt, the payoff matrix)."""
-    cfg, n = run.cfg, len(subs)
+def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tuple[str, np.ndarray, list[float]]:
+    """The LP route of section 3.3 on generals: the empirical payoff matrix between ``members``
+    (the sub-policies, and for the variant the self-play seeds too; 2 * score - 1 of row against
+    column on the evaluation maps: antisymmetric, zero-sum), its Nash mixture by solve_nash, saved as
+    <stage>.pt: a MixturePolicy that draws one of them per game.
+    -> (<stage>.pt, the payoff matrix, the mixture's weights in the order of ``members``)."""
+    cfg, n = run.cfg, len(members)
     payoff = np.zeros((n, n))
     for i in range(n):
         for j in range(i + 1, n):
-            result = run.evaluate(f"{subs[i].removesuffix('.pt')} vs {subs[j].removesuffix('.pt')}", subs[i], subs[j],
-                                  cfg.nash_games, cfg.seed + 1)
+            result = run.evaluate(f"{members[i].removesuffix('.pt')} vs {members[j].removesuffix('.pt')}", members[i],
+                                  members[j], cfg.nash_games, cfg.seed + 1)
             payoff[i, j], payoff[j, i] = 2 * result["score"] - 1, 1 - 2 * result["score"]
     mixture, value = solve_nash(payoff)
+    name = f"{stage}.pt"
 
     def build() -> dict:
-        ppo.save_checkpoint(run.path("hasp_nash.pt"), ppo.MixturePolicy(mixture.tolist()), dict(
+        ppo.save_checkpoint(run.path(name), ppo.MixturePolicy(mixture.tolist()), dict(
             interval=0, payoff=payoff.tolist(), game_value=value, games_per_pair=cfg.nash_games,
-            sub_policies=list(subs), sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
-        return dict(files=["hasp_nash.pt"], mixture=mixture.tolist(), game_value=value)
-    record = run.stage("hasp_nash", dict(games_per_pair=cfg.nash_games, seed=cfg.seed + 1), subs, build)
-    print("  Nash mixture over the sub-policies: " + " ".join(f"{w:.2f}" for w in record["mixture"])
-          + f" (game value {record['game_value']:+.3f})")
-    return "hasp_nash.pt", payoff
+            sub_policies=list(members), sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in members]))
+        return dict(files=[name], mixture=mixture.tolist(), game_value=value)
+    record = run.stage(stage, dict(games_per_pair=cfg.nash_games, seed=cfg.seed + 1), members, build)
+    print(f"  Nash mixture over {', '.join(f.removesuffix('.pt') for f in members)}: "
+          + " ".join(f"{w:.2f}" for w in record["mixture"]) + f" (game value {record['game_value']:+.3f})")
+    return name, payoff, record["mixture"]
 
 
 def best_per_opponent(evaluations: dict, agents: list[str], opponents: list[str]) -> dict:
@@ -306,7 +308,7 @@ def best_per_opponent(evaluations: dict, agents: list[str], opponents: list[str]
 def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
     """Every agent of Table 4 against every held-out agent and FloBot, on the same seeded maps;
     with --references also each sub-policy alone, the best of them per opponent, Random-Ens with one
-    pick per game and the LP route (HASP-Nash)."""
+    pick per game and the LP route (HASP-Nash; with the self-play seeds among its candidates too)."""
     cfg = run.cfg
     opponents = {**run.members("heldout", "python csp.py --game generals"), "FloBot": "flobot"}
 
@@ -325,13 +327,19 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
     out = dict(table4=evaluate.table4(evaluations, methods), table5=table5)
     if cfg.references or "references" in run.results().get("hasp", {}):  # once asked for, kept
         alone = {f.removesuffix(".pt"): f for f in subs}
-        nash, payoff = nash_mixture(run, subs)
+        nash, payoff, _ = nash_mixture(run, subs)
         extra = {**alone, "Random-Ens per game": "random-ens-game", "HASP-Nash": nash}
+        if selfplay:  # the variant: the self-play seeds join the candidates, so the LP can prefer them
+            nash_sp, payoff_sp, mixture_sp = nash_mixture(run, [*subs, *selfplay.values()], "hasp_nash_selfplay")
+            extra["HASP-Nash with Self-Play"] = nash_sp
         evaluations.update(against_all(extra))
         out["references"] = evaluate.table4(evaluations, {name: [name] for name in extra})
         out["best_sub_policy"] = best_per_opponent(evaluations, list(alone), list(opponents))
         out["nash_choices"] = {o: evaluations["HASP-Nash"][o]["choices"] for o in opponents}
         out["sub_policy_payoff"] = payoff.tolist()   # what a selector facing the pool could gain by telling them apart
+        if selfplay:
+            out["nash_selfplay"] = dict(members=[*alone, *(f.removesuffix(".pt") for f in selfplay.values())],
+                                        payoff=payoff_sp.tolist(), mixture=mixture_sp)
     return out
 
 
@@ -511,13 +519,14 @@ class HASPBench:
         evaluate.write_json(self.record_path, self.record)
 
     def after_iteration(self, history: list[dict], net: torch.nn.Module, optimizer: torch.optim.Optimizer) -> bool:
-        """hasp_training's hook: log, save the state now and then, score at the milestones."""
+        """hasp_training's hook: log, save the state, score at the milestones. The high-level network
+        is small, so its state is saved after every iteration: a killed arm loses one at most."""
         self.clock.tick()
         ticks = len(history) * self.ticks_per_iteration
         ppo.write_csv(self.dir / "logs" / "train.csv", [dict(row, ticks=(i + 1) * self.ticks_per_iteration)
                                                          for i, row in enumerate(history)])
         passed = [m for m in self.marks if ticks - self.ticks_per_iteration < m <= ticks]
-        if passed or len(history) % evaluate.RESUME_EVERY == 0:
+        if ticks < self.iterations * self.ticks_per_iteration:
             ppo.atomic_write(self.state_path, lambda f: torch.save(dict(
                 net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
                 train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu), f))

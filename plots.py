@@ -305,9 +305,23 @@ def reference_tables(hasp: dict, opponents: list[str]) -> list[str]:
             f"Mean reward (win rate) per opponent, {games} games per cell on the same maps as Table 4. HASP-Nash: "
             "the Nash mixture of the sub-policies' empirical payoff matrix (the paper's LP route), one sub-policy "
             "drawn per game: " + " ".join(f"{p:.2f}" for p in nash) + " of the ticks against "
-            f"`{opponents[0]}`.", markdown_table(["reward (win rate)"] + opponents + ["min"], rows),
+            f"`{opponents[0]}`." + nash_selfplay_note(hasp), markdown_table(["reward (win rate)"] + opponents + ["min"], rows),
             *(payoff_table(hasp["sub_policy_payoff"], list(refs)[:len(hasp["sub_policy_payoff"])])
               if "sub_policy_payoff" in hasp else [])]
+
+
+def nash_selfplay_note(hasp: dict) -> str:
+    """The LP route's variant with the self-play seeds among its candidates: its mixture, and how
+    each self-play seed scores against the sub-policies."""
+    if "nash_selfplay" not in hasp:
+        return ""
+    members, payoff = hasp["nash_selfplay"]["members"], 50.0 * (np.asarray(hasp["nash_selfplay"]["payoff"]) + 1.0)
+    n_subs = len(hasp["sub_policy_payoff"])
+    mixture = ", ".join(f"{name} {w:.2f}" for name, w in zip(members, hasp["nash_selfplay"]["mixture"]) if w > 0.005)
+    scores = "; ".join(f"{members[i]} {', '.join(f'{v:.1f}' for v in payoff[i, :n_subs])}"
+                       for i in range(n_subs, len(members)))
+    return (f" HASP-Nash with Self-Play: the same LP over the sub-policies and the self-play seeds, its mixture "
+            f"{mixture}; score % of each self-play seed against {members[0]}-{members[n_subs - 1]}: {scores}.")
 
 
 def payoff_table(payoff: list[list[float]], names: list[str]) -> list[str]:

@@ -132,6 +132,35 @@ def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path
         assert (run_dir / name).stat().st_size > 1000
 
 
+def test_references_rows_and_the_lp_route_on_quick_artefacts(quick_generals_run, tmp_path):
+    """--references: each sub-policy alone, Random-Ens per game and the LP route, over the
+    sub-policies and over them and the self-play seed; each mixture is the maximin answer to the
+    payoff matrix its matches measured (2 * score - 1, antisymmetric)."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(quick_generals_run, run_dir)
+    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--references"]) == 0
+    results = json.loads((run_dir / "results.json").read_text())["hasp"]
+    subs = [f"csp_{i}" for i in range(4)]
+    assert list(results["references"]) == [*subs, "Random-Ens per game", "HASP-Nash", "HASP-Nash with Self-Play"]
+    evaluations = json.loads((run_dir / "evaluations.json").read_text())
+    members = results["nash_selfplay"]["members"]
+    assert members == [*subs, "selfplay_0"]
+    payoff = np.asarray(results["nash_selfplay"]["payoff"])
+    np.testing.assert_allclose(payoff, -payoff.T)
+    np.testing.assert_allclose(payoff[:4, :4], results["sub_policy_payoff"])
+    for i, j in [(0, 1), (2, 4), (3, 4)]:
+        assert payoff[i, j] == pytest.approx(2 * evaluations[f"{members[i]} vs {members[j]}"]["score"] - 1)
+    for stage, matrix in (("hasp_nash", payoff[:4, :4]), ("hasp_nash_selfplay", payoff)):
+        mixture, metadata = ppo.load_checkpoint(run_dir / f"{stage}.pt", expected_class="MixturePolicy")
+        weights = np.asarray(mixture.kwargs["weights"])
+        assert metadata["sub_policies"] == [f"{m}.pt" for m in members[:len(matrix)]]
+        # the maximin property: no column holds the mixture below the game value, which is 0 here
+        assert (weights @ matrix >= metadata["game_value"] - 1e-6).all() and abs(metadata["game_value"]) < 1e-6
+    assert plots.main(["--game", "generals", "--run-dir", str(run_dir)]) == 0
+    tables = (run_dir / "tables.md").read_text()
+    assert "| HASP-Nash with Self-Play |" in tables and "score % of each self-play seed against csp_0-csp_3" in tables
+
+
 def test_hasp_uses_exactly_the_manifests_sub_policies(quick_generals_run, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(quick_generals_run, run_dir)
