@@ -777,15 +777,13 @@ def hasp_bench_table(arms: dict[str, list[dict]]) -> str:
     keys = {arm: {**runs[0]["key"], **{k: v for k, v in later.items() if k not in runs[0]["key"]}}
             for arm, runs in arms.items()}
     defaults = dataclasses.asdict(hasp.HASPBenchConfig())
-    # what sets each arm apart: the settings that differ between arms or from the benchmark's defaults
-    names = [k for k in dict.fromkeys(k for key in keys.values() for k in key) if k not in ("samples", "sub_run")
-             and (len({repr(key.get(k)) for key in keys.values()}) > 1 or any(key.get(k) != defaults.get(k)
-                                                                               for key in keys.values()))]
     opponents = list(next(iter(arms.values()))[0]["final"]["against"])
     rows = []
     for arm, runs in arms.items():
         finals = [r["final"] for r in sorted(runs, key=lambda r: r["seed"])]
-        named = [k for k in names if not (k in later and keys[arm][k] == later[k])]   # a later setting: where set
+        # what sets the arm apart: its settings that are not the benchmark's defaults (its budget has a column)
+        named = [k for k, v in keys[arm].items() if k in defaults and k not in ("samples", "sub_run")
+                 and v != defaults[k]]
         rows.append([arm, ", ".join(f"{k}={keys[arm].get(k)}" for k in named) or "-", len(runs),
                      f"{finals[0]['ticks'] / 1e6:.2f}M"]
                     + [f"{mean_sd([f['against'][o]['win_rate'] for f in finals])} / "
