@@ -784,7 +784,7 @@ def hasp_bench_table(arms: dict[str, list[dict]]) -> str:
         # what sets the arm apart: its settings that are not the benchmark's defaults (its budget has a column)
         named = [k for k, v in keys[arm].items() if k in defaults and k not in ("samples", "sub_run")
                  and v != defaults[k]]
-        rows.append([arm, ", ".join(f"{k}={keys[arm].get(k)}" for k in named) or "-", len(runs),
+        rows.append([arm, ", ".join(f"{k}={keys[arm][k]}" for k in named) or "-", len(runs),
                      f"{finals[0]['ticks'] / 1e6:.2f}M"]
                     + [f"{mean_sd([f['against'][o]['win_rate'] for f in finals])} / "
                        f"{mean_sd([f['against'][o]['mean_reward'] for f in finals], 2, 1.0)}" for o in opponents]
