@@ -243,6 +243,9 @@ class GeneralsConfig(StageFlags):
     hasp_iterations: int = option(30, "PPO iterations per HASP run", "hasp", minimum=1, keys=("hasp",))
     hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1, keys=("hasp",))
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp", keys=("hasp",))
+    hasp_lr: float = option(3e-4, "Adam learning rate of the high-level policy, annealed linearly to 0 (the HASP "
+                                  "benchmark's best: 1e-2 with a pick every 16 ticks)", "hasp", above=0,
+                            keys=("hasp",), before=3e-4)
     hasp_ent_anneal: bool = option(False, "anneal HASP's entropy bonus linearly to 0 over its iterations", "hasp",
                                    keys=("hasp",), before=False)
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1, keys=("hasp",))

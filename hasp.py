@@ -214,7 +214,7 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
         opponent, latest = opponent_pool(bank, meta, cfg.n_envs, cfg.hasp_interval, seed, cfg.device)
     env = HASPEnv(engine, bank, cfg.hasp_interval, opponent, rewards.GeneralsReward(cfg.step_penalty), cfg.gamma)
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.hasp_update_epochs, lr=cfg.lr, ent_coef=cfg.hasp_ent_coef,
+                            update_epochs=cfg.hasp_update_epochs, lr=cfg.hasp_lr, ent_coef=cfg.hasp_ent_coef,
                             anneal_ent=cfg.hasp_ent_anneal,
                             gamma=cfg.gamma ** cfg.hasp_interval, precision=cfg.precision,
                             compile=cfg.compile == "on")
@@ -432,6 +432,11 @@ class HASPBenchConfig:
     n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
     n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1)
     lr: float = option(3e-4, "Adam learning rate", "hasp", above=0)
+
+    @property
+    def hasp_lr(self) -> float:
+        """The benchmark's --lr under the name a run's config gives it (hasp_training reads both)."""
+        return self.lr
 
 
 def sub_run_files(sub_run: Path) -> tuple[list[Path], Path, dict[str, Path]]:

@@ -194,16 +194,19 @@ def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_
     run_dir = tmp_path / "run"
     shutil.copytree(quick_generals_run, run_dir)
     args = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--force",
-            "--hasp-opponent", "pool", "--hasp-interval", "4"]
+            "--hasp-opponent", "pool", "--hasp-interval", "4", "--hasp-lr", "0.01"]
     assert hasp.main(args) == 0
     meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
     assert metadata["interval"] == 4 and metadata["config"]["hasp_opponent"] == "pool"
+    # the high-level policy's own learning rate, not the sub-policies' (--lr)
+    assert metadata["ppo_config"]["lr"] == 0.01 and metadata["config"]["lr"] == 3e-4
     assert metadata["samples"] == 2 * 8 * 16   # one seat learns: 8 games x 16 decisions per iteration
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["stages"]["hasp_0"]["key"]["hasp_interval"] == 4
+    assert manifest["stages"]["hasp_0"]["key"]["hasp_lr"] == 0.01
     # the paper's settings keep the key they had before the levers existed, so older runs stay up to date
     paper = evaluate.stage_key(evaluate.GeneralsConfig(), "hasp")
-    assert not {"hasp_interval", "hasp_opponent", "meta_layers"} & set(paper) and "hasp_ent_coef" in paper
+    assert not {"hasp_interval", "hasp_opponent", "meta_layers", "hasp_lr"} & set(paper) and "hasp_ent_coef" in paper
 
 
 def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_generals_run, tmp_path, capsys,
