@@ -317,7 +317,14 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
                         for o, opponent in opponents.items()} for agent, spec in agents.items()}
     agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)}, "Random-Ens": "random-ens"}
     evaluations = against_all(agents)
-    # the self-play seeds last: another command may still be training them (csp.py --only selfplay)
+    references = cfg.references or "references" in run.results().get("hasp", {})  # once asked for, kept
+    if references:
+        alone = {f.removesuffix(".pt"): f for f in subs}
+        nash, payoff, _ = nash_mixture(run, subs)
+        extra = {**alone, "Random-Ens per game": "random-ens-game", "HASP-Nash": nash}
+        evaluations.update(against_all(extra))
+    # the self-play seeds last: another command may still be training them (csp.py --only selfplay),
+    # and everything above is kept in evaluations.json meanwhile
     selfplay = {f"Self-Play seed {k}": name
                 for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))}
     evaluations.update(against_all(selfplay))
@@ -325,21 +332,17 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
                "Self-Play": list(selfplay)}
     table5 = {o: np.mean([evaluations[a][o]["choices"] for a in methods["HASP"]], axis=0).tolist() for o in opponents}
     out = dict(table4=evaluate.table4(evaluations, methods), table5=table5)
-    if cfg.references or "references" in run.results().get("hasp", {}):  # once asked for, kept
-        alone = {f.removesuffix(".pt"): f for f in subs}
-        nash, payoff, _ = nash_mixture(run, subs)
-        extra = {**alone, "Random-Ens per game": "random-ens-game", "HASP-Nash": nash}
-        if selfplay:  # the variant: the self-play seeds join the candidates, so the LP can prefer them
-            nash_sp, payoff_sp, mixture_sp = nash_mixture(run, [*subs, *selfplay.values()], "hasp_nash_selfplay")
-            extra["HASP-Nash with Self-Play"] = nash_sp
-        evaluations.update(against_all(extra))
+    if references:
+        # the variant: the self-play seeds join the candidates, so the LP can prefer them
+        nash_sp, payoff_sp, mixture_sp = nash_mixture(run, [*subs, *selfplay.values()], "hasp_nash_selfplay")
+        extra["HASP-Nash with Self-Play"] = nash_sp
+        evaluations.update(against_all({"HASP-Nash with Self-Play": nash_sp}))
         out["references"] = evaluate.table4(evaluations, {name: [name] for name in extra})
         out["best_sub_policy"] = best_per_opponent(evaluations, list(alone), list(opponents))
         out["nash_choices"] = {o: evaluations["HASP-Nash"][o]["choices"] for o in opponents}
         out["sub_policy_payoff"] = payoff.tolist()   # what a selector facing the pool could gain by telling them apart
-        if selfplay:
-            out["nash_selfplay"] = dict(members=[*alone, *(f.removesuffix(".pt") for f in selfplay.values())],
-                                        payoff=payoff_sp.tolist(), mixture=mixture_sp)
+        out["nash_selfplay"] = dict(members=[*alone, *(f.removesuffix(".pt") for f in selfplay.values())],
+                                    payoff=payoff_sp.tolist(), mixture=mixture_sp)
     return out
 
 

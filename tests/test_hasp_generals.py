@@ -161,6 +161,24 @@ def test_references_rows_and_the_lp_route_on_quick_artefacts(quick_generals_run,
     assert "| HASP-Nash with Self-Play |" in tables and "score % of each self-play seed against csp_0-csp_3" in tables
 
 
+def test_references_are_played_and_kept_while_self_play_still_trains(quick_generals_run, tmp_path, capsys):
+    """Self-Play comes last: while another command still trains it, --references plays everything
+    else, keeps it in evaluations.json, and names the missing stage."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(quick_generals_run, run_dir)
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    del manifest["members"]["selfplay"]
+    (run_dir / "manifest.json").write_text(json.dumps(manifest))
+    before = set(json.loads((run_dir / "evaluations.json").read_text()))
+    assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--references"]) != 0
+    assert "has no selfplay in its manifest" in capsys.readouterr().err
+    after = set(json.loads((run_dir / "evaluations.json").read_text()))
+    added = after - before   # csp.py has already played each generation against FloBot
+    for agent in ("HASP seed 0", "csp_3", "Random-Ens per game", "HASP-Nash"):
+        assert f"{agent} vs FloBot" in after and f"{agent} vs expand_left" in added
+    assert not any("Self-Play" in name or "selfplay" in name for name in added)
+
+
 def test_hasp_uses_exactly_the_manifests_sub_policies(quick_generals_run, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(quick_generals_run, run_dir)
