@@ -259,9 +259,11 @@ class GeneralsConfig(StageFlags):
     hasp_interval: int = option(1, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
                                    "high-level policy trains on one decision per pick, with gamma ** interval",
                                 "hasp", minimum=1, keys=("hasp",), before=1)
-    hasp_opponent: str = option("self", "whom HASP trains against: self (both seats play HASP, Algorithm 1) or "
+    hasp_opponent: str = option("self", "whom HASP trains against: self (both seats play HASP, Algorithm 1), "
                                         "pool (seat 1 plays, each game, one of the frozen sub-policies or HASP's "
-                                        "latest self)", "hasp", choices=["self", "pool"], keys=("hasp",), before="self")
+                                        "latest self) or hardest (the same pool, each game's member drawn by how "
+                                        "little HASP scores against it)", "hasp", choices=["self", "pool", "hardest"],
+                                keys=("hasp",), before="self")
     eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp",
                              runtime=True)
     until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "

@@ -143,6 +143,8 @@ class HASPEnv:
         for memory in self.memories:
             ppo.forget(memory, np.repeat(ended, self.n_players))
         if self.opponent is not None:
+            if isinstance(self.opponent, HardestFirstPool):  # before the next games' opponents are drawn
+                self.opponent.record(ended, info["winner"])
             self.opponent.games_ended(ended)
         if self.reward_fn is not None:
             reward = self.reward_fn(self.env, reward, terminated, truncated, info)
@@ -172,14 +174,38 @@ class HASPEnv:
         return obs[:, self.seats], total, terminated, truncated, info
 
 
+class HardestFirstPool(ppo.PoolAgent):
+    """The pool of --hasp-opponent hardest, in seat 1: each game's member drawn with weight
+    proportional to (1 - s)^2, s being HASP's running score against it (1 a win, 0.5 a draw, 0 a
+    loss; an average over about its last 1 / rate games, 0.5 before any), mixed with a uniform
+    draw of weight ``uniform`` so that no member is forgotten. Training goes where HASP scores
+    least, the pool's minimum, as Table 4's min reward asks of the test opponents (AlphaStar's
+    prioritized fictitious self-play, its "hard" weighting)."""
+
+    def __init__(self, members, n_envs: int, seed: int = 0, rate: float = 0.02, uniform: float = 0.1):
+        super().__init__(members, [1 / len(members)] * len(members), n_envs, 1, seed=seed)
+        self.score, self.rate, self.uniform = np.full(len(members), 0.5), rate, uniform
+
+    def record(self, ended: np.ndarray, winner: np.ndarray) -> None:
+        """Scores the (n_envs,) games that ended (``winner``: the engine's, 0 is HASP's seat) for
+        their members and reweights the pool; games_ended then draws the next games with it."""
+        for member, result in zip(self.assignment[ended], np.where(winner[ended] == 0, 1.0,
+                                                                   np.where(winner[ended] == 1, 0.0, 0.5))):
+            self.score[member] += self.rate * (result - self.score[member])
+        hard = (1 - self.score) ** 2
+        self.weights = (1 - self.uniform) * hard / hard.sum() + self.uniform / len(hard)
+
+
 def opponent_pool(bank: ppo.SubPolicyBank, meta: torch.nn.Module, n_envs: int, interval: int, seed: int,
-                  device: str) -> tuple[ppo.PoolAgent, torch.nn.Module]:
-    """HASP's training opponents in seat 1 (--hasp-opponent pool): each game one of the frozen
-    sub-policies or HASP's own latest self (a copy of ``meta``, which the caller keeps in step),
-    drawn uniformly -> (the pool, the copy)."""
+                  device: str, hardest_first: bool = False) -> tuple[ppo.PoolAgent, torch.nn.Module]:
+    """HASP's training opponents in seat 1 (--hasp-opponent pool or hardest): each game one of the
+    frozen sub-policies or HASP's own latest self (a copy of ``meta``, which the caller keeps in
+    step), drawn uniformly or, with ``hardest_first``, by a HardestFirstPool -> (the pool, the copy)."""
     latest = copy.deepcopy(meta).requires_grad_(False)
     members = [ppo.PolicyAgent(net, n_envs, 1, device, precision=bank.precision) for net in bank.nets]
     members.append(ppo.HASPAgent(latest, bank, n_envs, 1, device, seed=seed, interval=interval))
+    if hardest_first:
+        return HardestFirstPool(members, n_envs, seed=seed), latest
     return ppo.PoolAgent(members, [1 / len(members)] * len(members), n_envs, 1, seed=seed), latest
 
 
@@ -210,8 +236,9 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
         meta.load_state_dict(state["net"])
         history, optimizer_state = list(state["history"]), state["optimizer"]
     opponent, latest = None, None
-    if cfg.hasp_opponent == "pool":
-        opponent, latest = opponent_pool(bank, meta, cfg.n_envs, cfg.hasp_interval, seed, cfg.device)
+    if cfg.hasp_opponent != "self":
+        opponent, latest = opponent_pool(bank, meta, cfg.n_envs, cfg.hasp_interval, seed, cfg.device,
+                                         hardest_first=cfg.hasp_opponent == "hardest")
     env = HASPEnv(engine, bank, cfg.hasp_interval, opponent, rewards.GeneralsReward(cfg.step_penalty), cfg.gamma)
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
                             update_epochs=cfg.hasp_update_epochs, lr=cfg.hasp_lr, ent_coef=cfg.hasp_ent_coef,
@@ -416,9 +443,10 @@ class HASPBenchConfig:
     gamma: float = option(0.995, "discount per tick", "game", above=0, maximum=1)
     observation: str = option("memory", "the planes the networks read (the sub-run's)", "game",
                               choices=["classic", "memory"])
-    hasp_opponent: str = option("self", "self (both seats play HASP, Algorithm 1) or pool (seat 1: each game one "
-                                        "of the frozen sub-policies or HASP's latest self)", "hasp",
-                                choices=["self", "pool"])
+    hasp_opponent: str = option("self", "self (both seats play HASP, Algorithm 1), pool (seat 1: each game one "
+                                        "of the frozen sub-policies or HASP's latest self) or hardest (the same "
+                                        "pool, each game's member drawn by how little HASP scores against it)",
+                                "hasp", choices=["self", "pool", "hardest"])
     hasp_interval: int = option(1, "ticks each pick lasts (the paper: 1)", "hasp", minimum=1)
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice", "hasp")
     hasp_ent_anneal: bool = option(False, "anneal the entropy bonus linearly to 0 over the budget", "hasp",

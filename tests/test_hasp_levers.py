@@ -86,6 +86,24 @@ def test_facing_a_fixed_sub_policy_hasp_learns_to_pick_its_counter(interval, one
     assert history[-1]["win_rate"] > 0.9
 
 
+def test_the_hardest_first_pool_draws_the_member_hasp_loses_to():
+    """HASP always plays paper (sub-policy 1): it beats the rock member and loses to the scissors
+    one, so its running scores go to 1 and 0 and the scissors member gets (1 - uniform) of the
+    weight and the uniform share, 0.95 of the games."""
+    members = [ppo.PolicyAgent(Always(action, 4), 64, 1) for action in (0, 2)]  # rock, scissors
+    pool = hasp.HardestFirstPool(members, 64, seed=0, rate=0.1, uniform=0.1)
+    env = hasp.HASPEnv(RepeatedRPS(64, length=2), rps_bank(), 1, pool)
+    env.reset()
+    for _ in range(40):   # 20 games in each slot
+        env.step(np.ones((64, 1), dtype=np.int64))
+    assert pool.score[0] > 0.99 and pool.score[1] < 0.01
+    assert np.allclose(pool.weights, [0.05, 0.95], atol=0.01)
+    assert 0.85 < (pool.assignment == 1).mean() <= 1.0
+    draws = hasp.HardestFirstPool(members, 64, seed=0)
+    draws.record(np.ones(64, dtype=bool), np.full(64, -1))   # draws leave the scores at 0.5: uniform
+    assert np.allclose(draws.score, 0.5) and np.allclose(draws.weights, 0.5)
+
+
 def test_a_step_of_k_ticks_sums_their_discounted_rewards_and_ends_with_its_game():
     bank = rps_bank()
     opponent = ppo.PolicyAgent(Always(0, 4), 2, 1)
