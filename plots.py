@@ -816,15 +816,14 @@ def plot_hasp_bench(path: Path, arms: dict[str, list[dict]]) -> None:
     """Min reward over the opponents and win rate against FloBot at each scored tick count: each
     seed's points, one colour per arm."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for arm, runs in arms.items():
-        color = None
+    colours = plt.get_cmap("tab10" if len(arms) <= 10 else "tab20")   # one colour per arm, none repeated
+    for k, (arm, runs) in enumerate(arms.items()):
         for r in runs:
             ticks = [p["ticks"] for p in r["points"]]
             for ax, ys in ((axes[0], [p["min_reward"] for p in r["points"]]),
                            (axes[1], [100 * p["against"]["FloBot"]["win_rate"] for p in r["points"]])):
-                line, = ax.plot(ticks, ys, marker="o", markersize=3, linewidth=0.8, alpha=0.6, color=color,
-                                label=f"{arm} ({len(runs)} seeds)" if r is runs[0] and ax is axes[0] else None)
-                color = line.get_color()
+                ax.plot(ticks, ys, marker="o", markersize=3, linewidth=0.8, alpha=0.6, color=colours(k % colours.N),
+                        label=f"{arm} ({len(runs)} seeds)" if r is runs[0] and ax is axes[0] else None)
     axes[0].set_ylabel("min reward over the held-out agents and FloBot")
     axes[1].set_ylabel("wins against FloBot, %")
     for ax in axes:
