@@ -59,7 +59,8 @@ def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
     checked = 0
     for stage, record in run.manifest["stages"].items():
         expected = expected_key(run.cfg, stage)
-        if expected is not None and "seed_policy" not in record["key"]:  # csp_0 copied from --seed-policy
+        copied = {"seed_policy", "heldout_from"} & set(record["key"])  # csp_0, the held-out agents: another run's
+        if expected is not None and not copied:
             assert record["key"] == expected, stage
             checked += 1
     assert checked
