@@ -187,8 +187,9 @@ class GeneralsConfig(StageFlags):
                           choices=list(ppo.COMPILE_CHOICES), runtime=True)
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
-    iterations: int = option(80, "PPO iterations per policy (every policy gets the same)", "training",
-                             minimum=1, keys=PPO_KEY)
+    iterations: int = option(1464, "PPO iterations per policy (every policy gets the same; 1464 x 32 games x 64 "
+                                   "steps: 3M samples, the budget at which a generation beats its predecessor)",
+                             "training", minimum=1, keys=PPO_KEY)
     update_epochs: int = option(1, "PPO passes over each rollout (the learner benchmark: 1 pass in 8 minibatches "
                                    "learns as much per sample as 2 in 4, at 1.5x the samples per CPU second)",
                                 "training", minimum=1, keys=PPO_KEY)
@@ -228,22 +229,23 @@ class GeneralsConfig(StageFlags):
                                 minimum=3, why="Table 3 uses sub-policies 1-3", keys=SELFPLAY_KEY)
     achievement_coef: float = option(0.1, "achievement bonus per tile gained in the rewarded area", "training",
                                      keys=PPO_KEY)
-    seed_policy: str = option("", "take csp_0 from this checkpoint instead of training it, so that every arm of an "
-                                  "ablation of the later generations meets the same csp_0 (default: trained)",
-                              "training")
-    heldout_from: str = option("", "take the held-out agents from this run directory instead of training them (the "
-                                   "same files), so that runs of other budgets meet the same test agents", "training",
-                               before="")
-    selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
+    seed_policy: str = option("runs/generals_1m_value/csp_0.pt", "take csp_0 from this checkpoint instead of "
+                                  "training it, so that every arm of an ablation of the later generations meets the "
+                                  "same csp_0 (the default run's: the 1M run's csp_0; '': trained)", "training")
+    heldout_from: str = option("runs/generals_1m_value", "take the held-out agents from this run directory instead "
+                                   "of training them (the same files), so that runs of other budgets meet the same "
+                                   "test agents ('': trained)", "training", before="")
+    selfplay_seeds: int = option(1, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
     selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training",
                                        minimum=0, maximum=1, keys=SELFPLAY_KEY)
     curve_rounds: int = option(0, "extra self-play rounds for seed 0 that only extend the FloBot budget curve "
                                   "(evaluate.py curve); the baseline keeps its budget", "training", minimum=0)
     hasp_seeds: int = option(3, "HASP training runs", "hasp", minimum=1)
-    hasp_iterations: int = option(30, "PPO iterations per HASP run", "hasp", minimum=1, keys=("hasp",))
+    hasp_iterations: int = option(64, "PPO iterations per HASP run (64 x 32 games x 64 picks of 16 ticks: 2M ticks)",
+                                  "hasp", minimum=1, keys=("hasp",))
     hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1, keys=("hasp",))
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp", keys=("hasp",))
-    hasp_lr: float = option(3e-4, "Adam learning rate of the high-level policy, annealed linearly to 0 (the HASP "
+    hasp_lr: float = option(1e-2, "Adam learning rate of the high-level policy, annealed linearly to 0 (the HASP "
                                   "benchmark's best: 1e-2 with a pick every 16 ticks)", "hasp", above=0,
                             keys=("hasp",), before=3e-4)
     hasp_ent_anneal: bool = option(False, "anneal HASP's entropy bonus linearly to 0 over its iterations", "hasp",
@@ -256,14 +258,20 @@ class GeneralsConfig(StageFlags):
                                      "trained on)", "hasp", choices=["none", "clone"], keys=("hasp",), before="none")
     meta_summary: bool = option(False, "HASP's heads also read where each side's land lies and the public scores "
                                        "(ppo.opponent_summary)", "hasp", keys=("hasp",), before=False)
-    hasp_interval: int = option(1, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
+    hasp_interval: int = option(16, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
                                    "high-level policy trains on one decision per pick, with gamma ** interval",
                                 "hasp", minimum=1, keys=("hasp",), before=1)
-    hasp_opponent: str = option("self", "whom HASP trains against: self (both seats play HASP, Algorithm 1), "
+    hasp_opponent: str = option("pool", "whom HASP trains against: self (both seats play HASP, Algorithm 1), "
                                         "pool (seat 1 plays, each game, one of the frozen sub-policies or HASP's "
                                         "latest self) or hardest (the same pool, each game's member drawn by how "
                                         "little HASP scores against it)", "hasp", choices=["self", "pool", "hardest"],
                                 keys=("hasp",), before="self")
+    paper_hasp_seeds: int = option(3, "HASP runs with the paper's settings (a pick every tick, self-play, and every "
+                                      "other lever at the value runs had before it), Table 4's paper row beside ours "
+                                      "(0: none)", "hasp", minimum=0, before=0)
+    paper_hasp_iterations: int = option(120, "PPO iterations per run of the paper's HASP (120 x 32 games x 64 "
+                                              "ticks, both seats learning: 0.5M samples, as in the 1M run)", "hasp",
+                                         minimum=1)
     eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp",
                              runtime=True)
     until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "
@@ -295,6 +303,7 @@ class GeneralsConfig(StageFlags):
 
     QUICK = dict(max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2, bc_epochs=1, n_envs=8,
                  n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
+                 seed_policy="", heldout_from="", hasp_interval=4, paper_hasp_seeds=1, paper_hasp_iterations=2,
                  hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, nash_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
 
     def budget(self, name: str) -> int:

@@ -12,13 +12,15 @@ sub-policy uniformly; both are evaluated exactly, through their equivalent behav
 against the scripted test players, as is each self-play seed (Table 2).
 
 Generals: the high-level policy is a small network that picks one of the frozen CSP
-sub-policies every tick from the same observation, trained by PPO in self-play (both seats
-play it) with the paper's reward, one run per seed (``hasp_<k>.pt``; the checkpoint names its
-sub-policies and their digests, so ``evaluate.py match runs/generals/hasp_0.pt flobot`` plays
-it). HASP, Random-Ens (a uniformly random sub-policy every tick) and the self-play baseline are
-then evaluated against the held-out agents and FloBot on the same seeded maps (Table 4), with
-HASP's choice frequencies (Table 5) and one captioned game against FloBot as a GIF.
-``--eval-only`` trains nothing.
+sub-policies from the same observation, trained by PPO with the paper's reward, one run per
+seed (``hasp_<k>.pt``; the checkpoint names its sub-policies and their digests, so
+``evaluate.py match runs/generals/hasp_0.pt flobot`` plays it). Ours (the HASP benchmark's
+pick, ``python hasp.py bench``) picks every 16 ticks and trains against a pool of the frozen
+sub-policies and its own latest self; the paper's (``hasp_paper_<k>.pt``, Table 4's paper row)
+picks every tick and trains in self-play (both seats play it, Algorithm 1). Both, Random-Ens (a
+uniformly random sub-policy every tick) and the self-play baseline are then evaluated against
+the held-out agents and FloBot on the same seeded maps (Table 4), with HASP's choice frequencies
+(Table 5) and one captioned game against FloBot as a GIF. ``--eval-only`` trains nothing.
 """
 from __future__ import annotations
 
@@ -257,41 +259,57 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
     return meta.cpu(), ppo_cfg, history
 
 
-def train_hasp(run: Run, k: int, subs: list[str]) -> dict:
-    """Algorithm 1, lines 11-14: a fresh high-level policy over the run's frozen sub-policies,
-    resumable part-way as the PPO stages of csp.py are."""
-    cfg, seed, name = run.cfg, run.cfg.seed + k, f"hasp_{k}.pt"
+def paper_config(cfg: evaluate.GeneralsConfig) -> evaluate.GeneralsConfig:
+    """The paper's HASP on this run: a pick every tick, self-play (Algorithm 1), and every other
+    setting of the high-level policy added since at the value runs had before it (so its stage key
+    is the one the runs before the levers gave their HASP), for --paper-hasp-iterations iterations."""
+    hasp_fields = ppo.key_fields(type(cfg), "hasp")
+    before = {k: v for k, v in ppo.later_values(type(cfg)).items() if k in hasp_fields}
+    return dataclasses.replace(cfg, **before, hasp_iterations=cfg.paper_hasp_iterations)
+
+
+def train_hasp(run: Run, cfg: evaluate.GeneralsConfig, name: str, seed: int, subs: list[str]) -> dict:
+    """Algorithm 1, lines 11-14: a fresh high-level policy over the run's frozen sub-policies with
+    the settings of ``cfg``, saved as <name>.pt, resumable part-way as the PPO stages of csp.py are."""
     state, started = run.load_resume(), time.perf_counter()
     done_seconds = 0.0 if state is None else state["seconds"]
     meta, ppo_cfg, history = hasp_training(
-        cfg, [run.path(f) for f in subs], run.path("bc.pt"), seed, cfg.hasp_iterations, f"hasp_{k}", state,
-        lambda history, net, optimizer: run.save_progress(run.path(f"logs/hasp_{k}.csv"), history, net, optimizer,
+        cfg, [run.path(f) for f in subs], run.path("bc.pt"), seed, cfg.hasp_iterations, name, state,
+        lambda history, net, optimizer: run.save_progress(run.path(f"logs/{name}.csv"), history, net, optimizer,
                                                           cfg.hasp_iterations,
                                                           done_seconds + time.perf_counter() - started))
     seconds, samples = done_seconds + time.perf_counter() - started, history[-1]["samples"]
-    ppo.save_checkpoint(run.path(name), meta, dict(
+    ppo.save_checkpoint(run.path(f"{name}.pt"), meta, dict(
         config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed,
         iterations=cfg.hasp_iterations, seconds=seconds, samples=samples, metrics=history[-1],
         interval=cfg.hasp_interval, sub_policies=list(subs),
         sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
     run.resume_path().unlink(missing_ok=True)
-    return dict(files=[name], seconds=seconds, samples=samples)
+    return dict(files=[f"{name}.pt"], seconds=seconds, samples=samples)
 
 
-def hasp_policies(run: Run, subs: list[str]) -> list[str]:
-    cfg, names = run.cfg, [f"hasp_{k}.pt" for k in range(run.cfg.hasp_seeds)]
+def hasp_policies(run: Run, subs: list[str]) -> tuple[list[str], list[str]]:
+    """Ours (hasp_<k>.pt, the run's settings) and the paper's (hasp_paper_<k>.pt, paper_config),
+    trained unless --eval-only -> (ours, the paper's)."""
+    cfg, paper = run.cfg, paper_config(run.cfg)
+    runs = [(cfg, f"hasp_{k}", cfg.seed + k) for k in range(cfg.hasp_seeds)]
+    runs += [(paper, f"hasp_paper_{k}", cfg.seed + k) for k in range(cfg.paper_hasp_seeds)]
     if cfg.eval_only:
-        for k, name in enumerate(names):
-            if f"hasp_{k}" not in run.manifest["stages"] or not run.path(name).is_file():
-                raise FileNotFoundError(f"--eval-only: {run.path(name)} is not in the run; "
+        for _, name, _ in runs:
+            if name not in run.manifest["stages"] or not run.path(f"{name}.pt").is_file():
+                raise FileNotFoundError(f"--eval-only: {run.path(name + '.pt')} is not in the run; "
                                         f"train it without --eval-only")
     else:  # the seeds need nothing of each other: with --ray they train side by side
-        key = evaluate.stage_key(cfg, "hasp")
-        inputs = [*subs, *(["bc.pt"] if cfg.meta_trunk == "clone" else [])]  # the clone's layers, if it starts on them
-        run.side_by_side(*[lambda k=k: run.stage(f"hasp_{k}", key, inputs, lambda: train_hasp(run, k, subs),
-                                                 remote=True) for k in range(cfg.hasp_seeds)])
-    run.set_members(hasp=names)
-    return names
+
+        def stage(settings, name: str, seed: int):
+            inputs = [*subs, *(["bc.pt"] if settings.meta_trunk == "clone" else [])]  # the clone's layers, if used
+            run.stage(name, evaluate.stage_key(settings, "hasp"), inputs,
+                      lambda: train_hasp(run, settings, name, seed, subs), remote=True)
+        run.side_by_side(*[lambda r=r: stage(*r) for r in runs])
+    ours = [f"{name}.pt" for _, name, _ in runs[:cfg.hasp_seeds]]
+    papers = [f"{name}.pt" for _, name, _ in runs[cfg.hasp_seeds:]]
+    run.set_members(hasp=ours, hasp_paper=papers)
+    return ours, papers
 
 
 def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tuple[str, np.ndarray, list[float]]:
@@ -332,8 +350,12 @@ def best_per_opponent(evaluations: dict, agents: list[str], opponents: list[str]
     return rows
 
 
-def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
-    """Every agent of Table 4 against every held-out agent and FloBot, on the same seeded maps;
+PAPER_HASP = "HASP (paper's settings)"  # Table 4's method of the hasp_paper_<k> seeds
+
+
+def evaluate_table4(run: Run, hasp: list[str], subs: list[str], paper: list[str] = ()) -> dict:
+    """Every agent of Table 4 (``hasp``: ours, ``paper``: the paper's HASP seeds) against every
+    held-out agent and FloBot, on the same seeded maps;
     with --references also each sub-policy alone, the best of them per opponent, Random-Ens with one
     pick per game and the LP route (HASP-Nash; with the self-play seeds among its candidates too)."""
     cfg = run.cfg
@@ -342,7 +364,8 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
     def against_all(agents: dict) -> dict:
         return {agent: {o: run.evaluate(f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
                         for o, opponent in opponents.items()} for agent, spec in agents.items()}
-    agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)}, "Random-Ens": "random-ens"}
+    agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)},
+              **{f"HASP (paper's settings) seed {k}": name for k, name in enumerate(paper)}, "Random-Ens": "random-ens"}
     evaluations = against_all(agents)
     references = cfg.references or "references" in run.results().get("hasp", {})  # once asked for, kept
     if references:
@@ -355,8 +378,9 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str]) -> dict:
     selfplay = {f"Self-Play seed {k}": name
                 for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))}
     evaluations.update(against_all(selfplay))
-    methods = {"HASP": [a for a in agents if a.startswith("HASP seed")], "Random-Ens": ["Random-Ens"],
-               "Self-Play": list(selfplay)}
+    methods = {"HASP": [a for a in agents if a.startswith("HASP seed")],
+               **({PAPER_HASP: [a for a in agents if a.startswith(PAPER_HASP)]} if paper else {}),
+               "Random-Ens": ["Random-Ens"], "Self-Play": list(selfplay)}
     table5 = {o: np.mean([evaluations[a][o]["choices"] for a in methods["HASP"]], axis=0).tolist() for o in opponents}
     out = dict(table4=evaluate.table4(evaluations, methods), table5=table5)
     if references:
@@ -389,8 +413,8 @@ def gif_game(run: Run, hasp_file: str, subs: list[str]) -> dict:
 def run_generals(run: Run) -> None:
     subs = run.members("sub_policies", "python csp.py --game generals")
     with run.group("HASP seeds"):  # their up-to-date stages in one line
-        hasp = hasp_policies(run, subs)
-    results = evaluate_table4(run, hasp, subs)
+        hasp, paper = hasp_policies(run, subs)
+    results = evaluate_table4(run, hasp, subs, paper)
     stages = run.manifest["stages"]
     # HASP's budget: every sub-policy's PPO samples plus its own (mean over seeds), beside the baseline's
     results["hasp_total_samples"] = (sum(stages[s.removesuffix(".pt")]["samples"] for s in subs)

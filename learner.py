@@ -34,7 +34,8 @@ class LearnerConfig:
     """Every flag of ``python learner.py`` (also ``python csp.py learn``)."""
     run_dir: str = option("runs/learner/default_s0", "run directory: learner.json, state.pt, policy_<samples>.pt, "
                                                      "logs/train.csv", "run", runtime=True)
-    start: str = option("runs/generals/bc.pt", "the ConvPolicy checkpoint PPO starts from", "run")
+    start: str = option("runs/generals_1m/bc.pt", "the ConvPolicy checkpoint PPO starts from (the FloBot clone "
+                                                "of the 1M run, where the benchmark's arms start)", "run")
     device: str = option("cpu", "cpu or cuda", "run", runtime=True)
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",

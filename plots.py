@@ -44,6 +44,7 @@ import hasp
 import ppo
 import rps_env
 from evaluate import Run
+from hasp import PAPER_HASP
 
 # The paper's published numbers (sections 4.2 and 4.3), quoted for comparison only.
 PAPER_TABLE1 = [0.32, 0.26, 0.35, 0.0, 0.07, 0.0, 0.0, 0.0, 0.0, 0.0]  # sub-policies 1..10
@@ -261,12 +262,12 @@ def phase2_tables(csp: dict, hasp: dict) -> list[str]:
                                       for j in "123"]])
     table4 = hasp["table4"]
     opponents = [o for o in table4["HASP"] if o != "min"]
-    methods = ("HASP", "Random-Ens", "Self-Play")
+    methods = [m for m in ("HASP", PAPER_HASP, "Random-Ens", "Self-Play") if m in table4]
     rows = []
-    for m in methods:
+    for m in methods:  # the paper's row, then ours; the paper's HASP settings made on our parts beside ours
         cells = [signed(table4[m][o]["reward"]) + (f" [{table4[m][o]['reward_spread']:.2f}]" if table4[m][o]["seeds"] > 1
                                                    else "") for o in opponents + ["min"]]
-        rows += [[f"{m} (paper)"] + PAPER_TABLE4[m], [f"{m} (ours)"] + cells]
+        rows += ([[f"{m} (paper)"] + PAPER_TABLE4[m]] if m in PAPER_TABLE4 else []) + [[f"{m} (ours)"] + cells]
     t4 = markdown_table(["reward achieved"] + opponents + ["min"], rows)
     wins = markdown_table(["win rate % (95% CI)"] + opponents,
                           [[m] + [win_rate(table4[m][o]) for o in opponents] for m in methods])

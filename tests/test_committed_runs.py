@@ -11,6 +11,7 @@ import pytest
 
 import csp
 import evaluate
+import hasp
 import plots
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +49,8 @@ def expected_key(cfg: evaluate.GeneralsConfig, stage: str) -> dict | None:
         return evaluate.stage_key(cfg, "selfplay")
     if re.fullmatch(r"hasp_\d+", stage):
         return evaluate.stage_key(cfg, "hasp")
+    if re.fullmatch(r"hasp_paper_\d+", stage):
+        return evaluate.stage_key(hasp.paper_config(cfg), "hasp")
     return None
 
 

@@ -83,8 +83,13 @@ def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path
     meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
     assert meta.kwargs["n_options"] == 4 and metadata["iterations"] == 2
     assert metadata["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
+    assert metadata["interval"] == 4 and metadata["config"]["hasp_opponent"] == "pool"   # ours: the benchmark's pick
+    # Table 4's paper row: a pick every tick in self-play, at the lr and net size of the runs before the levers
+    _, paper = ppo.load_checkpoint(run_dir / "hasp_paper_0.pt", expected_class="MetaPolicy")
+    assert paper["interval"] == 1 and paper["config"]["hasp_opponent"] == "self"
+    assert paper["ppo_config"]["lr"] == 3e-4 and paper["samples"] == 2 * 8 * 16 * 2   # both seats learn
     results = json.loads((run_dir / "results.json").read_text())["hasp"]
-    assert set(results["table4"]) == {"HASP", "Random-Ens", "Self-Play"}
+    assert set(results["table4"]) == {"HASP", hasp.PAPER_HASP, "Random-Ens", "Self-Play"}
     for method, rows in results["table4"].items():
         assert set(rows) == {"expand_left", "expand_right", "expand_more", "FloBot", "min"}
         assert 0 <= rows["FloBot"]["win_rate"] <= 1 and rows["FloBot"]["games"] == 8
@@ -94,7 +99,7 @@ def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path
     assert hasp.main(quick) == 0   # a rerun names the run first, then says its HASP seeds in one line
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith(f"generals run in {run_dir}: ")
-    assert lines[1] == "  HASP seeds: up to date (reused hasp_0)"
+    assert lines[1] == "  HASP seeds: up to date (reused hasp_0 .. hasp_paper_0, 2 stages)"
     # --eval-only reuses the checkpoints and the stored evaluations: the same tables.
     before = (run_dir / "hasp_0.pt").stat().st_mtime_ns
     assert hasp.main(quick + ["--eval-only"]) == 0
@@ -125,6 +130,7 @@ def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path
     assert plots.main(["--game", "generals", "--run-dir", str(run_dir)]) == 0
     tables = (run_dir / "tables.md").read_text()
     assert "Table 3" in tables and "Table 4" in tables and "Table 5" in tables and "paper: 77%" in tables
+    assert "| HASP (paper) |" in tables and "| HASP (ours) |" in tables and f"| {hasp.PAPER_HASP} (ours) |" in tables
     assert "| csp_1 | csp_2 | csp_3 |" in tables and "| its start (BC) vs the same opponent |" in tables
     assert "| expand_left |" in tables and "| selfplay_0_round3 |" in tables
     assert not re.search(r"-0\.0+( |$)", tables)  # no negative zero in any cell

@@ -3,6 +3,7 @@ Nash-mixture route, and resuming a stage part-way; one known answer: facing a fi
 the high-level policy learns to pick that sub-policy's counter."""
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -222,9 +223,12 @@ def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["stages"]["hasp_0"]["key"]["hasp_interval"] == 4
     assert manifest["stages"]["hasp_0"]["key"]["hasp_lr"] == 0.01
-    # the paper's settings keep the key they had before the levers existed, so older runs stay up to date
-    paper = evaluate.stage_key(evaluate.GeneralsConfig(), "hasp")
+    # the paper's settings keep the key they had before the levers existed, so older runs stay up to date:
+    # a run's paper row (hasp_paper_<k>) has the key the 1M run gave its HASP seeds, made before the levers
+    paper = evaluate.stage_key(hasp.paper_config(evaluate.GeneralsConfig()), "hasp")
     assert not {"hasp_interval", "hasp_opponent", "meta_layers", "hasp_lr"} & set(paper) and "hasp_ent_coef" in paper
+    older = json.loads((Path(__file__).parents[1] / "runs/generals_1m_value/manifest.json").read_text())
+    assert paper == older["stages"]["hasp_0"]["key"]
 
 
 def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_generals_run, tmp_path, capsys,
