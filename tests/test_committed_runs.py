@@ -2,6 +2,7 @@
 from a copy (checkpoints left out: plots.py reads only results, manifests and logs), byte for byte.
 And every committed generals run's stage keys are what its config's tagged fields give today, so
 that no run goes stale when the config changes."""
+import dataclasses
 import json
 import re
 import shutil
@@ -13,6 +14,7 @@ import csp
 import evaluate
 import hasp
 import plots
+import ppo
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_DIRS = sorted(p.parent for p in (ROOT / "runs").glob("**/tables.md"))
@@ -67,3 +69,15 @@ def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
             assert record["key"] == expected, stage
             checked += 1
     assert checked
+
+
+def test_the_default_generals_run_is_what_the_defaults_make(monkeypatch):
+    """`python csp.py && python hasp.py` on a fresh clone reuse the committed runs/generals: its
+    manifest holds exactly the flags' defaults (a field it lacks is at the value runs had before
+    it), so the same commands in an empty directory would make the same run."""
+    monkeypatch.chdir(ROOT)
+    cls = evaluate.GeneralsConfig
+    recorded = json.loads((ROOT / "runs/generals/manifest.json").read_text())["config"]
+    defaults = {k: v for k, v in dataclasses.asdict(cls()).items() if k not in ppo.runtime_fields(cls)}
+    effective = {**ppo.later_values(cls), **recorded}
+    assert {k: effective.get(k) for k in defaults} == defaults
