@@ -188,7 +188,7 @@ class GeneralsConfig(StageFlags):
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
     iterations: int = option(1464, "PPO iterations per policy (every policy gets the same; 1464 x 32 games x 64 "
-                                   "steps: 3M samples, the budget at which a generation beats its predecessor)",
+                                   "steps: 3M samples, the default run's budget per generation)",
                              "training", minimum=1, keys=PPO_KEY)
     update_epochs: int = option(1, "PPO passes over each rollout (the learner benchmark: 1 pass in 8 minibatches "
                                    "learns as much per sample as 2 in 4, at 1.5x the samples per CPU second)",

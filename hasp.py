@@ -365,7 +365,7 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str], paper: list[str]
         return {agent: {o: run.evaluate(f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
                         for o, opponent in opponents.items()} for agent, spec in agents.items()}
     agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)},
-              **{f"HASP (paper's settings) seed {k}": name for k, name in enumerate(paper)}, "Random-Ens": "random-ens"}
+              **{f"{PAPER_HASP} seed {k}": name for k, name in enumerate(paper)}, "Random-Ens": "random-ens"}
     evaluations = against_all(agents)
     references = cfg.references or "references" in run.results().get("hasp", {})  # once asked for, kept
     if references:
