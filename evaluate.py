@@ -258,6 +258,9 @@ class GeneralsConfig(StageFlags):
                                      "trained on)", "hasp", choices=["none", "clone"], keys=("hasp",), before="none")
     meta_summary: bool = option(False, "HASP's heads also read where each side's land lies and the public scores "
                                        "(ppo.opponent_summary)", "hasp", keys=("hasp",), before=False)
+    meta_core: str = option("none", "the high-level network's memory of the game: none, or gru (its heads also read "
+                                    "a GRU cell over its pooled features at each pick, reset at a game's start)", "hasp",
+                            choices=list(ppo.CORES), keys=("hasp",), before="none")
     hasp_interval: int = option(16, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
                                    "high-level policy trains on one decision per pick, with gamma ** interval",
                                 "hasp", minimum=1, keys=("hasp",), before=1)

@@ -212,12 +212,12 @@ def opponent_pool(bank: ppo.SubPolicyBank, meta: torch.nn.Module, n_envs: int, i
 
 
 def new_meta_policy(cfg, n_channels: int, n_options: int, clone: Path) -> ppo.MetaPolicy:
-    """A fresh high-level network with cfg's size, on the FloBot clone's shared layers with --meta-trunk clone."""
+    """A fresh high-level network with cfg's size and core, on the FloBot clone's shared layers with --meta-trunk clone."""
     if cfg.meta_trunk == "clone":
         return ppo.MetaPolicy.from_clone(ppo.load_checkpoint(clone, "ConvPolicy")[0], n_options, cfg.meta_channels,
-                                         cfg.meta_layers, cfg.meta_summary)
+                                         cfg.meta_layers, cfg.meta_summary, cfg.meta_core)
     return ppo.MetaPolicy(n_channels, n_options, channels=cfg.meta_channels, n_layers=cfg.meta_layers,
-                          summary=cfg.meta_summary)
+                          summary=cfg.meta_summary, core=cfg.meta_core)
 
 
 def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int, log_desc: str,
@@ -484,6 +484,8 @@ class HASPBenchConfig:
                              choices=["none", "clone"], before="none")
     meta_summary: bool = option(False, "the high-level network's heads also read where each side's land lies and "
                                        "the public scores (ppo.opponent_summary)", "hasp", before=False)
+    meta_core: str = option("none", "none, or gru: the high-level network's heads also read a GRU memory of the "
+                                    "game, stepped at each pick", "hasp", choices=list(ppo.CORES), before="none")
     n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
     n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1)
     lr: float = option(3e-4, "Adam learning rate", "hasp", above=0)

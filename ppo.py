@@ -141,8 +141,34 @@ TRUNKS = ("plain", "board", "unet")
 CORES = ("none", "gru")
 
 
+class RecurrentCore:
+    """What the networks with a GRU memory of the game share (ConvPolicy and MetaPolicy with
+    core="gru"): ``step`` is ``sequence`` over one tick, and ``run_core`` steps the GRU cell
+    ``self.core`` through the ticks, a game's memory restarting at zero where it begins."""
+
+    memory_size = 0   # numbers of memory per game; 0: feedforward
+
+    def step(self, obs: torch.Tensor, memory: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One tick of a recurrent network: obs (B, C, H, W), memory (B, memory_size) before it
+        (None: every game at its start) -> logits (B, A), value (B,), memory after it."""
+        memory = torch.zeros(len(obs), self.memory_size, device=obs.device) if memory is None else memory
+        starts = torch.zeros((1, len(obs)), dtype=torch.bool, device=obs.device)
+        logits, value, memory = self.sequence(obs[None], memory, starts)
+        return logits[0], value[0], memory
+
+    def run_core(self, inputs: torch.Tensor, memory: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+        """inputs (T, B, F) of T consecutive ticks, memory (B, memory_size) before the first,
+        starts (T, B) bool -> the memory after each tick (T, B, memory_size), float32."""
+        memories = []
+        for t in range(len(inputs)):
+            memory = self.core(inputs[t].float(), torch.where(starts[t, :, None], 0.0, memory.float()))
+            memories.append(memory)
+        return torch.stack(memories)
+
+
 @register_network
-class ConvPolicy(nn.Module):
+class ConvPolicy(RecurrentCore, nn.Module):
     """The paper's fully convolutional generals network (section 3.1, figure 3).
 
     ``n_shared`` 3x3 conv layers are shared by the policy and value heads (the paper
@@ -224,15 +250,6 @@ class ConvPolicy(nn.Module):
                              "(or ppo.policy_step), not forward()")
         return self.heads(self.features(obs))
 
-    def step(self, obs: torch.Tensor, memory: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One tick of a recurrent network: obs (B, C, H, W), memory (B, memory_size) before it
-        (None: every game at its start) -> logits (B, A), value (B,), memory after it."""
-        memory = torch.zeros(len(obs), self.memory_size, device=obs.device) if memory is None else memory
-        starts = torch.zeros((1, len(obs)), dtype=torch.bool, device=obs.device)
-        logits, value, memory = self.sequence(obs[None], memory, starts)
-        return logits[0], value[0], memory
-
     def sequence(self, obs: torch.Tensor, memory: torch.Tensor, starts: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """T consecutive ticks of B games: obs (T, B, C, H, W), memory (B, memory_size) before the
@@ -241,14 +258,11 @@ class ConvPolicy(nn.Module):
         convolutions run on all T*B boards at once; only the GRU cell steps through the ticks."""
         T, B = obs.shape[:2]
         h = self.features(obs.flatten(0, 1))
-        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1).float().view(T, B, -1)
-        memories = []
-        for t in range(T):
-            memory = self.core(pooled[t], torch.where(starts[t, :, None], 0.0, memory.float()))
-            memories.append(memory)
-        h = h + self.memory_bias(torch.stack(memories).flatten(0, 1)).to(h.dtype)[:, :, None, None]
+        pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1).view(T, B, -1)
+        memories = self.run_core(pooled, memory, starts)
+        h = h + self.memory_bias(memories.flatten(0, 1)).to(h.dtype)[:, :, None, None]
         logits, value = self.heads(h)
-        return logits.view(T, B, -1), value.view(T, B), memory
+        return logits.view(T, B, -1), value.view(T, B), memories[-1]
 
     def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, channels, H, W) shared features -> logits (B, A), value (B,)."""
@@ -262,7 +276,7 @@ class ConvPolicy(nn.Module):
 
 
 @register_network
-class MetaPolicy(nn.Module):
+class MetaPolicy(RecurrentCore, nn.Module):
     """HASP's high-level policy for generals: which sub-policy plays this tick.
 
     A small conv net over the same observation planes, pooled globally, so it works on any
@@ -271,17 +285,26 @@ class MetaPolicy(nn.Module):
     copy of a trained one's (``from_clone``): it then sees what the FloBot clone learned to see,
     over a wider field. With ``summary`` its heads also read opponent_summary (where each side's
     land lies, the public scores), which global pooling of small convs cannot tell.
-    forward(obs (B, C, H, W) int16) -> logits (B, n_options), value (B,).
+    With ``core="gru"`` its heads also read a memory of the game: a GRU cell (``channels``
+    numbers, zero at a game's start) over the pooled features of each decision, so that a pick
+    can answer what the opponent did over the game so far, not only what the board shows now.
+    forward(obs (B, C, H, W) int16) -> logits (B, n_options), value (B,); a recurrent one plays
+    through ``step`` and ``sequence`` (or policy_step) instead.
     """
 
     def __init__(self, in_channels: int, n_options: int, channels: int = 16, n_layers: int = 2,
-                 shared_channels: int = 0, n_shared: int = 0, summary: bool = False):
+                 shared_channels: int = 0, n_shared: int = 0, summary: bool = False, core: str = "none"):
         super().__init__()
+        if core not in CORES:
+            raise ValueError(f"MetaPolicy's core is one of {', '.join(CORES)}, not {core!r}")
         self.kwargs = dict(in_channels=in_channels, n_options=n_options, channels=channels, n_layers=n_layers)
-        if n_shared:  # checkpoints without shared layers (or a summary) keep the kwargs they always had
+        if n_shared:  # checkpoints without shared layers (a summary, a core) keep the kwargs they always had
             self.kwargs.update(shared_channels=shared_channels, n_shared=n_shared)
         if summary:
             self.kwargs.update(summary=True)
+        if core != "none":
+            self.kwargs.update(core=core)
+        self.memory_size = channels if core == "gru" else 0
         shared = []
         for i in range(n_shared):
             shared += [layer_init(nn.Conv2d(in_channels if i == 0 else shared_channels, shared_channels, 3, padding=1)),
@@ -293,27 +316,48 @@ class MetaPolicy(nn.Module):
             layers += [layer_init(nn.Conv2d(first, channels, 3, padding=1)), nn.ReLU()]
         self.trunk = nn.Sequential(*layers)
         features = 2 * channels + (N_SUMMARY if summary else 0)
-        self.policy = layer_init(nn.Linear(features, n_options), std=0.01)
-        self.value = nn.Sequential(layer_init(nn.Linear(features, channels)), nn.ReLU(),
+        if core == "gru":
+            self.core = nn.GRUCell(features, channels)
+        self.policy = layer_init(nn.Linear(features + self.memory_size, n_options), std=0.01)
+        self.value = nn.Sequential(layer_init(nn.Linear(features + self.memory_size, channels)), nn.ReLU(),
                                    layer_init(nn.Linear(channels, 1), std=1.0))
 
     @classmethod
     def from_clone(cls, clone: "ConvPolicy", n_options: int, channels: int = 16, n_layers: int = 2,
-                   summary: bool = False) -> "MetaPolicy":
+                   summary: bool = False, core: str = "none") -> "MetaPolicy":
         """A MetaPolicy whose shared layers start as a copy of ``clone``'s (a plain-trunk ConvPolicy)."""
         if clone.kwargs.get("trunk", "plain") != "plain":
             raise ValueError(f"a high-level policy can start from a plain-trunk clone, not a {clone.kwargs['trunk']!r} one")
         meta = cls(clone.kwargs["in_channels"], n_options, channels, n_layers, clone.kwargs["channels"],
-                   clone.kwargs["n_shared"], summary)
+                   clone.kwargs["n_shared"], summary, core)
         meta.shared.load_state_dict(clone.shared.state_dict())
         return meta
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def pooled(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) planes -> (B, features): the convs pooled globally (and the opponent summary)."""
         h = self.trunk(self.shared(torch.log1p(obs[:, :self.kwargs["in_channels"]].float().clamp(min=0))))
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
         if self.kwargs.get("summary"):
             pooled = torch.cat([pooled, opponent_summary(obs).to(pooled.dtype)], dim=1)
+        return pooled
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.memory_size:
+            raise ValueError("a MetaPolicy with core='gru' picks with its memory: call step() or sequence() "
+                             "(or ppo.policy_step), not forward()")
+        pooled = self.pooled(obs)
         return self.policy(pooled).float(), self.value(pooled).squeeze(-1).float()
+
+    def sequence(self, obs: torch.Tensor, memory: torch.Tensor, starts: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """T consecutive decisions of B games: obs (T, B, C, H, W), memory (B, memory_size) before
+        the first, starts (T, B) bool (a game begins there) -> logits (T, B, n_options), value
+        (T, B), memory after the last (B, memory_size)."""
+        T, B = obs.shape[:2]
+        pooled = self.pooled(obs.flatten(0, 1)).view(T, B, -1)
+        memories = self.run_core(pooled, memory, starts)
+        x = torch.cat([pooled.float(), memories], dim=-1)
+        return self.policy(x).float(), self.value(x).squeeze(-1).float(), memories[-1]
 
 
 SUMMARY_SCORES = ("own_land", "enemy_land", "own_total_army", "enemy_total_army")
@@ -679,6 +723,9 @@ class HASPAgent(Agent):
         self.last_choice = np.full(self.n_envs, -1, dtype=np.int64)
         self.held = np.zeros(self.n_envs, dtype=np.int64)  # ticks the current pick of each game has played
         self.memories = bank.new_memories(self.n_envs)  # recurrent sub-policies' memory of each game
+        # a recurrent high-level policy's memory of each game, stepped at its picks alone, as it trained
+        size = 0 if meta is None else memory_size(meta)
+        self.meta_memory = torch.zeros(self.n_envs, size, device=device) if size else None
 
     @torch.no_grad()
     def act(self, env, obs, action_mask, active=None) -> np.ndarray:
@@ -689,8 +736,12 @@ class HASPAgent(Agent):
                 if self.meta is None:
                     picked = self.rng.integers(len(self.bank.nets), size=int(due.sum()))
                 else:
+                    rows = torch.as_tensor(games[due], device=self.device)
                     with autocast(self.bank.precision, self.device):
-                        logits = self.meta(torch.as_tensor(o[due], device=self.device))[0]
+                        logits, _, memory = policy_step(self.meta, torch.as_tensor(o[due], device=self.device),
+                                                        None if self.meta_memory is None else self.meta_memory[rows])
+                    if memory is not None:
+                        self.meta_memory[rows] = memory.float()
                     picked = sample_actions(torch.log_softmax(logits.float(), dim=-1)).cpu().numpy()
                 self.last_choice[games[due]], self.held[games[due]] = picked, 0
             choice = self.last_choice[games]
@@ -700,7 +751,7 @@ class HASPAgent(Agent):
         return out
 
     def games_ended(self, ended: np.ndarray) -> None:
-        for memory in self.memories:
+        for memory in [*self.memories, self.meta_memory]:
             forget(memory, ended)
         self.last_choice[ended] = -1  # the next game starts with a fresh pick
 

@@ -87,6 +87,85 @@ def test_facing_a_fixed_sub_policy_hasp_learns_to_pick_its_counter(interval, one
     assert history[-1]["win_rate"] > 0.9
 
 
+class RevealingRPS(RepeatedRPS):
+    """RepeatedRPS whose observation shows the opponent's first move (planes at its action + 1)
+    on the second tick of a game alone, and zeros on every other tick."""
+
+    def step(self, actions):
+        self.shown = actions[:, 1] + 1
+        return super().step(actions)
+
+    def _observe(self):
+        obs, info = super()._observe()
+        if hasattr(self, "shown"):
+            second = self.tick == 1
+            obs[second] = self.shown[second, None, None, None, None]
+        return obs, info
+
+
+@pytest.mark.parametrize("core", ["gru", "none"])
+def test_a_recurrent_high_level_policy_answers_what_it_saw_earlier_in_the_game(core, one_thread):
+    """Each game's opponent always plays one of rock, paper, scissors (drawn per game); it shows on
+    the second of six rounds only. Remembering it and picking its counter every round after wins
+    every game; a memoryless pick sees zeros on five rounds, where one fixed pick loses to a third
+    of the opponents (about 2/3 of the games at best)."""
+    torch.manual_seed(0)
+    pool = ppo.PoolAgent([ppo.PolicyAgent(Always(k, 4), 32, 1) for k in range(3)], [1 / 3] * 3, 32, 1, seed=0)
+    env = hasp.HASPEnv(RevealingRPS(32, length=6), rps_bank(), 1, pool, rewards.GeneralsReward(0.0), 0.99)
+    meta = ppo.MetaPolicy(1, 3, channels=8, core=core)
+    cfg = ppo.PPOConfig(seed=0, iterations=60, n_steps=12, update_epochs=4, lr=1e-2, ent_coef=0.0, gamma=0.99)
+    history = ppo.train(env, meta, cfg, learner_seats=(0,), progress=False)
+    late = np.mean([row["win_rate"] for row in history[-10:]])
+    if core == "gru":
+        assert late > 0.9, late
+    else:
+        assert late < 0.8, late
+
+
+def test_a_recurrent_high_level_policy_steps_as_its_sequence_and_saves_and_loads(tmp_path):
+    torch.manual_seed(0)
+    meta = ppo.MetaPolicy(ge.N_CHANNELS, 3, channels=8, core="gru")
+    obs = torch.randint(0, 5, (5, 4, ge.N_CHANNELS, 6, 7), dtype=torch.int16)
+    starts = torch.zeros(5, 4, dtype=torch.bool)
+    starts[2, 1] = True   # game 1 restarts at its third decision
+    logits, value, memory = meta.sequence(obs, torch.zeros(4, 8), starts)
+    assert logits.shape == (5, 4, 3) and value.shape == (5, 4) and memory.shape == (4, 8)
+    step_memory = None
+    for t in range(5):
+        if t == 2:
+            step_memory = step_memory.clone()
+            step_memory[1] = 0.0
+        step_logits, step_value, step_memory = ppo.policy_step(meta, obs[t], step_memory)
+        assert torch.allclose(step_logits, logits[t], atol=1e-5) and torch.allclose(step_value, value[t], atol=1e-5)
+    with pytest.raises(ValueError, match="memory"):
+        meta(obs[0])
+    ppo.save_checkpoint(tmp_path / "meta.pt", meta, {})
+    loaded = ppo.load_checkpoint(tmp_path / "meta.pt", "MetaPolicy")[0]
+    assert ppo.memory_size(loaded) == 8 and torch.equal(loaded.sequence(obs, torch.zeros(4, 8), starts)[0], logits)
+    with pytest.raises(ValueError, match="core"):
+        ppo.MetaPolicy(ge.N_CHANNELS, 3, core="lstm")
+
+
+def test_hasp_agent_steps_a_recurrent_high_level_policy_at_its_picks_and_forgets_at_a_game_end():
+    torch.manual_seed(0)
+    meta = ppo.MetaPolicy(1, 2, channels=4, core="gru")
+    agent = ppo.HASPAgent(meta, ppo.SubPolicyBank([Always(0, 4), Always(1, 4)]), 2, 0, interval=4)
+    env = RepeatedRPS(2, length=100)
+    obs, info = env.reset()
+    obs = obs + 1   # a non-zero board, so that the memory moves off zero
+    agent.act(env, obs, info["action_mask"])
+    after_one = agent.meta_memory.clone()
+    assert after_one.abs().sum() > 0
+    for _ in range(3):   # ticks 2-4 keep the first pick: the memory waits for the next
+        agent.act(env, obs, info["action_mask"])
+    assert torch.equal(agent.meta_memory, after_one)
+    agent.act(env, obs, info["action_mask"])   # the second pick
+    expected = ppo.policy_step(meta, torch.as_tensor(obs[:, 0]), after_one)[2]
+    assert torch.allclose(agent.meta_memory, expected)
+    agent.games_ended(np.array([True, False]))
+    assert agent.meta_memory[0].abs().sum() == 0 and torch.equal(agent.meta_memory[1], expected[1])
+
+
 def test_the_hardest_first_pool_draws_the_member_hasp_loses_to():
     """HASP always plays paper (sub-policy 1): it beats the rock member and loses to the scissors
     one, so its running scores go to 1 and 0 and the scissors member gets (1 - uniform) of the
