@@ -91,15 +91,18 @@ class RevealingRPS(RepeatedRPS):
     """RepeatedRPS whose observation shows the opponent's first move (planes at its action + 1)
     on the second tick of a game alone, and zeros on every other tick."""
 
+    def reset(self, seed=None):
+        self.shown = np.zeros(self.n_envs, dtype=np.int64)   # the opponent's last move + 1
+        return super().reset(seed)
+
     def step(self, actions):
         self.shown = actions[:, 1] + 1
         return super().step(actions)
 
     def _observe(self):
         obs, info = super()._observe()
-        if hasattr(self, "shown"):
-            second = self.tick == 1
-            obs[second] = self.shown[second, None, None, None, None]
+        second = self.tick == 1
+        obs[second] = self.shown[second, None, None, None, None]
         return obs, info
 
 
