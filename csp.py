@@ -253,12 +253,38 @@ def pool(members: list[nn.Module], weights: list[float], cfg: GeneralsConfig, se
     return lambda n, seats: ppo.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
 
 
+MILESTONE_MAPS = 3  # a margin's milestone games are on the maps of seed + 3: not the evaluation maps (seed + 1)
+
+
+def style_coef(cfg: GeneralsConfig, done: int, iterations: int) -> float:
+    """--csp-styles' bonus after ``done`` of ``iterations``: --achievement-coef, annealed linearly to 0 over
+    the first third of the iterations, then the paper's reward alone."""
+    return cfg.achievement_coef * max(0.0, 1.0 - done / max(1.0, iterations / 3))
+
+
+def milestone_score(run: Run, net: nn.Module, name: str, against: str) -> float:
+    """The score of ``net`` (being trained as ``name``) against checkpoint ``against`` of the run, over
+    --milestone-games on the maps of seed + MILESTONE_MAPS: what --csp-margin stops on. The copy it plays
+    from is removed after the games."""
+    cfg, path = run.cfg, run.path(f"logs/{Path(name).stem}_milestone.pt")
+    ppo.save_checkpoint(path, copy.deepcopy(net).cpu(), dict(milestone_of=name))
+    try:
+        result = evaluate.match(str(path), str(run.path(against)), cfg.milestone_games, cfg.seed + MILESTONE_MAPS,
+                                cfg.max_ticks, cfg.step_penalty, cfg.device, precision=cfg.precision)
+    finally:
+        path.unlink(missing_ok=True)
+    return result["score"]
+
+
 def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str, opponent=None,
-                          region: str | None = None) -> dict:
+                          style: str | None = None, anneal_style: bool = False, margin_against: str | None = None) -> dict:
     """PPO from the weights of checkpoint ``start``, saved as ``name``: self-play in both seats when
     ``opponent`` (an agent factory) is None, else seat 0 against it; the paper's reward, plus the
-    achievement bonus for ``region`` and the potential-based shaping of --shaping; with
-    --kl-coef, kept near the FloBot imitator (bc.pt)."""
+    achievement bonus of ``style`` (a region or another of rewards.STYLES; with ``anneal_style``
+    annealed to 0 over the first third of the iterations, style_coef) and the potential-based
+    shaping of --shaping; with --kl-coef, kept near the FloBot imitator (bc.pt). With
+    ``margin_against`` (a checkpoint of the run), every --milestone-iterations it plays that
+    checkpoint and stops once it scores at least --csp-margin (the iterations are then a cap)."""
     cfg = run.cfg
     net = ppo.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
     iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
@@ -266,30 +292,46 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
                               compile=cfg.compile == "on")
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
-    reward_fn = rewards.GeneralsReward(cfg.step_penalty, region, cfg.achievement_coef if region else 0.0,
+    reward_fn = rewards.GeneralsReward(cfg.step_penalty, style, cfg.achievement_coef if style else 0.0,
                                        shaping=cfg.shaping, gamma=cfg.gamma)
     # a long stage saves its state every evaluate.RESUME_EVERY iterations: a killed run goes on from there
     state, log_path = run.load_resume(), run.path(f"logs/{Path(name).stem}.csv")
-    history, optimizer_state, done_seconds = [], None, 0.0
+    history, optimizer_state, done_seconds, milestones = [], None, 0.0, []
     if state is not None:
         net.load_state_dict(state["net"])
         history, optimizer_state, done_seconds = state["history"], state["optimizer"], state["seconds"]
+        milestones = state.get("milestones", [])
         print(f"  {desc}: resuming at iteration {len(history)} of {iterations}")
+    if anneal_style:
+        reward_fn.coef = style_coef(cfg, len(history), iterations)
     started = time.perf_counter()
 
     def after_iteration(row: dict, net: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
+        if anneal_style:   # the bonus this iteration's rollout was paid; the next one's
+            row["achievement_coef"] = reward_fn.coef
+            reward_fn.coef = style_coef(cfg, len(history) + 1, iterations)
         history.append(row)
-        run.save_progress(log_path, history, net, optimizer, iterations, done_seconds + time.perf_counter() - started)
-        return False
-    ppo.train(env, net, ppo_cfg, learner_seats=seats, opponents=opponents, reward_fn=reward_fn,
-              reference=load(run, "bc.pt") if cfg.kl_coef else None, desc=desc, progress=cfg.progress,
-              start_iteration=len(history), optimizer_state=optimizer_state, on_iteration=after_iteration)
+        milestone = margin_against and len(history) % cfg.milestone_iterations == 0 and len(history) < iterations
+        if milestone:
+            score = milestone_score(run, net, name, margin_against)
+            milestones.append(dict(iteration=len(history), samples=row["samples"], score=score))
+            print(f"  {desc}: {score:.1%} against {Path(margin_against).stem} after {row['samples']:,} samples")
+        run.save_progress(log_path, history, net, optimizer, iterations, done_seconds + time.perf_counter() - started,
+                          extra=dict(milestones=milestones) if margin_against else None, now=bool(milestone))
+        return bool(milestone) and milestones[-1]["score"] >= cfg.csp_margin
+    stopped = milestones and milestones[-1]["iteration"] == len(history) and milestones[-1]["score"] >= cfg.csp_margin
+    if not stopped:   # (stopped: a run killed after its stopping milestone, whose state was saved there)
+        ppo.train(env, net, ppo_cfg, learner_seats=seats, opponents=opponents, reward_fn=reward_fn,
+                  reference=load(run, "bc.pt") if cfg.kl_coef else None, desc=desc, progress=cfg.progress,
+                  start_iteration=len(history), optimizer_state=optimizer_state, on_iteration=after_iteration)
+    margin = dict(milestones=milestones, stopped_early=len(history) < iterations) if margin_against else {}
     record = save_stage(run, name, net.cpu(), dict(
-        config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed, iterations=iterations,
-        achievement_region=region, seconds=done_seconds + time.perf_counter() - started,
-        samples=history[-1]["samples"], metrics=history[-1]))
+        config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed, iterations=len(history),
+        **({"achievement_region": style} if not anneal_style else {"achievement_style": style, "annealed": True}),
+        seconds=done_seconds + time.perf_counter() - started, samples=history[-1]["samples"], metrics=history[-1],
+        **margin))
     run.resume_path().unlink(missing_ok=True)
-    return record
+    return dict(record, **margin, **({"style": style} if anneal_style else {}))
 
 
 def load(run: Run, name: str) -> nn.Module:
@@ -301,8 +343,13 @@ def load(run: Run, name: str) -> nn.Module:
 
 def warm_start(run: Run) -> dict:
     """Algorithm 1, line 1 (first half): the FloBot imitator every later policy starts from."""
-    record = run.stage("bc", bc_key(run.cfg), [], lambda: build_bc(run), remote=True)
     cfg = run.cfg
+    if cfg.bc_from:
+        source = borrowed_bc(run)
+        record = run.stage("bc", dict(bc_from=ppo.file_digest(source / "bc.pt")), [], lambda: dict(
+            copy_file(str(source / "bc.pt"), run.path("bc.pt")), **borrowed_bc_facts(source)))
+    else:
+        record = run.stage("bc", bc_key(cfg), [], lambda: build_bc(run), remote=True)
     against = {name: run.evaluate(f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.seed + 1)
                for name, label in (("flobot", "FloBot"), ("random", "random mover"))}
     # how well it imitates on FloBot-vs-FloBot games of maps it never trained on (seed + 1000)
@@ -330,6 +377,25 @@ def warm_start(run: Run) -> dict:
                                                                     "moves")})
 
 
+def borrowed_bc(run: Run) -> Path:
+    """--bc-from, once it is known to hold a bc.pt made under this run's warm-start key."""
+    source = Path(run.cfg.bc_from)
+    manifest = source / "manifest.json"
+    if not (source / "bc.pt").is_file() or not manifest.is_file():
+        raise FileNotFoundError(f"--bc-from {source}: not a generals run directory with a bc.pt")
+    record = evaluate.read_json(manifest, "run manifest")["stages"].get("bc", {})
+    if record.get("key") != bc_key(run.cfg):
+        raise ValueError(f"--bc-from {source}: its bc.pt was made with other warm-start flags than this run's")
+    return source
+
+
+def borrowed_bc_facts(source: Path) -> dict:
+    """What the source run recorded of its warm start (accuracy, samples, time), kept in this run's record."""
+    record = evaluate.read_json(source / "manifest.json", "run manifest")["stages"]["bc"]
+    facts = {k: v for k, v in record.items() if k not in ("key", "inputs", "files", "precision", "compiled")}
+    return dict(facts, copied_from=str(source / "bc.pt"))
+
+
 def counter_self_play(run: Run) -> list[dict]:
     """Algorithm 1, lines 1-9: the achievement-seeded sub-policy csp_0, then each generation from
     the BC weights (re-initialised), trained only against the frozen previous generation."""
@@ -339,21 +405,28 @@ def counter_self_play(run: Run) -> list[dict]:
                   lambda: copy_file(cfg.seed_policy, run.path("csp_0.pt")))
     else:
         run.stage("csp_0", key, ["bc.pt"], lambda: train_generals_policy(
-            run, "csp_0.pt", "bc.pt", cfg.seed, "csp_0: self-play + top-half achievement", region="top"), remote=True)
+            run, "csp_0.pt", "bc.pt", cfg.seed, "csp_0: self-play + top-half achievement", style="top"), remote=True)
     chain, last = [], 1 if cfg.until == "csp_1" else cfg.n_subpolicies
+    styles = cfg.csp_styles.split(",") if cfg.csp_styles else []
     for i in range(1, last + 1):
-        previous = f"csp_{i - 1}.pt"
-        run.stage(f"csp_{i}", key, ["bc.pt", previous], lambda: train_generals_policy(
-            run, f"csp_{i}.pt", "bc.pt", cfg.seed + i, f"csp_{i} vs csp_{i - 1}",
-            opponent=frozen(load(run, previous), cfg)), remote=True)
+        against = f"csp_{i - 1}.pt" if cfg.csp_opponent == "previous" else "csp_0.pt"
+        style = styles[(i - 1) % len(styles)] if styles else None
+        run.stage(f"csp_{i}", key, ["bc.pt", against], lambda: train_generals_policy(
+            run, f"csp_{i}.pt", "bc.pt", cfg.seed + i,
+            f"csp_{i} vs {Path(against).stem}" + (f" + {style} style" if style else ""),
+            opponent=frozen(load(run, against), cfg), style=style, anneal_style=style is not None,
+            margin_against=against if cfg.csp_margin else None), remote=True)
         # where the generation started (the BC weights) against the same opponent on the same maps,
         # so the chain table shows what training gained beside what the restart gave away; and
         # against FloBot, which no generation trains against
+        name = Path(against).stem
         chain.append(dict(
-            generation=i, vs_predecessor=run.evaluate(f"csp_{i} vs csp_{i - 1}", f"csp_{i}.pt", previous,
+            generation=i, vs_predecessor=run.evaluate(f"csp_{i} vs {name}", f"csp_{i}.pt", against,
                                                       cfg.eval_games, cfg.seed + 1),
-            start_vs_predecessor=run.evaluate(f"bc vs csp_{i - 1}", "bc.pt", previous, cfg.eval_games, cfg.seed + 1),
-            vs_flobot=run.evaluate(f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.seed + 1)))
+            start_vs_predecessor=run.evaluate(f"bc vs {name}", "bc.pt", against, cfg.eval_games, cfg.seed + 1),
+            vs_flobot=run.evaluate(f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.seed + 1),
+            **({k: run.manifest["stages"][f"csp_{i}"].get(k) for k in ("samples", "milestones")}
+               if cfg.csp_margin else {}), **({"style": style} if style else {})))
     run.set_members(bc="bc.pt", sub_policies=[f"csp_{i}.pt" for i in range(last + 1)])
     return chain
 
@@ -395,7 +468,7 @@ def held_out_agents(run: Run) -> dict:
             return
         run.stage(f"heldout_{name}", evaluate.stage_key(cfg, "ppo"), ["bc.pt"], lambda: train_generals_policy(
             run, file, "bc.pt", cfg.seed + 100 + rewards.REGIONS.index(region),
-            f"{name}: self-play + achievement", region=region), remote=True)
+            f"{name}: self-play + achievement", style=region), remote=True)
 
     def land_shares(name: str) -> dict:
         file = "bc.pt" if name == "bc" else f"heldout_{name}.pt"

@@ -229,6 +229,24 @@ class GeneralsConfig(StageFlags):
                                 minimum=3, why="Table 3 uses sub-policies 1-3", keys=SELFPLAY_KEY)
     achievement_coef: float = option(0.1, "achievement bonus per tile gained in the rewarded area", "training",
                                      keys=PPO_KEY)
+    csp_opponent: str = option("previous", "whom CSP generation i trains against: previous (csp_{i-1}, the paper's "
+                                           "chain) or first (csp_0 alone; with a Self-Play checkpoint as csp_0, its "
+                                           "exploiters, as AlphaStar's main exploiters)", "training",
+                               choices=["previous", "first"], keys=PPO_KEY, before="previous")
+    csp_styles: str = option("", "achievement styles of the CSP generations, comma-separated, one per generation "
+                                 f"in turn ({', '.join(rewards.STYLES)}): each starts with its bonus at "
+                                 "--achievement-coef, annealed to 0 over its first third ('': the paper's reward "
+                                 "alone)", "training", keys=PPO_KEY, before="")
+    csp_margin: float = option(0.0, "stop a CSP generation once it scores at least this against its opponent at a "
+                                    "milestone (--iterations is then a cap; 0: every --iterations)", "training",
+                               minimum=0, maximum=1, keys=PPO_KEY, before=0.0)
+    milestone_iterations: int = option(488, "PPO iterations between two milestones of --csp-margin (488 x 32 games x "
+                                            "64 steps: 1M samples)", "training", minimum=1, keys=PPO_KEY, before=488)
+    milestone_games: int = option(200, "games of a --csp-margin milestone (seats alternated, maps of seed + 3)",
+                                  "training", minimum=2, keys=PPO_KEY, before=200)
+    bc_from: str = option("", "take bc.pt (and its record) from this run directory instead of imitating FloBot "
+                              "again, when its warm-start flags are this run's: ablations of the later stages share "
+                              "one clone ('': imitated here)", "training", before="")
     seed_policy: str = option("runs/generals_1m_value/csp_0.pt", "take csp_0 from this checkpoint instead of "
                                   "training it, so that every arm of an ablation of the later generations meets the "
                                   "same csp_0 (the default run's: the 1M run's csp_0; '': trained)", "training")
@@ -335,6 +353,11 @@ def validate(cfg) -> None:
                 raise ValueError(f"{flag(f.name)} must be {text} {limits[bound]}{why}, got {value}")
     if isinstance(cfg, GeneralsConfig) and cfg.probe_states < cfg.tsne_points:
         raise ValueError(f"--probe-states ({cfg.probe_states}) must be at least --tsne-points ({cfg.tsne_points})")
+    if isinstance(cfg, GeneralsConfig) and cfg.csp_styles:
+        unknown = [style for style in cfg.csp_styles.split(",") if style not in rewards.STYLES]
+        if unknown:
+            raise ValueError(f"--csp-styles takes a comma-separated list of {', '.join(rewards.STYLES)}; "
+                             f"got {', '.join(unknown)}")
     if isinstance(cfg, GeneralsConfig) and cfg.only:
         if any(s not in GENERALS_SECTIONS for s in cfg.only.split(",")):
             raise ValueError(f"--only takes a comma-separated list of {', '.join(GENERALS_SECTIONS)}; got {cfg.only!r}")
@@ -697,13 +720,14 @@ class Run:
         ppo.atomic_write(self.resume_path(), lambda f: torch.save({**state, **self.building}, f))
 
     def save_progress(self, log_path: Path, history: list[dict], net: torch.nn.Module,
-                      optimizer: torch.optim.Optimizer, iterations: int, seconds: float) -> None:
+                      optimizer: torch.optim.Optimizer, iterations: int, seconds: float,
+                      extra: dict | None = None, now: bool = False) -> None:
         """After each PPO iteration of the stage being built: its log (logs/*.csv), and every
-        RESUME_EVERY iterations but the last its resume state."""
+        RESUME_EVERY iterations but the last (or ``now``) its resume state, with ``extra``'s entries."""
         ppo.write_csv(log_path, history)
-        if len(history) % RESUME_EVERY == 0 and len(history) < iterations:
+        if (now or len(history) % RESUME_EVERY == 0) and len(history) < iterations:
             self.save_resume(dict(net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
-                                  seconds=seconds))
+                                  seconds=seconds, **(extra or {})))
 
     def set_members(self, **members) -> None:
         with self.locked():
@@ -1425,24 +1449,46 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
 def land_shares(spec: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
                 batch: int = 500, precision: str = "fp32") -> dict:
     """Where an agent expands: the share of its land in each half of the board (left, right, top,
-    bottom) over every tick of games it plays against itself (both seats)."""
+    bottom) over every tick of games it plays against itself (both seats); style_stats' land."""
+    return style_stats(spec, games, seed, max_ticks, device, batch, precision)["land"]
+
+
+def style_stats(spec: str, games: int, seed: int, max_ticks: int = 400, device: str = "cpu",
+                batch: int = 500, precision: str = "fp32") -> dict:
+    """How an agent plays, over games against itself (both seats; the maps of ``seed``):
+    land: the share of its land in each half of the board (left, right, top, bottom) over every tick;
+    cities: the cities a seat holds (its general excluded), mean over seats and ticks;
+    first_contact: the first tick on which the two players' lands touch (4-adjacent), mean over the
+    games where they did, and contact_share, the share of games where they did."""
     make = agent_factory(spec, device, seed, precision)
-    totals, land_ticks = dict.fromkeys(("left", "right", "top", "bottom"), 0.0), [0]
+    totals, counts = dict.fromkeys(("left", "right", "top", "bottom"), 0.0), dict(land=0, cities=0, seat_ticks=0)
+    contacts = []  # per batch: (n,) the tick of first contact, -1 while none
     torch.manual_seed(seed)
 
     def count(env, obs, info, actions, active):
         top = rewards.region_mask("top", env.height, env.width)
         halves = dict(left=rewards.region_mask("left", env.height, env.width),
                       right=rewards.region_mask("right", env.height, env.width), top=top, bottom=~top)
-        owned = env.owner[active] >= 0  # both seats are the agent: all owned land is its land
-        land_ticks[0] += owned.sum()
+        owner = env.owner[active]
+        owned = owner >= 0  # both seats are the agent: all owned land is its land
+        counts["land"] += owned.sum()
         for name, mask in halves.items():
             totals[name] += (owned & mask).sum()
+        counts["cities"] += (owned & (env.kind[active] == generals_env.CITY)).sum()
+        counts["seat_ticks"] += env.n_players * int(active.sum())
+        touching = (rewards.near(env.owner == 0) & (env.owner == 1)).any(axis=(1, 2))
+        first = contacts[-1]
+        first[active & touching & (first < 0)] = env.tick[active & touching & (first < 0)]
 
     for first in range(0, games, batch):
         n = min(batch, games - first)
+        contacts.append(np.full(n, -1, dtype=np.int64))
         play(maps(n, seed, first, max_ticks, memory=needs_memory(make.channels)), [make(n, 0), make(n, 1)], on_step=count)
-    return {name: float(total / land_ticks[0]) for name, total in totals.items()}
+    contact = np.concatenate(contacts)
+    met = contact[contact >= 0]
+    return dict(land={name: float(total / counts["land"]) for name, total in totals.items()},
+                cities=float(counts["cities"] / counts["seat_ticks"]),
+                first_contact=float(met.mean()) if len(met) else float("nan"), contact_share=float(len(met) / games))
 
 
 def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_ticks: int = 400) -> np.ndarray:

@@ -24,6 +24,7 @@ the held-out agents and FloBot on the same seeded maps (Table 4), with HASP's ch
 """
 from __future__ import annotations
 
+import argparse
 import copy
 import dataclasses
 import os
@@ -312,19 +313,28 @@ def hasp_policies(run: Run, subs: list[str]) -> tuple[list[str], list[str]]:
     return ours, papers
 
 
+def score_matrix(run: Run, members: list[str], games: int, seed: int) -> np.ndarray:
+    """(n, n): the score of row against column (win 1, draw 1/2) between ``members`` (checkpoint specs
+    of the run) over ``games`` games a pair on the maps of ``seed``, seats alternated; 1/2 on the
+    diagonal, by symmetry; score[j, i] = 1 - score[i, j]."""
+    n = len(members)
+    score = np.full((n, n), 0.5)
+    for i in range(n):
+        for j in range(i + 1, n):
+            result = run.evaluate(f"{Path(members[i]).stem} vs {Path(members[j]).stem}", members[i], members[j],
+                                  games, seed)
+            score[i, j], score[j, i] = result["score"], 1 - result["score"]
+    return score
+
+
 def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tuple[str, np.ndarray, list[float]]:
     """The LP route of section 3.3 on generals: the empirical payoff matrix between ``members``
     (the sub-policies, and for the variant the self-play seeds too; 2 * score - 1 of row against
     column on the evaluation maps: antisymmetric, zero-sum), its Nash mixture by solve_nash, saved as
     <stage>.pt: a MixturePolicy that draws one of them per game.
     -> (<stage>.pt, the payoff matrix, the mixture's weights in the order of ``members``)."""
-    cfg, n = run.cfg, len(members)
-    payoff = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1, n):
-            result = run.evaluate(f"{members[i].removesuffix('.pt')} vs {members[j].removesuffix('.pt')}", members[i],
-                                  members[j], cfg.nash_games, cfg.seed + 1)
-            payoff[i, j], payoff[j, i] = 2 * result["score"] - 1, 1 - 2 * result["score"]
+    cfg = run.cfg
+    payoff = 2 * score_matrix(run, members, cfg.nash_games, cfg.seed + 1) - 1
     mixture, value = solve_nash(payoff)
     name = f"{stage}.pt"
 
@@ -337,6 +347,65 @@ def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tupl
     print(f"  Nash mixture over {', '.join(f.removesuffix('.pt') for f in members)}: "
           + " ".join(f"{w:.2f}" for w in record["mixture"]) + f" (game value {record['game_value']:+.3f})")
     return name, payoff, record["mixture"]
+
+
+# =========================================================================== the pool's diversity
+#
+# Whether a selector over a pool can gain anything: a pool whose members counter each other has no
+# dominant member, a Nash mixture over several of them, and a best response to each opponent that
+# beats the best single member. The thresholds a pool must meet before HASP is trained over it:
+POOL_CRITERIA = dict(nash_weight=0.2, nash_members=2, gain_points=5.0, cycle_score=0.55)
+NASH_SUPPORT = 0.01   # the Nash weight below which a member is out of the support (LP round-off, noise)
+
+
+def pool_diversity(score: np.ndarray, names: list[str]) -> dict:
+    """The diversity of a pool from its score matrix (n, n) (row against column, 1/2 on the diagonal):
+    dominant: the members scoring >= 1/2 against every other;
+    nash: the Nash mixture of the zero-sum game A = 2 score - 1 (solve_nash), and its support;
+    effective_diversity: p^T [A]+ p with p the Nash mixture (Balduzzi et al. 2019): 0 when one member dominates;
+    gain: what a selector told its opponent wins over the best single member, in score points, in the
+    worst case over the pool's members as opponents (min_j max_i score_ij - max_i min_j score_ij: 0 when a
+    member dominates) and on average over them (mean_j max_i score_ij - max_i mean_j score_ij);
+    cycles: the 3-cycles a > b > c > a whose every edge scores >= POOL_CRITERIA's cycle_score;
+    criteria: which of POOL_CRITERIA the pool meets."""
+    score = np.asarray(score, dtype=np.float64)
+    n = len(names)
+    if score.shape != (n, n) or not np.allclose(score + score.T, 1.0):
+        raise ValueError(f"a pool's score matrix must be ({n}, {n}) with score + score.T = 1, got shape {score.shape}")
+    payoff = 2 * score - 1
+    nash, _ = solve_nash(payoff)
+    others = ~np.eye(n, dtype=bool)
+    dominant = [names[i] for i in range(n) if (score[i][others[i]] >= 0.5).all()]
+    worst_best = int(np.argmax(score.min(axis=1)))
+    mean_best = int(np.argmax(score.mean(axis=1)))
+    edge = score >= POOL_CRITERIA["cycle_score"]
+    cycles = [[names[a], names[b], names[c]] for a in range(n) for b in range(n) for c in range(n)
+              if a < b and a < c and b != c and edge[a, b] and edge[b, c] and edge[c, a]]
+    out = dict(members=list(names), score=score.tolist(), dominant=dominant, nash=nash.tolist(),
+               nash_support=[names[i] for i in range(n) if nash[i] >= NASH_SUPPORT],
+               effective_diversity=float(nash @ np.clip(payoff, 0, None) @ nash),
+               best_single=names[worst_best], gain=float(100 * (score.max(axis=0).min() - score[worst_best].min())),
+               best_single_mean=names[mean_best],
+               gain_mean=float(100 * (score.max(axis=0).mean() - score[mean_best].mean())), cycles=cycles)
+    out["criteria"] = dict(
+        no_dominant=not dominant,
+        nash_spread=int((nash >= POOL_CRITERIA["nash_weight"]).sum()) >= POOL_CRITERIA["nash_members"],
+        gain=out["gain"] >= POOL_CRITERIA["gain_points"], cycle=bool(cycles))
+    return out
+
+
+def pool_report(pool: dict) -> str:
+    """A pool's diversity (pool_diversity) in a few lines."""
+    names, criteria = pool["members"], pool["criteria"]
+    lines = [f"  {name}: " + " ".join(f"{100 * s:5.1f}" if i != j else "    -" for j, s in enumerate(row))
+             + f"   Nash {w:.2f}" for i, (name, row, w) in enumerate(zip(names, pool["score"], pool["nash"]))]
+    lines += [f"  dominant: {', '.join(pool['dominant']) or 'none'}; Nash support {', '.join(pool['nash_support'])}; "
+              f"effective diversity {pool['effective_diversity']:.3f}",
+              f"  best-response gain {pool['gain']:.1f} points over {pool['best_single']} (worst case), "
+              f"{pool['gain_mean']:.1f} over {pool['best_single_mean']} (mean); 3-cycles >= "
+              f"{POOL_CRITERIA['cycle_score']:.0%}: {len(pool['cycles'])}",
+              "  criteria: " + ", ".join(f"{k} {'met' if v else 'not met'}" for k, v in criteria.items())]
+    return "\n".join(lines)
 
 
 def best_per_opponent(evaluations: dict, agents: list[str], opponents: list[str]) -> dict:
@@ -429,6 +498,76 @@ def run_generals(run: Run) -> None:
           f"{flo['games']} games; paper: 77%)")
     print(f"GIF game (seed {run.cfg.seed}): HASP {gif['outcome']}")
     print(run.report("hasp_vs_flobot.gif", "results.json", "evaluations.json", "manifest.json"))
+
+
+def pool_member(run: Run, checkpoint: str) -> str:
+    """A checkpoint named on the command line (a path, or a name in the run directory) as a spec of
+    the run: its path relative to the run directory, so that the records name no folder of this machine."""
+    if Path(checkpoint).is_file():
+        return os.path.relpath(checkpoint, run.dir)
+    if run.path(checkpoint).is_file():
+        return checkpoint
+    raise FileNotFoundError(f"no checkpoint {checkpoint} (nor {run.path(checkpoint)})")
+
+
+def member_style(run: Run, member: str, games: int) -> dict:
+    """evaluate.style_stats of a pool member (a spec of the run: kept as a stage record, so a rerun
+    plays nothing) on the evaluation maps."""
+    cfg = run.cfg
+
+    def measure() -> dict:
+        return evaluate.style_stats(str(run.path(member)), games, cfg.seed + 1, cfg.max_ticks, cfg.device,
+                                    precision=cfg.precision)
+    key = dict(games=games, seed=cfg.seed + 1, max_ticks=cfg.max_ticks)
+    return run.stage(f"style {Path(member).stem}", key, [member], lambda: dict(files=[], style=measure()),
+                     at_least="games")["style"]
+
+
+def pool_main(argv: list[str]) -> int:
+    """python hasp.py pool: the diversity of a pool (pool_diversity) before any high-level policy is
+    trained over it, kept in the run's results.json (section pool) for plots.py's tables.md."""
+    parser = argparse.ArgumentParser(prog="hasp.py pool", description=(
+        "The diversity of a pool of generals checkpoints (by default the run's sub-policies): their score "
+        "matrix on the run's evaluation maps, dominant members, the Nash mixture, the effective diversity, "
+        "the best-response gain and the 3-cycles, against the criteria a pool must meet before HASP is "
+        "trained over it; with --style-games, how each member plays (land by half, cities, first contact) "
+        "beside the run's FloBot clone. Kept in results.json; python plots.py puts it in tables.md."))
+    parser.add_argument("checkpoints", nargs="*", help="the members (paths, or names in the run directory); "
+                                                       "default: the run's sub-policies")
+    parser.add_argument("--run-dir", default="runs/generals", help="the generals run whose maps, settings and "
+                                                                   "evaluation cache are used (default %(default)s)")
+    parser.add_argument("--name", help="the pool's name in results.json (default: sub_policies, or the members' "
+                                       "names joined by commas)")
+    parser.add_argument("--games", type=int, help="games per pair, seats alternated (default: the run's "
+                                                  "--nash-games)")
+    parser.add_argument("--style-games", type=int, default=100, help="self-play games of each member for its "
+                                                                     "style statistics (0: none; default %(default)s)")
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads (default %(default)s)")
+    args = parser.parse_args(argv)
+    for name, least in dict(games=2, style_games=0, threads=1).items():
+        if getattr(args, name) is not None and getattr(args, name) < least:
+            parser.error(f"--{name.replace('_', '-')} must be at least {least}, got {getattr(args, name)}")
+
+    def body() -> None:
+        run = Run.open(evaluate.GeneralsConfig, "generals", dict(run_dir=args.run_dir, threads=args.threads),
+                       existing=True)
+        members = ([pool_member(run, c) for c in args.checkpoints] if args.checkpoints
+                   else run.members("sub_policies", "python csp.py --game generals"))
+        if len(members) < 2 or len(set(members)) < len(members):
+            raise ValueError(f"a pool needs at least two different members, got {', '.join(members) or 'none'}")
+        name = args.name or ("sub_policies" if not args.checkpoints else ",".join(Path(m).stem for m in members))
+        games = args.games or run.cfg.nash_games
+        score = score_matrix(run, members, games, run.cfg.seed + 1)
+        pool = dict(members=[Path(m).stem for m in members], files=members, games=games, seed=run.cfg.seed + 1,
+                    score=score.tolist())
+        if args.style_games:
+            clone = ["bc.pt"] if run.path("bc.pt").is_file() else []
+            pool["style"] = {Path(m).stem: member_style(run, m, args.style_games) for m in [*clone, *members]}
+        print(f"pool {name} ({games} games a pair, the maps of seed {run.cfg.seed + 1}):")
+        print(pool_report(pool_diversity(score, pool["members"])))
+        run.write_results("pool", {name: pool}, merge=True)
+        print(run.report("results.json", "evaluations.json", "manifest.json"))
+    return evaluate.guarded(body, "the games played so far are kept in evaluations.json; rerun to go on")
 
 
 # =========================================================================== the HASP benchmark
@@ -633,6 +772,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["sweep"]:
         return evaluate.benchmark_sweep(HASPBenchConfig, argv[1:], "Arms of the HASP benchmark on several seeds.",
                                         bench_summary, bench_inputs)
+    if argv[:1] == ["pool"]:
+        return pool_main(argv[1:])
     if argv[:1] == ["bench"]:
         return evaluate.benchmark_main(HASPBenchConfig, argv[1:], "The HASP benchmark: the high-level policy "
                                        "trained over a run's frozen sub-policies, scored at tick milestones against "
@@ -641,7 +782,8 @@ def main(argv: list[str] | None = None) -> int:
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",
                                help_groups=("run", "game", "hasp", "evaluation", "figures"), existing=True,
-                               subcommands={"bench --help": "the HASP benchmark: the high-level policy over a run's frozen sub-policies",
+                               subcommands={"pool --help": "the diversity of a pool of checkpoints, before HASP is trained over it",
+                                            "bench --help": "the HASP benchmark: the high-level policy over a run's frozen sub-policies",
                                             "sweep --help": "the HASP benchmark's arms x seeds, with --ray side by side"})
 
 

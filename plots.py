@@ -234,22 +234,76 @@ def warm_start_tables(bc: dict) -> list[str]:
             + ". Score = (wins + draws/2) / games.", against]
 
 
+def chain_tables(chain: list[dict]) -> list[str]:
+    """The CSP chain: each generation against the one it was trained against (with --csp-styles its
+    style, with --csp-margin the samples it used)."""
+    rows = [["score % vs its opponent (95% CI)"] + [score(g["vs_predecessor"]) for g in chain],
+            ["W / D / L"] + [wdl(g["vs_predecessor"]) for g in chain],
+            ["its start (BC) vs the same opponent"] + [score(g["start_vs_predecessor"]) for g in chain]]
+    if all("vs_flobot" in g for g in chain):
+        rows.append(["score % vs FloBot (never trained against)"] + [score(g["vs_flobot"]) for g in chain])
+    if any("style" in g for g in chain):
+        rows.append(["style (annealed bonus)"] + [g.get("style", "-") for g in chain])
+    if any("milestones" in g for g in chain):
+        rows.append(["PPO samples used"] + [f"{g['samples']:,}" for g in chain])
+        rows.append(["milestone scores %"] + [" ".join(f"{100 * m['score']:.0f}" for m in g["milestones"]) or "-"
+                                             for g in chain])
+    return ["### Counter Self-Play: each generation against the one it was trained against",
+            f"{chain[0]['vs_predecessor']['games']} games per generation, seats alternated.",
+            markdown_table(["generation"] + [f"csp_{g['generation']}" for g in chain], rows)]
+
+
 def phase1_tables(csp: dict) -> list[str]:
     """The CSP chain and the held-out agents' land."""
-    chain = csp["chain"]
-    chain_table = markdown_table(["generation"] + [f"csp_{g['generation']}" for g in chain], [
-        ["score % vs its predecessor (95% CI)"] + [score(g["vs_predecessor"]) for g in chain],
-        ["W / D / L"] + [wdl(g["vs_predecessor"]) for g in chain],
-        ["its start (BC) vs the same opponent"] + [score(g["start_vs_predecessor"]) for g in chain]]
-        + ([["score % vs FloBot (never trained against)"] + [score(g["vs_flobot"]) for g in chain]]
-           if all("vs_flobot" in g for g in chain) else []))
     land = markdown_table(["agent", "left", "right", "top", "bottom"], [
         [name] + [f"{100 * shares[half]:.1f}%" for half in ("left", "right", "top", "bottom")]
         for name, shares in csp["heldout_land"].items()])
-    return ["### Counter Self-Play: each generation against the one it was trained against",
-            f"{chain[0]['vs_predecessor']['games']} games per generation, seats alternated.", chain_table,
+    return [*chain_tables(csp["chain"]),
             "### Held-out agents: share of their land in each half of the board",
             "Over every tick of self-play games (the agent in both seats).", land]
+
+
+def diversity_table(diversity: dict) -> str:
+    """hasp.pool_diversity's measures beside the criteria a pool must meet before HASP is trained over it."""
+    c, met = hasp.POOL_CRITERIA, diversity["criteria"]
+    nash = ", ".join(f"{n} {w:.2f}" for n, w in zip(diversity["members"], diversity["nash"]) if w >= hasp.NASH_SUPPORT)
+    yes = lambda ok: "met" if ok else "not met"  # noqa: E731
+    return markdown_table(["measure", "value", "criterion", ""], [
+        ["dominant members (>= 50% against every other)", ", ".join(diversity["dominant"]) or "none", "none",
+         yes(met["no_dominant"])],
+        ["Nash mixture", nash, f"weight >= {c['nash_weight']} on >= {c['nash_members']} members",
+         yes(met["nash_spread"])],
+        ["effective diversity p^T [A]+ p", f"{diversity['effective_diversity']:.3f}", "> 0", ""],
+        ["best-response gain, worst case (points)", f"{diversity['gain']:.1f} over {diversity['best_single']}",
+         f">= {c['gain_points']:.0f}", yes(met["gain"])],
+        ["best-response gain, mean over opponents (points)",
+         f"{diversity['gain_mean']:.1f} over {diversity['best_single_mean']}", "", ""],
+        [f"3-cycles with every edge >= {100 * c['cycle_score']:.0f}%",
+         "; ".join(" > ".join([*cycle, cycle[0]]) for cycle in diversity["cycles"]) or "none", "at least one",
+         yes(met["cycle"])]])
+
+
+def style_table(style: dict) -> str:
+    """evaluate.style_stats of each agent, in self-play."""
+    return markdown_table(["agent", "left", "right", "top", "bottom", "cities held", "first contact tick",
+                           "games with contact"], [
+        [name] + [f"{100 * s['land'][half]:.1f}%" for half in ("left", "right", "top", "bottom")]
+        + [f"{s['cities']:.2f}", f"{s['first_contact']:.0f}" if s["contact_share"] else "-", f"{100 * s['contact_share']:.0f}%"]
+        for name, s in style.items()])
+
+
+def pool_tables(name: str, pool: dict) -> list[str]:
+    """A pool measured by hasp.py pool: its score matrix, its diversity and, if measured, its members' styles."""
+    score = np.asarray(pool["score"])
+    out = [f"### Pool `{name}`: its members against each other",
+           f"{pool['games']} games per pair on the maps of seed {pool['seed']}, seats alternated "
+           f"(`python hasp.py pool`).", *payoff_table((2 * score - 1).tolist(), pool["members"])[2:],
+           diversity_table(hasp.pool_diversity(score, pool["members"]))]
+    if "style" in pool:
+        out += ["How each plays, in self-play games on the evaluation maps (the agent in both seats): the share "
+                "of its land in each half, the cities a seat holds (mean over ticks), the first tick the two "
+                "lands touch (mean over the games where they do).", style_table(pool["style"])]
+    return out
 
 
 def phase2_tables(csp: dict, hasp: dict) -> list[str]:
@@ -307,8 +361,15 @@ def reference_tables(hasp: dict, opponents: list[str]) -> list[str]:
             "the Nash mixture of the sub-policies' empirical payoff matrix (the paper's LP route), one sub-policy "
             "drawn per game: " + " ".join(f"{p:.2f}" for p in nash) + " of the ticks against "
             f"`{opponents[0]}`." + nash_selfplay_note(hasp), markdown_table(["reward (win rate)"] + opponents + ["min"], rows),
-            *(payoff_table(hasp["sub_policy_payoff"], list(refs)[:len(hasp["sub_policy_payoff"])])
+            *(sub_policy_pool(hasp["sub_policy_payoff"], list(refs)[:len(hasp["sub_policy_payoff"])])
               if "sub_policy_payoff" in hasp else [])]
+
+
+def sub_policy_pool(payoff: list[list[float]], names: list[str]) -> list[str]:
+    """The sub-policies' payoff matrix and their diversity as a pool (hasp.pool_diversity)."""
+    diversity = hasp.pool_diversity((np.asarray(payoff) + 1) / 2, names)
+    return [*payoff_table(payoff, names), "The sub-policies as a pool, against the criteria a pool must meet "
+            "before HASP is trained over it:", diversity_table(diversity)]
 
 
 def nash_selfplay_note(hasp: dict) -> str:
@@ -451,11 +512,15 @@ def run_generals(run: Run) -> None:
     results = run.results()
     if "csp" not in results:
         raise FileNotFoundError(f"{run.path('results.json')} has no csp results; run python csp.py --game generals first")
-    if list(results["csp"]) == ["bc"]:  # a warm-start run (csp.py --until bc): its table only
-        text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + curve_and_times(results, run.manifest)) + "\n"
+    pools = [t for name, pool in results.get("pool", {}).items() for t in pool_tables(name, pool)]
+    if list(results["csp"]) == ["bc"] or ("hasp" not in results and pools):
+        # a warm-start run (csp.py --until bc), or a pool pilot (csp.py --only csp, then hasp.py pool): its tables only
+        chain = chain_tables(results["csp"]["chain"]) if "chain" in results["csp"] else []
+        text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + chain + pools
+                           + curve_and_times(results, run.manifest)) + "\n"
         ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
         print(text)
-        print(f"{run.report('tables.md')} (a warm-start run: no figures)")
+        print(f"{run.report('tables.md')} (a run without HASP: no figures)")
         return
     missing = {section: key for section, key in evaluate.GENERALS_SECTIONS.items()
                if key is not None and key not in results["csp"]}
@@ -465,7 +530,7 @@ def run_generals(run: Run) -> None:
     if "hasp" not in results:
         raise FileNotFoundError(f"{run.path('results.json')} has no hasp results; run python hasp.py --game generals first")
     text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + phase1_tables(results["csp"])
-                       + phase2_tables(results["csp"], results["hasp"]) + curve_and_times(results, run.manifest)) + "\n"
+                       + phase2_tables(results["csp"], results["hasp"]) + pools + curve_and_times(results, run.manifest)) + "\n"
     ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
     data = np.load(run.path("tsne_inputs.npz"))
     points, names = data["points"].astype(np.float32), [str(n) for n in data["labels"]]

@@ -61,14 +61,15 @@ def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
     monkeypatch.chdir(ROOT)
     run = evaluate.Run.open(evaluate.GeneralsConfig, "generals", {"run_dir": str(run_dir.relative_to(ROOT))},
                             existing=True)
-    checked = 0
+    checked, borrowed = 0, 0
     for stage, record in run.manifest["stages"].items():
         expected = expected_key(run.cfg, stage)
-        copied = {"seed_policy", "heldout_from"} & set(record["key"])  # csp_0, the held-out agents: another run's
+        copied = {"seed_policy", "heldout_from", "bc_from"} & set(record["key"])  # csp_0, the held-out agents, bc: another run's
+        borrowed += bool(copied)
         if expected is not None and not copied:
             assert record["key"] == expected, stage
             checked += 1
-    assert checked
+    assert checked or borrowed   # a pilot whose first trained stage is still unfinished holds only borrowed ones
 
 
 def test_the_default_generals_run_is_what_the_defaults_make(monkeypatch):

@@ -29,8 +29,46 @@ def test_region_masks():
     assert rewards.region_mask("left", 4, 4)[:, :2].all() and not rewards.region_mask("left", 4, 4)[:, 2:].any()
     assert rewards.region_mask("right", 4, 5)[:, 3:].all() and rewards.region_mask("right", 4, 5).sum() == 8
     assert rewards.region_mask("all", 3, 3).all()
+    assert rewards.region_mask("bottom", 5, 2)[3:].all() and rewards.region_mask("bottom", 5, 2).sum() == 4
     with pytest.raises(ValueError, match="region"):
-        rewards.region_mask("bottom", 4, 4)
+        rewards.region_mask("middle", 4, 4)
+
+
+def test_achievement_styles_on_a_hand_built_board():
+    env = ge.GeneralsEnv(1, height=4, width=4, seed=0)
+    # seat 0 holds the top row and (1, 0); seat 1 holds (1, 1), (3, 3) and the city at (1, 3)
+    kind, owner, army = two_player_board([[0, 0, 0, 0], [0, 1, -1, 1], [-1, -1, -1, -1], [-1, -1, -1, 1]])
+    kind[0, 0], kind[3, 3], kind[1, 3], kind[2, 2] = GENERAL, GENERAL, ge.CITY, ge.CITY   # (2, 2) is neutral
+    army[0, 0], army[0, 1], army[1, 0], army[0, 2] = 30, 7, 3, 50
+    env.set_state(kind[None], owner[None], army[None], np.array([5]))
+    stat = lambda style: rewards.achievement(env, style)[0].tolist()  # noqa: E731
+    assert stat("top") == [5, 2] and stat("bottom") == [0, 1] and stat("all") == [5, 3]
+    # 0's tiles next to 1's land: (0, 1), (1, 0), (0, 3); 1's next to 0's: (1, 1), (1, 3). No general is touched.
+    assert stat("rush") == [3, 2]
+    assert stat("cities") == [0, rewards.CITY_TILES]
+    # army on the general's tile and its 4-neighbours that one owns: 30 + 7 + 3 for 0; 1 for 1
+    assert stat("defence") == [40 / rewards.ARMY_PER_TILE, 2 / rewards.ARMY_PER_TILE]
+    owner[2, 3] = 0      # seat 0 reaches the tile above seat 1's general: found and under attack
+    env.set_state(kind[None], owner[None], army[None], np.array([6]))
+    assert stat("rush") == [4 + rewards.FOUND_GENERAL_TILES, 3]
+    with pytest.raises(ValueError, match="style"):
+        rewards.achievement(env, "turtle")
+    with pytest.raises(ValueError, match="style"):
+        rewards.GeneralsReward(0.005, style="turtle")
+
+
+def test_an_annealed_style_bonus_pays_coef_per_unit_gained():
+    env = ge.GeneralsEnv(1, height=4, width=4, seed=0)
+    kind, owner, army = two_player_board([[0, -1, -1, -1], [-1, -1, -1, -1], [-1, -1, -1, -1], [-1, -1, -1, 1]])
+    kind[0, 0], kind[3, 3], kind[0, 1] = GENERAL, GENERAL, ge.CITY
+    owner[0, 1], army[0, 0], army[0, 1] = -1, 20, 2
+    env.set_state(kind[None], owner[None], army[None], np.array([1]))
+    reward = rewards.GeneralsReward(0.0, style="cities", coef=0.1)
+    no_end = np.zeros(1, bool)
+    reward(env, np.zeros((1, 2), np.float32), no_end, no_end, {})
+    reward.coef = 0.05                                          # what csp.py's anneal does between steps
+    env.step(np.array([[ge.encode_action(0, 0, ge.RIGHT, False, 4), env.pass_action]]))  # takes the city
+    assert np.allclose(reward(env, np.zeros((1, 2), np.float32), no_end, no_end, {}), [[0.05 * rewards.CITY_TILES, 0]])
 
 
 def test_reward_is_the_papers_plus_the_achievement_change():
@@ -39,7 +77,7 @@ def test_reward_is_the_papers_plus_the_achievement_change():
     kind[0, 0], kind[3, 3] = GENERAL, GENERAL
     army[0, 0], army[3, 3] = 9, 1
     env.set_state(kind[None], owner[None], army[None], np.array([1]))
-    shaping = rewards.GeneralsReward(0.005, region="top", coef=0.1)
+    shaping = rewards.GeneralsReward(0.005, style="top", coef=0.1)
     no_end = np.zeros(1, bool)
     first = shaping(env, np.zeros((1, 2), np.float32), no_end, no_end, {})
     assert np.allclose(first, -0.005)                       # no previous count yet: penalty only
