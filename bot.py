@@ -39,7 +39,8 @@ import numpy as np
 
 import evaluate
 import generals_env
-import ppo
+import nets
+import pipeline
 import replays
 
 DEFAULT_SERVER = "https://botws.generals.io"
@@ -563,7 +564,7 @@ class LocalServer:
                         seed=self.seed, start_seconds=60.0)
         try:
             client = await asyncio.get_running_loop().run_in_executor(None, BotClient, cfg, self.log)
-        except (FileNotFoundError, ppo.CheckpointError, ValueError) as error:
+        except (FileNotFoundError, nets.CheckpointError, ValueError) as error:
             await self.sio.emit("gio_error", f"agent {spec}: {error}", to=sid)
             return
 
@@ -863,7 +864,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "online":
-            ppo.check_device(args.device)
+            nets.check_device(args.device)
             cfg = BotConfig(args.agent, server=args.server, user_id=args.user_id, game_id=args.game_id,
                             queue=args.queue, username=args.username, games=args.games,
                             max_game_seconds=args.max_game_seconds, connect_attempts=args.connect_attempts,
@@ -881,7 +882,7 @@ def main(argv: list[str] | None = None) -> int:
                 generals_env.make_map_spec(args.preset, None, None, np.random.default_rng(0))
             except ValueError as e:
                 raise ValueError(f"--preset {args.preset}: {e}") from None
-            evaluate.stop_on_sigterm()
+            pipeline.stop_on_sigterm()
             log = lambda line: print(line, flush=True)  # noqa: E731
             try:
                 with LocalServer(args.host, args.port, args.tick_seconds, args.max_ticks, args.seed, args.preset,
@@ -894,9 +895,9 @@ def main(argv: list[str] | None = None) -> int:
                 log("server stopped")
                 return 0
         else:
-            ppo.check_device(args.device)
+            nets.check_device(args.device)
             play_terminal(args.agent, args.seat, args.seed, args.max_ticks, device=args.device)
-    except (FileNotFoundError, ppo.CheckpointError, ValueError, ProtocolError, ConnectionError, TimeoutError) as e:
+    except (FileNotFoundError, nets.CheckpointError, ValueError, ProtocolError, ConnectionError, TimeoutError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -99,8 +99,8 @@ def unpack(shipped: dict, folder: Path | None = None) -> Path:
     for name, content in data.items():
         path = folder / name
         if not (path.is_file() and path.read_bytes() == content):
-            import ppo
-            ppo.atomic_write(path, lambda f: f.write(content))
+            import nets
+            nets.atomic_write(path, lambda f: f.write(content))
     return folder
 
 

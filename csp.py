@@ -19,7 +19,7 @@ self-play baseline (``selfplay_<seed>.pt``, one checkpoint per round); and the i
 sub-policies' t-SNE (``tsne_inputs.npz``).
 
 Every stage is recorded in the run's ``manifest.json`` and skipped while it is up to date (see
-``evaluate.Run``); evaluations go to ``evaluations.json`` and the derived tables to
+``pipeline.Run``); evaluations go to ``evaluations.json`` and the derived tables to
 ``results.json``.
 """
 from __future__ import annotations
@@ -37,10 +37,12 @@ import torch.nn as nn
 import evaluate
 import flobot
 import generals_env
+import nets
+import pipeline
 import ppo
 import rewards
 import rps_env
-from evaluate import GeneralsConfig, RPSConfig, Run
+from pipeline import GeneralsConfig, RPSConfig, Run
 
 # =========================================================================== iterated RPS
 
@@ -49,12 +51,12 @@ def train_rps_policy(cfg: RPSConfig, seed: int, opponent: nn.Module | None, log_
                      desc: str) -> tuple[nn.Module, dict]:
     """A freshly initialised network trained by PPO against the frozen ``opponent`` (None: self-play)."""
     torch.manual_seed(seed)
-    net = (ppo.SymmetricPolicy(cfg.hidden) if cfg.network == "symmetric"
-           else ppo.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, cfg.hidden))
+    net = (nets.SymmetricPolicy(cfg.hidden) if cfg.network == "symmetric"
+           else nets.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, cfg.hidden))
     ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.iterations, n_steps=cfg.n_steps,
                             lr=cfg.lr, ent_coef=cfg.ent_coef)
     seats, opponents = ((0, 1), []) if opponent is None else (
-        (0,), [ppo.PolicyAgent(opponent, cfg.n_envs, 1, cfg.device)])
+        (0,), [nets.PolicyAgent(opponent, cfg.n_envs, 1, cfg.device)])
     started = time.perf_counter()
     history = ppo.train(rps_env.RPSEnv(cfg.n_envs), net, ppo_cfg, learner_seats=seats, opponents=opponents,
                         log_path=log_path, desc=desc, progress=cfg.progress)
@@ -66,23 +68,23 @@ def train_rps_policy(cfg: RPSConfig, seed: int, opponent: nn.Module | None, log_
 
 def save_stage(run: Run, name: str, net: nn.Module, metadata: dict) -> dict:
     """Save a stage's checkpoint; the facts its manifest record keeps."""
-    ppo.save_checkpoint(run.path(name), net, metadata)
+    nets.save_checkpoint(run.path(name), net, metadata)
     return dict(files=[name], seconds=metadata.get("seconds", 0.0), samples=metadata.get("samples", 0))
 
 
 def run_rps(run: Run) -> None:
-    cfg, key = run.cfg, evaluate.stage_key(run.cfg, "policy")
-    repeat = ppo.TablePolicy.of(rps_env.scripted_table("repeat"))
+    cfg, key = run.cfg, pipeline.stage_key(run.cfg, "policy")
+    repeat = nets.TablePolicy.of(rps_env.scripted_table("repeat"))
     wins, exploitability = [], []  # said once per group, after it: a rerun of the whole run stays a few lines
     with run.group("sub-policies (csp_0: the scripted repeat)"):
         run.stage("csp_0", {}, [], lambda: save_stage(run, "csp_0.pt", repeat, dict(config=dataclasses.asdict(cfg),
                                                                                       scripted="repeat")))
         for i in range(1, cfg.n_subpolicies):
-            against = ppo.load_checkpoint(run.path(f"csp_{i - 1}.pt"))[0]
+            against = nets.load_checkpoint(run.path(f"csp_{i - 1}.pt"))[0]
             run.stage(f"csp_{i}", key, [f"csp_{i - 1}.pt"], lambda: save_stage(run, f"csp_{i}.pt", *train_rps_policy(
                 cfg, cfg.seed + i, against, run.path(f"logs/csp_{i}.csv"), f"csp_{i} vs csp_{i - 1}")))
-            net = ppo.load_checkpoint(run.path(f"csp_{i}.pt"))[0]
-            wins.append(rps_env.win_rate(ppo.network_table(net), ppo.network_table(against)))
+            net = nets.load_checkpoint(run.path(f"csp_{i}.pt"))[0]
+            wins.append(rps_env.win_rate(nets.network_table(net), nets.network_table(against)))
     print(f"  csp_1 .. csp_{cfg.n_subpolicies - 1}: win rate against the previous one (exact) "
           + " ".join(f"{w:.1%}" for w in wins))
     with run.group("self-play seeds"):
@@ -90,8 +92,8 @@ def run_rps(run: Run) -> None:
             seed = cfg.seed + k
             run.stage(f"selfplay_{seed}", key, [], lambda: save_stage(run, f"selfplay_{seed}.pt", *train_rps_policy(
                 cfg, seed, None, run.path(f"logs/selfplay_{seed}.csv"), f"self-play seed {seed}")))
-            net = ppo.load_checkpoint(run.path(f"selfplay_{seed}.pt"))[0]
-            exploitability.append(rps_env.exploitability(ppo.network_table(net)))
+            net = nets.load_checkpoint(run.path(f"selfplay_{seed}.pt"))[0]
+            exploitability.append(rps_env.exploitability(nets.network_table(net)))
     if exploitability:
         print("  self-play seeds: exploitability (exact) " + " ".join(f"{e:.3f}" for e in exploitability))
     run.set_members(sub_policies=[f"csp_{i}.pt" for i in range(cfg.n_subpolicies)],
@@ -202,7 +204,7 @@ def value_targets(data: dict, cfg: GeneralsConfig) -> torch.Tensor:
 
 def bc_key(cfg: GeneralsConfig) -> dict:
     """The warm start's stage key; the value targets depend on --shaping only when the value head is fitted."""
-    return evaluate.stage_key(cfg, "bc", **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
+    return pipeline.stage_key(cfg, "bc", **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
 
 
 def build_bc(run: Run) -> dict:
@@ -214,7 +216,7 @@ def build_bc(run: Run) -> dict:
     expert_samples = len(data["actions"])
     pass_share = float((data["actions"] == generals_env.pass_action(*data["obs"].shape[2:])).float().mean())
     torch.manual_seed(cfg.seed)
-    net = ppo.ConvPolicy(data["obs"].shape[1], channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head,
+    net = nets.ConvPolicy(data["obs"].shape[1], channels=cfg.channels, n_shared=cfg.n_shared, n_head=cfg.n_head,
                          trunk=cfg.trunk, core=cfg.core)
 
     def fit(epochs: int, desc: str) -> dict:
@@ -244,13 +246,13 @@ def build_bc(run: Run) -> dict:
 def frozen(net: nn.Module, cfg: GeneralsConfig):
     """(n_envs, seats) -> a PolicyAgent on a frozen copy of ``net``."""
     copied = copy.deepcopy(net)
-    return lambda n, seats: ppo.PolicyAgent(copied, n, seats, cfg.device, precision=cfg.precision)
+    return lambda n, seats: nets.PolicyAgent(copied, n, seats, cfg.device, precision=cfg.precision)
 
 
 def pool(members: list[nn.Module], weights: list[float], cfg: GeneralsConfig, seed: int):
     """(n_envs, seats) -> a PoolAgent of frozen copies: one member per game, drawn with ``weights``."""
     makers = [frozen(m, cfg) for m in members]
-    return lambda n, seats: ppo.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
+    return lambda n, seats: nets.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
 
 
 MILESTONE_MAPS = 3  # a margin's milestone games are on the maps of seed + 3: not the evaluation maps (seed + 1)
@@ -267,7 +269,7 @@ def milestone_score(run: Run, net: nn.Module, name: str, against: str) -> float:
     --milestone-games on the maps of seed + MILESTONE_MAPS: what --csp-margin stops on. The copy it plays
     from is removed after the games."""
     cfg, path = run.cfg, run.path(f"logs/{Path(name).stem}_milestone.pt")
-    ppo.save_checkpoint(path, copy.deepcopy(net).cpu(), dict(milestone_of=name))
+    nets.save_checkpoint(path, copy.deepcopy(net).cpu(), dict(milestone_of=name))
     try:
         result = evaluate.match(str(path), str(run.path(against)), cfg.milestone_games, cfg.seed + MILESTONE_MAPS,
                                 cfg.max_ticks, cfg.step_penalty, cfg.device, precision=cfg.precision)
@@ -286,7 +288,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     ``margin_against`` (a checkpoint of the run), every --milestone-iterations it plays that
     checkpoint and stops once it scores at least --csp-margin (the iterations are then a cap)."""
     cfg = run.cfg
-    net = ppo.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
+    net = nets.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
     iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
     ppo_cfg = ppo.config_from(cfg, seed=seed, iterations=iterations, target_kl=cfg.target_kl or None,
                               compile=cfg.compile == "on")
@@ -294,7 +296,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = rewards.GeneralsReward(cfg.step_penalty, style, cfg.achievement_coef if style else 0.0,
                                        shaping=cfg.shaping, gamma=cfg.gamma)
-    # a long stage saves its state every evaluate.RESUME_EVERY iterations: a killed run goes on from there
+    # a long stage saves its state every pipeline.RESUME_EVERY iterations: a killed run goes on from there
     state, log_path = run.load_resume(), run.path(f"logs/{Path(name).stem}.csv")
     history, optimizer_state, done_seconds, milestones = [], None, 0.0, []
     if state is not None:
@@ -335,7 +337,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
 
 
 def load(run: Run, name: str) -> nn.Module:
-    return ppo.load_checkpoint(run.path(name), expected_class="ConvPolicy")[0]
+    return nets.load_checkpoint(run.path(name), expected_class="ConvPolicy")[0]
 
 
 # =========================================================================== generals.io: the pipeline
@@ -346,11 +348,11 @@ def warm_start(run: Run) -> dict:
     cfg = run.cfg
     if cfg.bc_from:
         source = borrowed_bc(run)
-        record = run.stage("bc", dict(bc_from=ppo.file_digest(source / "bc.pt")), [], lambda: dict(
+        record = run.stage("bc", dict(bc_from=nets.file_digest(source / "bc.pt")), [], lambda: dict(
             copy_file(str(source / "bc.pt"), run.path("bc.pt")), **borrowed_bc_facts(source)))
     else:
         record = run.stage("bc", bc_key(cfg), [], lambda: build_bc(run), remote=True)
-    against = {name: run.evaluate(f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.seed + 1)
+    against = {name: evaluate.cached(run, f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.seed + 1)
                for name, label in (("flobot", "FloBot"), ("random", "random mover"))}
     # how well it imitates on FloBot-vs-FloBot games of maps it never trained on (seed + 1000)
     games = max(2, cfg.eval_games // 5)
@@ -383,7 +385,7 @@ def borrowed_bc(run: Run) -> Path:
     manifest = source / "manifest.json"
     if not (source / "bc.pt").is_file() or not manifest.is_file():
         raise FileNotFoundError(f"--bc-from {source}: not a generals run directory with a bc.pt")
-    record = evaluate.read_json(manifest, "run manifest")["stages"].get("bc", {})
+    record = pipeline.read_json(manifest, "run manifest")["stages"].get("bc", {})
     if record.get("key") != bc_key(run.cfg):
         raise ValueError(f"--bc-from {source}: its bc.pt was made with other warm-start flags than this run's")
     return source
@@ -391,7 +393,7 @@ def borrowed_bc(run: Run) -> Path:
 
 def borrowed_bc_facts(source: Path) -> dict:
     """What the source run recorded of its warm start (accuracy, samples, time), kept in this run's record."""
-    record = evaluate.read_json(source / "manifest.json", "run manifest")["stages"]["bc"]
+    record = pipeline.read_json(source / "manifest.json", "run manifest")["stages"]["bc"]
     facts = {k: v for k, v in record.items() if k not in ("key", "inputs", "files", "precision", "compiled")}
     return dict(facts, copied_from=str(source / "bc.pt"))
 
@@ -399,9 +401,9 @@ def borrowed_bc_facts(source: Path) -> dict:
 def counter_self_play(run: Run) -> list[dict]:
     """Algorithm 1, lines 1-9: the achievement-seeded sub-policy csp_0, then each generation from
     the BC weights (re-initialised), trained only against the frozen previous generation."""
-    cfg, key = run.cfg, evaluate.stage_key(run.cfg, "ppo")
+    cfg, key = run.cfg, pipeline.stage_key(run.cfg, "ppo")
     if cfg.seed_policy:
-        run.stage("csp_0", dict(seed_policy=ppo.file_digest(checked_seed_policy(run))), ["bc.pt"],
+        run.stage("csp_0", dict(seed_policy=nets.file_digest(checked_seed_policy(run))), ["bc.pt"],
                   lambda: copy_file(cfg.seed_policy, run.path("csp_0.pt")))
     else:
         run.stage("csp_0", key, ["bc.pt"], lambda: train_generals_policy(
@@ -421,10 +423,10 @@ def counter_self_play(run: Run) -> list[dict]:
         # against FloBot, which no generation trains against
         name = Path(against).stem
         chain.append(dict(
-            generation=i, vs_predecessor=run.evaluate(f"csp_{i} vs {name}", f"csp_{i}.pt", against,
+            generation=i, vs_predecessor=evaluate.cached(run, f"csp_{i} vs {name}", f"csp_{i}.pt", against,
                                                       cfg.eval_games, cfg.seed + 1),
-            start_vs_predecessor=run.evaluate(f"bc vs {name}", "bc.pt", against, cfg.eval_games, cfg.seed + 1),
-            vs_flobot=run.evaluate(f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.seed + 1),
+            start_vs_predecessor=evaluate.cached(run, f"bc vs {name}", "bc.pt", against, cfg.eval_games, cfg.seed + 1),
+            vs_flobot=evaluate.cached(run, f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.seed + 1),
             **({k: run.manifest["stages"][f"csp_{i}"].get(k) for k in ("samples", "milestones")}
                if cfg.csp_margin else {}), **({"style": style} if style else {})))
     run.set_members(bc="bc.pt", sub_policies=[f"csp_{i}.pt" for i in range(last + 1)])
@@ -434,7 +436,7 @@ def counter_self_play(run: Run) -> list[dict]:
 def copy_file(source: str, target: Path) -> dict:
     """The same bytes (so evaluations cached by digest still apply); no training here."""
     data = Path(source).read_bytes()
-    ppo.atomic_write(target, lambda f: f.write(data))
+    nets.atomic_write(target, lambda f: f.write(data))
     return dict(files=[target.name], copied_from=str(source), seconds=0.0, samples=0)
 
 
@@ -443,7 +445,7 @@ def checked_seed_policy(run: Run) -> str:
     path, clone = run.cfg.seed_policy, load(run, "bc.pt")
     if not Path(path).is_file():
         raise FileNotFoundError(f"--seed-policy {path}: no such file")
-    seed_net = ppo.load_checkpoint(path, "ConvPolicy")[0]
+    seed_net = nets.load_checkpoint(path, "ConvPolicy")[0]
     if {k: v.shape for k, v in seed_net.state_dict().items()} != {k: v.shape for k, v in clone.state_dict().items()}:
         raise ValueError(f"--seed-policy {path} is not a network of the shape of {run.path('bc.pt')}")
     return path
@@ -463,10 +465,10 @@ def held_out_agents(run: Run) -> dict:
             source = Path(cfg.heldout_from) / file
             if not source.is_file():
                 raise FileNotFoundError(f"--heldout-from {cfg.heldout_from}: it has no {file}")
-            run.stage(f"heldout_{name}", dict(heldout_from=ppo.file_digest(source)), [],
+            run.stage(f"heldout_{name}", dict(heldout_from=nets.file_digest(source)), [],
                       lambda: copy_file(str(source), run.path(file)))
             return
-        run.stage(f"heldout_{name}", evaluate.stage_key(cfg, "ppo"), ["bc.pt"], lambda: train_generals_policy(
+        run.stage(f"heldout_{name}", pipeline.stage_key(cfg, "ppo"), ["bc.pt"], lambda: train_generals_policy(
             run, file, "bc.pt", cfg.seed + 100 + rewards.REGIONS.index(region),
             f"{name}: self-play + achievement", style=region), remote=True)
 
@@ -490,13 +492,13 @@ def table3(run: Run) -> dict:
     """Table 3: one agent trained against sub-policies 1-3 together, against each of them, beside
     the best sub-policy against each (its best response in the pool)."""
     cfg, against = run.cfg, ["csp_1.pt", "csp_2.pt", "csp_3.pt"]
-    run.stage("vs_csp123", evaluate.stage_key(cfg, "ppo"), ["bc.pt", *against], lambda: train_generals_policy(
+    run.stage("vs_csp123", pipeline.stage_key(cfg, "ppo"), ["bc.pt", *against], lambda: train_generals_policy(
         run, "vs_csp123.pt", "bc.pt", cfg.seed + 300, "trained vs sub-policies 1-3",
         opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + 300)), remote=True)
     table = {}
     for j in (1, 2, 3):
-        trained = run.evaluate(f"vs_csp123 vs csp_{j}", "vs_csp123.pt", f"csp_{j}.pt", cfg.eval_games, cfg.seed + 1)
-        best = {i: run.evaluate(f"csp_{i} vs csp_{j}", f"csp_{i}.pt", f"csp_{j}.pt", cfg.eval_games,
+        trained = evaluate.cached(run, f"vs_csp123 vs csp_{j}", "vs_csp123.pt", f"csp_{j}.pt", cfg.eval_games, cfg.seed + 1)
+        best = {i: evaluate.cached(run, f"csp_{i} vs csp_{j}", f"csp_{i}.pt", f"csp_{j}.pt", cfg.eval_games,
                                 cfg.seed + 1)["mean_reward"] for i in range(cfg.n_subpolicies + 1) if i != j}
         best_i = max(best, key=best.get)
         table[str(j)] = dict(trained_vs_all=trained["mean_reward"], best_subpolicy=best[best_i],
@@ -510,7 +512,7 @@ def self_play_round(run: Run, k: int, r: int, rounds: int) -> None:
     its own checkpoint: a killed run loses one round, and the rounds give the budget curve."""
     cfg, seed = run.cfg, run.cfg.seed + 200 + k
     latest = "bc.pt" if r == 0 else f"selfplay_{k}_round{r - 1}.pt"
-    run.stage(f"selfplay_{k}_round{r}", evaluate.stage_key(cfg, "selfplay", round=r), ["bc.pt", latest],
+    run.stage(f"selfplay_{k}_round{r}", pipeline.stage_key(cfg, "selfplay", round=r), ["bc.pt", latest],
               lambda: train_generals_policy(
                   run, f"selfplay_{k}_round{r}.pt", latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
                   opponent=pool([load(run, latest), load(run, "bc.pt")],
@@ -531,10 +533,10 @@ def self_play_baseline(run: Run) -> None:
         def baseline():
             parts = [run.manifest["stages"][f"selfplay_{k}_round{r}"] for r in range(rounds)]
             samples, seconds = sum(p["samples"] for p in parts), sum(p["seconds"] for p in parts)
-            net, metadata = ppo.load_checkpoint(run.path(last), expected_class="ConvPolicy")
+            net, metadata = nets.load_checkpoint(run.path(last), expected_class="ConvPolicy")
             return save_stage(run, f"selfplay_{k}.pt", net, dict(metadata, rounds=rounds, samples=samples,
                                                                  seconds=seconds))
-        run.stage(f"selfplay_{k}", evaluate.stage_key(cfg, "selfplay"), [last], baseline)
+        run.stage(f"selfplay_{k}", pipeline.stage_key(cfg, "selfplay"), [last], baseline)
     run.side_by_side(*[lambda k=k: one_seed(k) for k in range(cfg.selfplay_seeds)])
     samples = [str(run.manifest["stages"][f"selfplay_{k}"]["samples"]) for k in range(cfg.selfplay_seeds)]
     run.say(f"  self-play seeds: {rounds} rounds each, samples {' '.join(samples)}")
@@ -549,7 +551,7 @@ def tsne_data(run: Run) -> None:
     def build():
         probes = evaluate.probe_states([run.path(f) for f in subs], cfg.probe_states, cfg.seed, cfg.max_ticks)
         points = evaluate.tsne_inputs([run.path(f) for f in subs], probes, cfg.tsne_points)
-        ppo.atomic_write(run.path("tsne_inputs.npz"), lambda f: np.savez_compressed(
+        nets.atomic_write(run.path("tsne_inputs.npz"), lambda f: np.savez_compressed(
             f, points=points.astype(np.float16), labels=np.array([Path(s).stem for s in subs])))
         return dict(files=["tsne_inputs.npz"])
     run.stage("tsne_inputs", dict(probe_states=cfg.probe_states, tsne_points=cfg.tsne_points, seed=cfg.seed), subs,
@@ -562,16 +564,16 @@ AFTER_CHAIN = ("table3", "tsne")  # the sections that read the chain's sub-polic
 def run_generals(run: Run) -> None:
     """The stages in order. --until SECTION stops after it (bc: the warm start alone, for an ablation
     of the clone); --only SECTIONS builds the warm start (or reuses it) and then just those
-    (evaluate.GENERALS_SECTIONS), so that two commands can build independent sections of one run side by side."""
+    (pipeline.GENERALS_SECTIONS), so that two commands can build independent sections of one run side by side."""
     cfg = run.cfg
-    only = cfg.only.split(",") if cfg.only else list(evaluate.GENERALS_SECTIONS)
+    only = cfg.only.split(",") if cfg.only else list(pipeline.GENERALS_SECTIONS)
     with run.group("warm start"):  # each section's up-to-date stages are said in one line
         results = {"bc": warm_start(run)}
     builds = {"csp": ("sub-policies", counter_self_play), "heldout": ("held-out agents", held_out_agents),
               "table3": ("Table 3's agent", table3), "selfplay": ("self-play baseline", self_play_baseline),
               "tsne": ("t-SNE inputs", tsne_data)}
     sections = []
-    for section in ({} if cfg.until == "bc" else evaluate.GENERALS_SECTIONS):
+    for section in ({} if cfg.until == "bc" else pipeline.GENERALS_SECTIONS):
         if section in only:
             sections.append(section)
         if cfg.until == section or (section == "csp" and cfg.until == "csp_1"):
@@ -586,20 +588,16 @@ def run_generals(run: Run) -> None:
     built = {}
     for wave in ([s for s in sections if s not in AFTER_CHAIN], [s for s in sections if s in AFTER_CHAIN]):
         built.update(zip(wave, run.side_by_side(*[lambda s=s: build(s) for s in wave])))
-    results.update({evaluate.GENERALS_SECTIONS[s]: built[s] for s in sections if evaluate.GENERALS_SECTIONS[s]})
+    results.update({pipeline.GENERALS_SECTIONS[s]: built[s] for s in sections if pipeline.GENERALS_SECTIONS[s]})
     run.write_results("csp", results, merge=bool(cfg.only))  # --only: the other sections' results stay
     print(run.report("results.json", "evaluations.json", "manifest.json"))
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["learn"]:   # the learner benchmark lives in learner.py; this spelling stays
-        import learner
-        return learner.main(argv[1:])
-    return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
+    return pipeline.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "Counter Self-Play sub-policies and the self-play baseline.",
-                               help_groups=("run", "game", "training", "evaluation", "figures"),
-                               subcommands={"learn --help": "the learner benchmark (learner.py): PPO trained against FloBot itself"})
+                               help_groups=("run", "game", "training", "evaluation", "figures"))
 
 
 if __name__ == "__main__":

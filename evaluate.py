@@ -20,983 +20,34 @@ how often the checkpoint's most likely action is the one FloBot executed, over b
 ``curve`` measures the FloBot budget curve of a run (the BC warm start, then self-play seed 0
 after each round) and writes it to the run's ``results.json``.
 
-The rest of this file is what the stages share: one config per game (every flag of every
-stage, recorded once in the run directory's ``manifest.json``), the ``Run`` that keeps stages
-and evaluations up to date and never mixes two runs, the one game loop, and the evaluations
-behind Tables 2-5.
+The rest of this file is the evaluation harness the stages share: agents from a spec, the one
+game loop, match (sharded, with --ray as Ray tasks), an evaluation kept in a run (``cached``),
+the measures of how an agent plays, and the tables of Tables 2-5. Imports the library and
+pipeline.py (the run directory): never a stage.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
 import json
-import math
 import os
-import signal
 import sys
-import tempfile
-import threading
-import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
+from scipy.optimize import linprog
 from tqdm import tqdm
-
-try:
-    import fcntl
-except ImportError:  # no advisory locks (Windows): there, run one command per run directory at a time
-    fcntl = None
 
 import cluster
 import flobot
 import generals_env
+import nets
 import ppo
 import rewards
 import rps_env
-from ppo import option
+from pipeline import GeneralsConfig, Run, read_json, stop_on_sigterm, write_json
 from replays import ReplayRecorder  # by name: in match, ``replays`` is the folder the games go to
-
-
-# =========================================================================== configs
-
-
-@dataclass
-class StageFlags:
-    """The flags of every stage that say how a command runs, not what the run is."""
-    quick: bool = option(False, "tiny budgets, in runs/quick/<game> unless --run-dir is given (a smoke test)", "run",
-                         runtime=True)
-    force: bool = option(False, "accept flags that differ from the run's manifest and retrain what they change", "run",
-                         runtime=True)
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True)
-    progress: bool = option(True, "show progress bars", "run", runtime=True)
-
-
-@dataclass
-class RPSConfig(StageFlags):
-    """Every flag of the iterated-RPS stages (csp.py, hasp.py, plots.py --game rps)."""
-    run_dir: str = option("runs/rps", "run directory: checkpoints, logs, manifest, results", "run", runtime=True)
-    threads: int = option(1, "CPU threads of torch and the simulator (1 is fastest for these tiny nets)", "run",
-                          minimum=1, runtime=True)
-    seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training", keys=("policy",))
-    n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
-    selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
-    iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training",
-                             minimum=1, keys=("policy",))
-    n_envs: int = option(128, "games per rollout step", "training", minimum=1, keys=("policy",))
-    n_steps: int = option(2, "rollout steps per env (one game = 2 steps)", "training", minimum=1, keys=("policy",))
-    lr: float = option(5e-3, "Adam learning rate, annealed linearly", "training", above=0, keys=("policy",))
-    ent_coef: float = option(0.01, "entropy bonus", "training", keys=("policy",))
-    network: str = option("symmetric", "symmetric: ppo.SymmetricPolicy; mlp: plain ppo.MLPPolicy", "training",
-                          choices=["symmetric", "mlp"], keys=("policy",))
-    hidden: int = option(64, "hidden width of the policy MLP", "training", minimum=1, keys=("policy",))
-    tsne_points: int = option(12, "t-SNE points per sub-policy", "figures", minimum=1, runtime=True)
-    tsne_games: int = option(30, "sampled moves per observation behind each t-SNE point", "figures",
-                             minimum=1, runtime=True)
-
-    QUICK = dict(n_subpolicies=3, selfplay_seeds=1, iterations=3, n_envs=16)
-
-
-# The stages of a generals run whose key holds a field (ppo.option's ``keys``). Every PPO stage
-# starts from the warm start, so its key holds the warm start's fields (the demonstrations' among
-# them), and self-play's holds the PPO stages'; HASP's key is its own.
-BC_KEY = ("bc", "ppo", "selfplay")
-PPO_KEY, SELFPLAY_KEY = BC_KEY[1:], BC_KEY[2:]
-
-
-def stage_key(cfg, stage: str, **extra) -> dict:
-    """The config fields the key of ``stage`` holds (ppo.key_fields), each added after runs were
-    made only where it differs from the value those runs had (``before``), plus ``extra``."""
-    fields, before = ppo.key_fields(type(cfg), stage), ppo.later_values(type(cfg))
-    if not fields:
-        raise ValueError(f"no field of {type(cfg).__name__} is in the key of stage {stage!r}")
-    key = {name: getattr(cfg, name) for name in fields if name not in before or getattr(cfg, name) != before[name]}
-    return {**key, **extra}
-
-
-RESUME_EVERY = 25  # PPO iterations between two saves of a training stage's resume state
-
-
-# csp.py's sections after the warm start, in the order they run (--only names them), and the key
-# each fills in results.json's "csp" section (None: its stages' records are its results)
-GENERALS_SECTIONS = {"csp": "chain", "heldout": "heldout_land", "table3": "table3", "selfplay": None, "tsne": None}
-
-
-@dataclass
-class GeneralsConfig(StageFlags):
-    """Every flag of the generals stages (csp.py, hasp.py, plots.py --game generals)."""
-    run_dir: str = option("runs/generals", "run directory: checkpoints, logs, manifest, results", "run", runtime=True)
-    threads: int = option(2, "CPU threads of torch and of the simulator's batched kernels", "run",
-                          minimum=1, runtime=True)
-    seed: int = option(0, "seeds maps, demonstrations, networks and evaluation", "game", keys=(*BC_KEY, "hasp"))
-    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game",
-                            minimum=1, keys=(*BC_KEY, "hasp"))
-    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game",
-                                 keys=(*BC_KEY, "hasp"))
-    gamma: float = option(0.995, "discount (PPO, and the value targets of the BC warm start)", "game",
-                          above=0, maximum=1, keys=(*BC_KEY, "hasp"))
-    scale: float = option(1.0, "multiplies the sub-policies' training budgets (iterations, demonstration games)",
-                          "training", above=0, keys=BC_KEY)
-    channels: int = option(32, "ConvPolicy width", "training", minimum=1, keys=BC_KEY)
-    trunk: str = option("plain", "ConvPolicy's shared layers: plain 3x3 convs (the paper's); board: residual "
-                                 "blocks with dilated convs and a global pooling bias; unet: a small U-Net "
-                                 "(12 -> 6 -> 3 and back, with skips); the last two see the whole board",
-                        "training", choices=list(ppo.TRUNKS), keys=BC_KEY)
-    core: str = option("none", "none: the network decides from the planes alone; gru: it also carries a "
-                               "memory through the game (a GRU over its pooled features, tick by tick)",
-                       "training", choices=list(ppo.CORES), keys=BC_KEY, before="none")
-    n_shared: int = option(3, "conv layers shared by policy and value (the paper: 3)", "training",
-                           minimum=1, keys=BC_KEY)
-    n_head: int = option(2, "conv layers of each head", "training", minimum=0, keys=BC_KEY)
-    demo_games: int = option(1800, "FloBot vs FloBot demonstration games (both seats recorded)", "training",
-                             minimum=1, keys=BC_KEY)
-    demo_random_games: int = option(600, "FloBot vs random-mover demonstration games (FloBot's seat recorded)",
-                                    "training", minimum=0, keys=BC_KEY)
-    bc_epochs: int = option(13, "behavioural cloning epochs (at most, with --bc-patience)", "training",
-                            minimum=1, keys=BC_KEY)
-    bc_lr: float = option(1e-3, "behavioural cloning learning rate", "training", above=0, keys=BC_KEY)
-    bc_window: int = option(32, "with --core gru: ticks per stretch of game in a cloning minibatch (batch 256 = "
-                                "256/window games side by side); the memory runs through whole games", "training",
-                            minimum=1, keys=BC_KEY, before=32)
-    bc_patience: int = option(2, "stop cloning once the loss on held-out games has not improved for this many "
-                                 "epochs, keeping the best (0: run every --bc-epochs)", "training",
-                              minimum=0, keys=BC_KEY)
-    dagger_rounds: int = option(0, "DAgger rounds after cloning: the clone plays FloBot, a shadow FloBot labels "
-                                   "its states, the clone is fitted on everything so far", "training",
-                                minimum=0, keys=BC_KEY)
-    dagger_games: int = option(100, "games the clone plays per DAgger round", "training", minimum=1, keys=BC_KEY)
-    dagger_epochs: int = option(2, "cloning epochs per DAgger round", "training", minimum=1, keys=BC_KEY)
-    bc_value_coef: float = option(0.5, "weight of fitting the value head to FloBot's returns in BC, under the reward "
-                                       "PPO trains on (the paper's, with --shaping) (0: policy only, as in the runs "
-                                       "committed before this default)", "training", keys=BC_KEY)
-    observation: str = option("memory", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
-                                         "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
-                              choices=["classic", "memory"], keys=(*BC_KEY, "hasp"))
-    precision: str = option("auto", "bf16 autocast for every network pass (about 2x faster on CPUs with AMX / "
-                                    "AVX-512 bf16; falls back to fp32 elsewhere), or fp32; auto: bf16 where native. "
-                                    "How a command runs, like --device: each stage records what it used", "run",
-                            choices=["auto", *ppo.PRECISIONS], runtime=True)
-    compile: str = option("auto", "torch.compile the networks' passes in PPO training: on, off, or auto (on where "
-                                  "a compiler is at hand, off with --quick); 1.5-2.3x the samples per second in "
-                                  "bf16 on a CPU with AMX, 1.3x in fp32, about half a minute of compiling per "
-                                  "policy. How a command runs, like --precision: not part of a stage's key", "run",
-                          choices=list(ppo.COMPILE_CHOICES), runtime=True)
-    n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
-    n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
-    iterations: int = option(1464, "PPO iterations per policy (every policy gets the same; 1464 x 32 games x 64 "
-                                   "steps: 3M samples, the default run's budget per generation)",
-                             "training", minimum=1, keys=PPO_KEY)
-    update_epochs: int = option(1, "PPO passes over each rollout (the learner benchmark: 1 pass in 8 minibatches "
-                                   "learns as much per sample as 2 in 4, at 1.5x the samples per CPU second)",
-                                "training", minimum=1, keys=PPO_KEY)
-    n_minibatches: int = option(8, "PPO minibatches per pass over a rollout", "training",
-                                minimum=1, keys=PPO_KEY, before=4)
-    lr: float = option(3e-4, "PPO Adam learning rate", "training", above=0, keys=(*PPO_KEY, "hasp"))
-    anneal_lr: bool = option(True, "anneal PPO's learning rate linearly to 0 over each policy's iterations "
-                                   "(--no-anneal-lr: constant)", "training", keys=PPO_KEY)
-    ent_coef: float = option(0.003, "PPO entropy bonus", "training", keys=PPO_KEY)
-    gae_lambda: float = option(0.95, "PPO's GAE lambda", "training", minimum=0, maximum=1, keys=PPO_KEY)
-    critic_warmup: int = option(0, "first PPO iterations of each policy that fit only the critic's own layers "
-                                   "(the cloned policy untouched)", "training", minimum=0, keys=PPO_KEY)
-    clip_coef: float = option(0.2, "PPO's surrogate (and value) clipping", "training",
-                              above=0, keys=PPO_KEY, before=0.2)
-    clip_vloss: bool = option(True, "clip PPO's value loss like the policy (--no-clip-vloss: unclipped)", "training",
-                              keys=PPO_KEY, before=True)
-    vf_coef: float = option(0.5, "PPO's value loss weight", "training", minimum=0, keys=PPO_KEY, before=0.5)
-    max_grad_norm: float = option(0.5, "PPO's gradient norm clip", "training", above=0, keys=PPO_KEY, before=0.5)
-    target_kl: float = option(0.0, "stop a PPO update's epochs early above this approximate KL (0: never)",
-                              "training", minimum=0, keys=PPO_KEY, before=0.0)
-    lr_warmup: int = option(0, "PPO iterations of linear learning-rate warm-up (0: none)", "training",
-                            minimum=0, keys=PPO_KEY, before=0)
-    adv_keep: float = option(1.0, "share of each PPO minibatch, by largest |advantage|, in the policy loss",
-                             "training", above=0, maximum=1, keys=PPO_KEY, before=1.0)
-    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr (the "
-                                        "learner benchmark: 3x learnt no more)", "training",
-                                   above=0, keys=PPO_KEY, before=1.0)
-    kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
-                                 "that keeps the clone's skills (0: off)", "training", minimum=0, keys=PPO_KEY)
-    shaping: float = option(1.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "
-                                 "city balance (GeneralsReward; the optimal policy is unchanged; 0: off)",
-                            "training", minimum=0, keys=PPO_KEY)
-    ppo_seed: int = option(0, "added to every PPO stage's seed (the demonstrations and the clone keep --seed, "
-                              "the evaluation maps too): repeats of the same training on other seeds", "training",
-                           minimum=0, keys=PPO_KEY)
-    n_subpolicies: int = option(6, "CSP generations after the seed sub-policy (the paper: 6)", "training",
-                                minimum=3, why="Table 3 uses sub-policies 1-3", keys=SELFPLAY_KEY)
-    achievement_coef: float = option(0.1, "achievement bonus per tile gained in the rewarded area", "training",
-                                     keys=PPO_KEY)
-    csp_opponent: str = option("previous", "whom CSP generation i trains against: previous (csp_{i-1}, the paper's "
-                                           "chain) or first (csp_0 alone; with a Self-Play checkpoint as csp_0, its "
-                                           "exploiters, as AlphaStar's main exploiters)", "training",
-                               choices=["previous", "first"], keys=PPO_KEY, before="previous")
-    csp_styles: str = option("", "achievement styles of the CSP generations, comma-separated, one per generation "
-                                 f"in turn ({', '.join(rewards.STYLES)}): each starts with its bonus at "
-                                 "--achievement-coef, annealed to 0 over its first third ('': the paper's reward "
-                                 "alone)", "training", keys=PPO_KEY, before="")
-    csp_margin: float = option(0.0, "stop a CSP generation once it scores at least this against its opponent at a "
-                                    "milestone (--iterations is then a cap; 0: every --iterations)", "training",
-                               minimum=0, maximum=1, keys=PPO_KEY, before=0.0)
-    milestone_iterations: int = option(488, "PPO iterations between two milestones of --csp-margin (488 x 32 games x "
-                                            "64 steps: 1M samples)", "training", minimum=1, keys=PPO_KEY, before=488)
-    milestone_games: int = option(200, "games of a --csp-margin milestone (seats alternated, maps of seed + 3)",
-                                  "training", minimum=2, keys=PPO_KEY, before=200)
-    bc_from: str = option("", "take bc.pt (and its record) from this run directory instead of imitating FloBot "
-                              "again, when its warm-start flags are this run's: ablations of the later stages share "
-                              "one clone ('': imitated here)", "training", before="")
-    seed_policy: str = option("runs/generals_1m_value/csp_0.pt", "take csp_0 from this checkpoint instead of "
-                                  "training it, so that every arm of an ablation of the later generations meets the "
-                                  "same csp_0 (the default run's: the 1M run's csp_0; '': trained)", "training")
-    heldout_from: str = option("runs/generals_1m_value", "take the held-out agents from this run directory instead "
-                                   "of training them (the same files), so that runs of other budgets meet the same "
-                                   "test agents ('': trained)", "training", before="")
-    selfplay_seeds: int = option(1, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
-    selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training",
-                                       minimum=0, maximum=1, keys=SELFPLAY_KEY)
-    curve_rounds: int = option(0, "extra self-play rounds for seed 0 that only extend the FloBot budget curve "
-                                  "(evaluate.py curve); the baseline keeps its budget", "training", minimum=0)
-    hasp_seeds: int = option(3, "HASP training runs", "hasp", minimum=1)
-    hasp_iterations: int = option(64, "PPO iterations per HASP run (64 x 32 games x 64 picks of 16 ticks: 2M ticks)",
-                                  "hasp", minimum=1, keys=("hasp",))
-    hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1, keys=("hasp",))
-    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp", keys=("hasp",))
-    hasp_lr: float = option(1e-2, "Adam learning rate of the high-level policy, annealed linearly to 0 (the HASP "
-                                  "benchmark's best: 1e-2 with a pick every 16 ticks)", "hasp", above=0,
-                            keys=("hasp",), before=3e-4)
-    hasp_ent_anneal: bool = option(False, "anneal HASP's entropy bonus linearly to 0 over its iterations", "hasp",
-                                   keys=("hasp",), before=False)
-    meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1, keys=("hasp",))
-    meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
-                              minimum=1, keys=("hasp",), before=2)
-    meta_trunk: str = option("none", "the high-level network's first layers: none (its own convs alone) or clone "
-                                     "(below them the FloBot clone's shared layers, copied from the run's bc.pt and "
-                                     "trained on)", "hasp", choices=["none", "clone"], keys=("hasp",), before="none")
-    meta_summary: bool = option(False, "HASP's heads also read where each side's land lies and the public scores "
-                                       "(ppo.opponent_summary)", "hasp", keys=("hasp",), before=False)
-    meta_core: str = option("none", "the high-level network's memory of the game: none, or gru (its heads also read "
-                                    "a GRU cell over its pooled features at each pick, reset at a game's start)", "hasp",
-                            choices=list(ppo.CORES), keys=("hasp",), before="none")
-    hasp_interval: int = option(16, "ticks each pick of a sub-policy lasts (the paper: 1, a pick every tick); the "
-                                   "high-level policy trains on one decision per pick, with gamma ** interval",
-                                "hasp", minimum=1, keys=("hasp",), before=1)
-    hasp_opponent: str = option("pool", "whom HASP trains against: self (both seats play HASP, Algorithm 1), "
-                                        "pool (seat 1 plays, each game, one of the frozen sub-policies or HASP's "
-                                        "latest self) or hardest (the same pool, each game's member drawn by how "
-                                        "little HASP scores against it)", "hasp", choices=["self", "pool", "hardest"],
-                                keys=("hasp",), before="self")
-    paper_hasp_seeds: int = option(3, "HASP runs with the paper's settings (a pick every tick, self-play, and every "
-                                      "other lever at the value runs had before it), Table 4's paper row beside ours "
-                                      "(0: none)", "hasp", minimum=0, before=0)
-    paper_hasp_iterations: int = option(120, "PPO iterations per run of the paper's HASP (120 x 32 games x 64 "
-                                              "ticks, both seats learning: 0.5M samples, as in the 1M run)", "hasp",
-                                         minimum=1)
-    eval_only: bool = option(False, "hasp.py: train nothing, only evaluate the run's HASP checkpoints", "hasp",
-                             runtime=True)
-    until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "
-                               "csp_1: csp_0 and one generation against it, a PPO ablation)", "run",
-                        choices=["bc", "csp_1", "csp", "heldout", "table3", "all"], runtime=True)
-    only: str = option("", "csp.py: build the warm start (or reuse it), then only these sections, comma-separated "
-                           f"({', '.join(GENERALS_SECTIONS)}; table3 and tsne need the whole chain): two commands "
-                           "on one run directory may build different sections side by side", "run", runtime=True)
-    ray: str = option("", "run the training stages and the evaluations' games as Ray tasks, independent stages side "
-                          "by side (cluster.py): alone, on a Ray of this machine's cores (or the cluster in "
-                          "RAY_ADDRESS); with an address, on the cluster there. The same results (default: in "
-                          "this process)", "run", runtime=True,
-                      alone=cluster.default_address)
-    eval_games: int = option(200, "games per evaluated pair of csp.py (seats alternated)", "evaluation",
-                             minimum=2, runtime=True)
-    references: bool = option(False, "hasp.py: Table 4's reference rows too: each sub-policy alone, the best of them "
-                                     "per opponent, Random-Ens with one pick per game, and the LP route (the Nash "
-                                     "mixture of the sub-policies' payoff matrix, one sub-policy drawn per game); "
-                                     "kept by the run once asked for", "evaluation", runtime=True)
-    nash_games: int = option(200, "games per pair of sub-policies in the payoff matrix of the LP route",
-                             "evaluation", minimum=2, runtime=True)
-    hasp_eval_games: int = option(500, "games per agent and opponent of Table 4 (hasp.py)", "evaluation",
-                                  minimum=2, runtime=True)
-    probe_states: int = option(64, "probe states behind the t-SNE of the sub-policies", "figures",
-                               minimum=2, runtime=True)
-    tsne_points: int = option(8, "t-SNE points per sub-policy (probe states split into groups)", "figures",
-                              minimum=2, runtime=True)
-    gif_ticks: int = option(300, "longest game of the HASP-vs-FloBot GIF, in ticks", "figures", minimum=1, runtime=True)
-
-    QUICK = dict(max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2, bc_epochs=1, n_envs=8,
-                 n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
-                 seed_policy="", heldout_from="", hasp_interval=4, paper_hasp_seeds=1, paper_hasp_iterations=2,
-                 hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, nash_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
-
-    def budget(self, name: str) -> int:
-        """A training budget after --scale: iterations, demo_games or demo_random_games."""
-        value = getattr(self, name)
-        return max(1 if name != "demo_random_games" else 0, round(value * self.scale))
-
-
-CONFIGS = {"rps": RPSConfig, "generals": GeneralsConfig}
-
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def validate(cfg) -> None:
-    """Raise ValueError naming the first flag whose value is out of the range its field declares
-    (``minimum``, ``above``, ``maximum`` in the field's metadata)."""
-    for f in dataclasses.fields(cfg):
-        value, limits = getattr(cfg, f.name), f.metadata
-        if "choices" in limits and value not in limits["choices"]:
-            raise ValueError(f"{flag(f.name)} must be one of {', '.join(limits['choices'])}, got {value!r}")
-        for bound, fails, text in (("minimum", lambda v, b: v < b, ">="), ("above", lambda v, b: v <= b, ">"),
-                                   ("maximum", lambda v, b: v > b, "<=")):
-            if bound in limits and fails(value, limits[bound]):
-                why = f" ({limits['why']})" if "why" in limits else ""
-                raise ValueError(f"{flag(f.name)} must be {text} {limits[bound]}{why}, got {value}")
-    if isinstance(cfg, GeneralsConfig) and cfg.probe_states < cfg.tsne_points:
-        raise ValueError(f"--probe-states ({cfg.probe_states}) must be at least --tsne-points ({cfg.tsne_points})")
-    if isinstance(cfg, GeneralsConfig) and cfg.csp_styles:
-        unknown = [style for style in cfg.csp_styles.split(",") if style not in rewards.STYLES]
-        if unknown:
-            raise ValueError(f"--csp-styles takes a comma-separated list of {', '.join(rewards.STYLES)}; "
-                             f"got {', '.join(unknown)}")
-    if isinstance(cfg, GeneralsConfig) and cfg.only:
-        if any(s not in GENERALS_SECTIONS for s in cfg.only.split(",")):
-            raise ValueError(f"--only takes a comma-separated list of {', '.join(GENERALS_SECTIONS)}; got {cfg.only!r}")
-        if cfg.until != "all":
-            raise ValueError("give --only or --until, not both")
-    ppo.check_device(cfg.device)
-
-
-# =========================================================================== the run directory
-
-
-def read_json(path: Path, what: str) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); it is not a {what}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path} is not a {what}")
-    return data
-
-
-# Results are rewritten only when some number moved by more than this (absolute, or relative to its
-# size): floating point differs between CPUs (AVX2 against AVX-512 kernels, about 1e-7 here), and a
-# committed file must not change on a rerun that computed the same thing.
-RESULTS_TOLERANCE = 1e-6
-
-
-def same_within(old, new, tolerance: float) -> bool:
-    """Whether two JSON values are equal, numbers within ``tolerance`` (absolute or relative)."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        return old.keys() == new.keys() and all(same_within(old[k], new[k], tolerance) for k in old)
-    if isinstance(old, list) and isinstance(new, list):
-        return len(old) == len(new) and all(same_within(a, b, tolerance) for a, b in zip(old, new))
-    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (old, new)):
-        return type(old) is type(new) and old == new  # strings, booleans, null (true is not 1 in JSON)
-    return old == new or (math.isfinite(old) and math.isfinite(new)
-                          and math.isclose(old, new, rel_tol=tolerance, abs_tol=tolerance))
-
-
-def write_json(path: Path, data: dict, tolerance: float = 0.0) -> bool:
-    """Write ``data`` atomically unless the file already holds the same (numbers within ``tolerance``):
-    then the file is left byte for byte as it was. True if written."""
-    new = json.loads(json.dumps(data))
-    if path.is_file():
-        try:
-            if same_within(json.loads(path.read_text()), new, tolerance):
-                return False
-        except json.JSONDecodeError:
-            pass  # an unreadable file is replaced
-    ppo.atomic_write(path, lambda f: f.write((json.dumps(data, indent=1) + "\n").encode()))
-    return True
-
-
-def snapshot(folder: Path) -> dict[str, str]:
-    """{file name: SHA-256} of the files directly in ``folder`` (none if it does not exist). The temp
-    files of another command's atomic writes (``.<name>.*.tmp``) come and go: they are left out."""
-    digests = {}
-    for p in Path(folder).glob("*") if Path(folder).is_dir() else ():
-        try:
-            if p.is_file() and not p.name.startswith("."):
-                digests[p.name] = ppo.file_digest(p)
-        except FileNotFoundError:   # replaced or removed by another command while this one looked
-            pass
-    return digests
-
-
-def report(folder: Path, names: Sequence[str], before: dict[str, str]) -> str:
-    """'wrote A, B; C unchanged in FOLDER': which of ``names`` differ from the ``snapshot`` taken before."""
-    now = snapshot(folder)
-    changed = [n for n in names if now.get(n) != before.get(n)]
-    same = [n for n in names if n not in changed]
-    parts = ([f"wrote {', '.join(changed)}"] if changed else []) + ([f"{', '.join(same)} unchanged"] if same else [])
-    return f"{'; '.join(parts)} in {folder}"
-
-
-class Run:
-    """A run directory and its ``manifest.json``: the run's config (every non-runtime flag), each
-    stage's record (the config fields it depends on, the SHA-256 of the files it read and wrote,
-    its training time and samples) and the files that make up the run (``members``: sub-policies,
-    self-play seeds, ...), which later stages use instead of looking for files.
-
-    A stage is up to date when its record's key equals the current one and every file it read
-    or wrote still has the recorded digest: a retrained predecessor invalidates everything after
-    it, whichever command retrained it. Evaluations live in ``evaluations.json`` with the
-    digests of the agents, the seed and the game settings; a stored evaluation with at least as
-    many games is reused, and a smaller one never replaces it.
-
-    Two commands may work on one run side by side when they build different stages (``csp.py
-    --only``): each reads the shared files again before it checks a stage and rewrites them under
-    a lock on the directory, keeping the other's records (``locked``, ``refresh``).
-
-    With ``--ray`` a stage built with ``remote=True`` runs as a Ray task (``remote_build``: its input
-    files go by content, its files come back and this process writes them), and ``side_by_side``
-    runs independent parts of the pipeline in threads of this process, so that their tasks run
-    at once; the thread lock in ``locked`` keeps the threads' records apart.
-    """
-
-    def __init__(self, cfg, game: str):
-        self.dir, self.game, self.cfg = Path(cfg.run_dir), game, cfg
-        self.manifest_path, self.evaluations_path = self.dir / "manifest.json", self.dir / "evaluations.json"
-        if ppo.remove_stale_temp_files(self.dir):
-            print(f"{self.dir}: removed the temp files of an interrupted write")
-        self.manifest = {"game": game, "config": {}, "stages": {}, "members": {}}
-        if self.manifest_path.exists():
-            self.manifest = read_json(self.manifest_path, "run manifest")
-            if self.manifest.get("game") != game:
-                raise ValueError(f"{self.dir} holds a {self.manifest.get('game')!r} run, not {game!r}; "
-                                 f"choose another --run-dir")
-        recorded = self.manifest["config"]
-        # a field added later, at the value the run had before it, stays out of a manifest that lacks it:
-        # rerunning an old run leaves its manifest as it was
-        runtime, before = ppo.runtime_fields(type(cfg)), ppo.later_values(type(cfg))
-        self.manifest["config"] = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in runtime
-                                   and not (recorded and k not in recorded and before.get(k, ...) == v)}
-        self.evaluations = self.stored_evaluations()
-        self.own_stages, self.own_members = set(), set()  # what this command wrote: kept when the disk is merged in
-        self.before = snapshot(self.dir)  # what the files were when the command began, for report()
-        self.thread_lock = threading.Lock()  # side_by_side's threads share the records
-        self.local = threading.local()  # per thread: the open stage group, its reused stages, the stage being built
-
-    def __getstate__(self) -> dict:
-        """What a Ray task gets of the run (remote_build): no locks, this thread's stage being built."""
-        state = {k: v for k, v in self.__dict__.items() if k not in ("thread_lock", "local")}
-        return dict(state, building=getattr(self.local, "building", None))
-
-    def __setstate__(self, state: dict) -> None:
-        building = state.pop("building")
-        self.__dict__.update(state, thread_lock=threading.Lock(), local=threading.local())
-        self.building = building
-
-    @property
-    def building(self) -> dict:
-        """The stage this thread is building: dict(stage, key, inputs), what its resume state is stamped with."""
-        return self.local.building
-
-    @building.setter
-    def building(self, value: dict) -> None:
-        self.local.building = value
-
-    @classmethod
-    def open(cls, config_cls, game: str, given: dict, existing: bool = False) -> "Run":
-        """The run for the flags ``given`` on the command line: flags not given come from the run's
-        manifest (then --quick, then the defaults); a given flag that differs from the manifest
-        stops here, naming it, unless --force. ``existing``: the command reads a run (hasp.py,
-        plots.py), so one without a manifest is refused rather than made."""
-        preset = dict(config_cls.QUICK) if given.get("quick") else {}
-        if given.get("quick") and "run_dir" not in given:
-            preset["run_dir"] = f"runs/quick/{game}"
-        asked = {**preset, **given}  # --quick's budgets count as asked for
-        run_dir = Path(asked.get("run_dir", config_cls.run_dir))
-        if existing and not (run_dir / "manifest.json").is_file():
-            what = "no such run directory" if not run_dir.exists() else "not a run directory (no manifest.json)"
-            raise FileNotFoundError(f"--run-dir {run_dir}: {what}; make the run first with python csp.py --game "
-                                    f"{game} --run-dir {run_dir}")
-        recorded = {}
-        if (run_dir / "manifest.json").exists():
-            recorded = read_json(run_dir / "manifest.json", "run manifest").get("config", {})
-        differing = [k for k, v in asked.items() if k in recorded and recorded[k] != v]
-        if differing and not given.get("force"):
-            changes = ", ".join(f"{flag(k)} {asked[k]} (the run has {recorded[k]})" for k in differing)
-            raise ValueError(f"{run_dir} was made with other flags: {changes}. Use a new --run-dir for a new run, "
-                             f"or --force to retrain the stages these flags change")
-        names = {f.name for f in dataclasses.fields(config_cls)}
-        values = dict(ppo.later_values(config_cls)) if recorded else {}   # a run made before them
-        values.update({k: v for k, v in recorded.items() if k in names and k not in ppo.runtime_fields(config_cls)})
-        values.update(asked)
-        cfg = config_cls(**values)
-        validate(cfg)
-        if hasattr(cfg, "precision"):  # what will run: auto, or bf16 where the device has no bf16 units
-            cfg.precision = ppo.resolve_precision(cfg.precision, cfg.device)
-        if hasattr(cfg, "compile"):  # what will run: on or off (--quick's stages are too short to repay it)
-            auto_off = cfg.compile == "auto" and cfg.quick
-            cfg.compile = "on" if not auto_off and ppo.resolve_compile(cfg.compile, cfg.device) else "off"
-        torch.set_num_threads(cfg.threads)
-        generals_env.set_threads(cfg.threads)  # the simulator's kernels too: --threads bounds the whole command
-        return cls(cfg, game)
-
-    # ---- stages
-
-    def path(self, name: str) -> Path:
-        return self.dir / name
-
-    def digests(self, names: Sequence[str]) -> dict | None:
-        """{name: SHA-256} of files in the run directory; None if one is missing."""
-        if not all(self.path(n).is_file() for n in names):
-            return None
-        return {n: ppo.file_digest(self.path(n)) for n in names}
-
-    def recorded_digest(self, path: str | Path) -> str | None:
-        """The SHA-256 the manifest recorded for a file of this run when a stage made it, else None."""
-        path = Path(path)
-        if not path.is_relative_to(self.dir):
-            return None
-        name = str(path.relative_to(self.dir))
-        return next((record["files"][name] for record in self.manifest["stages"].values()
-                     if name in record.get("files", {})), None)
-
-    @contextlib.contextmanager
-    def locked(self):
-        """Hold an exclusive lock on the run directory (flock on the folder itself) while the shared
-        files are read and rewritten, so that two commands on one run never lose each other's records
-        (and the thread lock, for side_by_side's threads in this one). Not reentrant."""
-        self.dir.mkdir(parents=True, exist_ok=True)
-        with self.thread_lock:
-            if fcntl is None:
-                yield
-                return
-            fd = os.open(self.dir, os.O_RDONLY)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX)
-                yield
-            finally:
-                os.close(fd)  # closing releases the lock
-
-    def refresh(self) -> None:
-        """Merge the manifest on disk into this one (call under ``locked``): the stages and members this
-        command wrote keep its records, every other one takes the disk's, which another command
-        working on the same run may have added since this one began."""
-        if not self.manifest_path.exists():
-            return
-        disk = read_json(self.manifest_path, "run manifest")
-        for part, own in (("stages", self.own_stages), ("members", self.own_members)):
-            self.manifest[part] = {**disk.get(part, {}), **{n: self.manifest[part][n] for n in own}}
-
-    def stage(self, name: str, key: dict, inputs: Sequence[str], build: Callable[[], dict],
-              at_least: str | None = None, remote: bool = False) -> dict:
-        """Run ``build`` unless stage ``name`` is up to date; return its record.
-
-        build() writes the stage's files and returns dict(files=[names], **facts) (seconds,
-        samples, metrics: plain data kept in the record). ``at_least``: a key field (a number of
-        games) for which a record with a larger value is up to date too, so that a smaller
-        measurement never replaces a larger one. ``remote``: build reads no file of this machine
-        but the run's ``inputs`` (and its resume state), so that with --ray it runs as a Ray task."""
-        with self.locked():
-            self.refresh()
-        record = self.manifest["stages"].get(name)
-
-        def same_key(stored: dict) -> bool:
-            if at_least is None:
-                return stored == key
-            return ({k: v for k, v in stored.items() if k != at_least} == {k: v for k, v in key.items() if k != at_least}
-                    and stored.get(at_least, -1) >= key[at_least])
-        if record is not None and same_key(record["key"]) and self.digests(list(record["inputs"])) == record["inputs"] \
-                and self.digests(list(record["files"])) == record["files"] and set(record["inputs"]) == set(inputs):
-            if getattr(self.local, "group", None) is None:
-                print(f"  {name}: up to date (reused {', '.join(record['files']) or 'its record'})")
-            else:
-                self.local.reused.append(name)
-            return record
-        missing = [n for n in inputs if not self.path(n).is_file()]
-        if missing:
-            raise FileNotFoundError(f"stage {name} needs {', '.join(missing)} in {self.dir}, which it does not hold")
-        self.say_reused()
-        self.building = dict(stage=name, key=key, inputs=self.digests(sorted(set(inputs))))
-        started = time.perf_counter()
-        if remote and getattr(self.cfg, "ray", ""):
-            print(f"  {name}: building as a Ray task")
-            facts = self.build_remotely(build, inputs)
-        else:
-            facts = build()
-        files = facts.pop("files")
-        print(f"  {name}: made {', '.join(files) or 'its record'} in {time.perf_counter() - started:.0f} s")
-        record = dict(key=key, inputs=self.digests(sorted(set(inputs))), files=self.digests(files), **facts)
-        if hasattr(self.cfg, "precision"):  # how it ran (not what it is: not in the key)
-            record["precision"] = self.cfg.precision
-        if getattr(self.cfg, "compile", "off") == "on":
-            record["compiled"] = True
-        with self.locked():
-            self.refresh()
-            self.manifest["stages"][name] = record
-            self.own_stages.add(name)
-            write_json(self.manifest_path, self.manifest)
-        return record
-
-    def build_remotely(self, build: Callable[[], dict], inputs: Sequence[str]) -> dict:
-        """build() as a Ray task (remote_build) on the stage's input files and resume state, sent by
-        content; the files it made come back and are written here, each atomically."""
-        cluster.connect(self.cfg.ray)
-        resume = self.resume_path()
-        sent = {n: self.path(n) for n in [*inputs, *([resume.name] if resume.is_file() else [])]}
-        facts, made = cluster.call(remote_build, (self, build, cluster.ship(sent)), threads=self.cfg.threads,
-                                   gpus=cluster.gpus_for(self.cfg.device))
-        for name, content in made.items():
-            ppo.atomic_write(self.path(name), lambda f: f.write(content))
-        resume.unlink(missing_ok=True)   # the stage is built: the state it resumed from has done its job
-        return facts
-
-    def side_by_side(self, *parts: Callable[[], object]) -> list:
-        """Call each part (parts of the pipeline that need nothing of each other) and return their
-        results: with --ray in threads of their own, so that their stages' tasks run at once
-        (Ray schedules them as CPUs free up); else one after the other."""
-        if not getattr(self.cfg, "ray", "") or len(parts) < 2:
-            return [part() for part in parts]
-        label = getattr(self.local, "group", None)
-
-        def in_group(part: Callable[[], object]):   # each thread says its stages under the caller's group
-            if label is None:
-                return part()
-            with self.group(label):
-                return part()
-        with ThreadPoolExecutor(len(parts)) as pool:
-            futures = [pool.submit(in_group, part) for part in parts]
-            return [future.result() for future in futures]   # the first failure is raised here
-
-    @contextlib.contextmanager
-    def group(self, label: str):
-        """Stages checked inside are said together: those up to date in one line, "LABEL: up to date
-        (reused FIRST .. LAST, N stages)", rather than a line each (a rerun of a whole run stays
-        short); a stage that is built says its own lines, after the reused ones before it. One
-        group per thread."""
-        self.local.group, self.local.reused = label, []
-        yield
-        self.say_reused()
-        self.local.group = None
-
-    def say_reused(self) -> None:
-        """The open group's up-to-date stages not yet said, in one line (before a stage is built or
-        evaluated, and when the group ends)."""
-        names = getattr(self.local, "reused", [])
-        if names:
-            span = names[0] if len(names) == 1 else f"{names[0]} .. {names[-1]}, {len(names)} stages"
-            print(f"  {self.local.group}: up to date (reused {span})")
-            self.local.reused = []
-
-    def say(self, line: str) -> None:
-        """Print a result line of the open group after its up-to-date stages, which come first."""
-        self.say_reused()
-        print(line)
-
-    def header(self) -> str:
-        """A command's first line about this run: the game, the folder and what the command starts from."""
-        recorded = len(self.manifest["stages"])
-        start = f"{recorded} stages recorded, each reused while up to date" if recorded else "a new run"
-        resumable = sorted(p.name for p in self.dir.glob("*.state.pt"))
-        if resumable:
-            start += f"; a stage killed part-way resumes from {', '.join(resumable)}"
-        return f"{self.game} run in {self.dir}: {start}"
-
-    # ---- resuming a stage part-way
-
-    def resume_path(self) -> Path:
-        """Where the stage being built keeps its resume state: ``<stage>.state.pt``."""
-        return self.path(f"{self.building['stage']}.state.pt")
-
-    def load_resume(self) -> dict | None:
-        """The resume state the stage being built saved, if it was saved under the same key and
-        from the same input files; a stale one (other flags, a retrained input) is removed."""
-        path = self.resume_path()
-        if not path.exists():
-            return None
-        state = ppo.load_plain(path, "resume state")
-        if {k: state.get(k) for k in self.building} != self.building:
-            print(f"  {self.building['stage']}: {path.name} was saved under other flags or inputs; starting afresh")
-            path.unlink()
-            return None
-        return state
-
-    def save_resume(self, state: dict) -> None:
-        """Save the stage being built part-way (atomically), stamped with its key and inputs."""
-        ppo.atomic_write(self.resume_path(), lambda f: torch.save({**state, **self.building}, f))
-
-    def save_progress(self, log_path: Path, history: list[dict], net: torch.nn.Module,
-                      optimizer: torch.optim.Optimizer, iterations: int, seconds: float,
-                      extra: dict | None = None, now: bool = False) -> None:
-        """After each PPO iteration of the stage being built: its log (logs/*.csv), and every
-        RESUME_EVERY iterations but the last (or ``now``) its resume state, with ``extra``'s entries."""
-        ppo.write_csv(log_path, history)
-        if (now or len(history) % RESUME_EVERY == 0) and len(history) < iterations:
-            self.save_resume(dict(net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
-                                  seconds=seconds, **(extra or {})))
-
-    def set_members(self, **members) -> None:
-        with self.locked():
-            self.refresh()
-            self.manifest["members"].update(members)
-            self.own_members.update(members)
-            write_json(self.manifest_path, self.manifest)
-
-    def members(self, name: str, made_by: str):
-        with self.locked():
-            self.refresh()
-        if name not in self.manifest["members"]:
-            raise FileNotFoundError(f"{self.dir} has no {name.replace('_', ' ')} in its manifest; run {made_by} first")
-        return self.manifest["members"][name]
-
-    def save(self) -> None:
-        with self.locked():
-            self.refresh()
-            write_json(self.manifest_path, self.manifest)
-
-    # ---- results and evaluations
-
-    def results(self) -> dict:
-        path = self.path("results.json")
-        return read_json(path, "results file") if path.exists() else {}
-
-    def write_results(self, section: str, data, merge: bool = False) -> bool:
-        """Store ``data`` as results.json's ``section`` (``merge``: update the section's keys, keeping the
-        others); the file is rewritten only if a value moved by more than RESULTS_TOLERANCE. True if written."""
-        with self.locked():
-            results = self.results()
-            results[section] = {**results.get(section, {}), **data} if merge else data
-            return write_json(self.path("results.json"), results, RESULTS_TOLERANCE)
-
-    def stored_evaluations(self) -> dict:
-        return read_json(self.evaluations_path, "evaluations file") if self.evaluations_path.exists() else {}
-
-    def report(self, *names: str) -> str:
-        """'wrote A; B unchanged in RUN_DIR': which files this command changed (see evaluate.report)."""
-        return report(self.dir, names, self.before)
-
-    def evaluate(self, name: str, a: str, b: str, games: int, seed: int, desc: str | None = None) -> dict:
-        """match(a, b) with checkpoint specs relative to the run directory (``random-ens`` and
-        ``random-ens-game``: over the run's sub-policies), reused from evaluations.json when the same agents (by digest), seed and game
-        settings were played at least as often."""
-        resolved = [str(self.path(s)) if s.endswith(".pt") else f"{s}:{self.dir}" if f"{s}:" in RANDOM_ENSEMBLES
-                    else s for s in (a, b)]
-        inputs = {}
-        for spec in resolved:
-            if spec.endswith(".pt") and not Path(spec).is_file() and self.recorded_digest(spec):
-                # a checkpoint left out of the tree (an ablation arm's): its stored results still count
-                inputs[str(Path(spec).relative_to(self.dir))] = self.recorded_digest(spec)
-                continue
-            inputs.update({str(p.relative_to(self.dir) if p.is_relative_to(self.dir) else p): ppo.file_digest(p)
-                           for p in spec_files(spec)})
-        settings = dict(a=a, b=b, inputs=inputs, seed=seed, max_ticks=self.cfg.max_ticks,
-                        step_penalty=self.cfg.step_penalty)
-        self.evaluations = self.stored_evaluations()  # with what another command on this run may have added
-        stored = self.evaluations.get(name)
-        if stored is not None and {k: stored.get(k) for k in settings} == settings and stored["games"] >= games:
-            return stored
-        self.say_reused()
-        result = match(*resolved, games=games, seed=seed, max_ticks=self.cfg.max_ticks,
-                       step_penalty=self.cfg.step_penalty, device=self.cfg.device,
-                       progress=self.cfg.progress, desc=desc or name, precision=self.cfg.precision,
-                       ray=self.cfg.ray or None)
-        with self.locked():
-            self.evaluations = self.stored_evaluations()
-            self.evaluations[name] = {**settings, **result, "precision": self.cfg.precision}
-            write_json(self.evaluations_path, self.evaluations)
-        print(f"  {name}: {describe(result)}")
-        return self.evaluations[name]
-
-
-def remote_build(run: Run, build: Callable[[], dict], shipped: dict) -> tuple[dict, dict[str, bytes]]:
-    """A stage's build() in a Ray task, in a scratch folder of the worker holding the files it was
-    sent (``run`` and ``build``: the driver's, pickled; the run's folder becomes the scratch one).
-    -> (build's facts, {name: bytes} of every file it wrote or changed but its resume state)."""
-    with tempfile.TemporaryDirectory(prefix="hasp-stage-") as scratch:
-        folder = cluster.unpack(shipped, Path(scratch))
-        run.dir, run.manifest_path, run.evaluations_path = folder, folder / "manifest.json", folder / "evaluations.json"
-        before = {p: ppo.file_digest(p) for p in folder.rglob("*") if p.is_file()}
-        facts = build()
-        made = {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-                if p.is_file() and not p.name.endswith(".state.pt") and before.get(p) != ppo.file_digest(p)}
-    return facts, made
-
-
-def describe(result: dict) -> str:
-    """A match result in one line; each +- is a 95% interval's half-width."""
-    return (f"score {result['score']:.1%} +- {result['score_ci']:.1%} "
-            f"(W/D/L {result['wins']}/{result['draws']}/{result['losses']}), "
-            f"reward {result['mean_reward']:+.3f} +- {result['reward_ci']:.3f}, {result['mean_ticks']:.0f} ticks "
-            f"(+-: 95% intervals)")
-
-
-# =========================================================================== the stage command line
-
-
-def stop_on_sigterm() -> None:
-    """Make SIGTERM (kill, a job scheduler) end the process the way Ctrl-C does: each command's
-    KeyboardInterrupt handler prints its one line, and files already saved stay whole."""
-    def interrupt(*_):
-        raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, interrupt)
-
-
-def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], None]], description: str,
-               help_groups: Sequence[str] = ("run", "game", "training", "hasp", "evaluation", "figures"),
-               existing: bool = False, subcommands: dict[str, str] | None = None) -> int:
-    """Entry point of csp.py, hasp.py and plots.py.
-
-    ``--help`` lists the flags of ``help_groups`` (those the script reads), for the game given or each game.
-    ``--game NAME`` runs that game's stage; without it every game runs in order (rps, then
-    generals), each with the flags it knows (a flag that no game knows is an error), after a line
-    naming the game and the run (Run.header). User mistakes print one line and return 1; Ctrl-C
-    prints one line and returns 130 (every file is written atomically, so what was saved is whole
-    and a rerun resumes from it).
-    """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    top = argparse.ArgumentParser(add_help=False)
-    top.add_argument("--game", choices=list(stages))
-    known, rest = top.parse_known_args(argv)
-    games = [known.game] if known.game else list(stages)
-    parsers = {g: ppo.config_parser(CONFIGS[g], f"{description} ({g})", only_given=True, help_groups=help_groups)
-               for g in games}
-    for g, parser in parsers.items():
-        parser.prog = f"{Path(sys.argv[0]).name} --game {g}"
-        parser.usage = "%(prog)s [FLAGS]"  # the flags are listed below, by group
-    if any(a in ("-h", "--help") for a in rest):
-        script = Path(sys.argv[0]).name
-        if not known.game:   # one screen: what the script does and where each game's flags are
-            print(f"usage: {script} [--game {{{','.join(stages)}}}] [FLAGS]\n\n{description}\nWithout --game, "
-                  f"every game runs in turn ({', '.join(stages)}), each with the flags it knows.\n")
-            for name, what in (subcommands or {}).items():
-                print(f"  {script} {name:<14} {what}")
-            print("\nEach game's flags: " + ", ".join(f"{script} --game {g} --help" for g in stages))
-            return 0
-        print(description + "\n")
-        parsers[known.game].print_help()
-        return 0
-    parsed = {g: parsers[g].parse_known_args(rest) for g in games}
-    unknown = set.intersection(*(set(a for a in extra if a.startswith("-")) for _, extra in parsed.values()))
-    stray = [a for a in rest if not a.startswith("-") and all(a in extra for _, extra in parsed.values())]
-    if unknown or stray or (known.game and parsed[known.game][1]):
-        bad = sorted(unknown) or stray or parsed[known.game][1]
-        parsers[games[0]].error(f"unrecognized arguments: {' '.join(bad)}")
-
-    def body() -> None:
-        for g in games:
-            run = Run.open(CONFIGS[g], g, vars(parsed[g][0]), existing)
-            print(run.header())
-            stages[g](run)
-    return guarded(body, "every file saved so far is complete; rerun the same command to resume")
-
-
-USER_ERRORS = (FileNotFoundError, ppo.CheckpointError, ValueError, cluster.RayError)  # a user's mistake: one line
-
-
-def guarded(body: Callable[[], None], after_interrupt: str) -> int:
-    """Run a command's body: 0 when it ends, 1 with one line for a user's mistake (USER_ERRORS), 130
-    with ``interrupted: <after_interrupt>`` on Ctrl-C or SIGTERM (every file is written atomically, so
-    what was saved is whole)."""
-    stop_on_sigterm()
-    try:
-        body()
-    except USER_ERRORS as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"interrupted: {after_interrupt}", file=sys.stderr)
-        return 130
-    return 0
-
-
-def benchmark_main(config_cls, argv: Sequence[str] | None, description: str, run: Callable[[object], str]) -> int:
-    """Entry point of a resumable benchmark (learner.py, hasp.py bench): its flags, checked, then
-    ``run(cfg)`` on --threads threads, whose summary line is printed. A user's mistake prints one
-    line and returns 1; Ctrl-C one line and 130 (what was saved is whole: a rerun resumes)."""
-    cfg = ppo.parse_config(config_cls, sys.argv[1:] if argv is None else argv, description)
-
-    def body() -> None:
-        validate(cfg)
-        torch.set_num_threads(cfg.threads)
-        generals_env.set_threads(cfg.threads)
-        print(run(cfg))
-    return guarded(body, "the state saved last is complete; rerun the same command to resume")
-
-
-def benchmark_sweep(config_cls, argv: Sequence[str] | None, description: str, run: Callable[[object], str],
-                    inputs: Callable[[object], list[Path]], seed_flag: str = "--seed") -> int:
-    """Entry point of a benchmark's sweep (hasp.py sweep, learner.py sweep): the arms (``--arm
-    NAME=FLAGS``, repeated) times the seeds (``--seeds``, given as ``seed_flag``), each in
-    ROOT/<NAME>_s<SEED> with the flags after ``--`` shared
-    by all; each arm resumes or is skipped once finished, as its own benchmark command would. With
-    --ray every arm and seed is a Ray task (benchmark_task: ``inputs(cfg)`` and the arm's folder
-    sent by content, its folder sent back and written here as each ends), side by side."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    shared = argv[argv.index("--") + 1:] if "--" in argv else []
-    parser = argparse.ArgumentParser(prog=f"{Path(sys.argv[0]).name} sweep", description=description + " Flags "
-                                     "after -- go to every arm (the benchmark's own flags: bench --help).")
-    parser.add_argument("--root", required=True, help="folder of the arms' folders, <NAME>_s<SEED> each")
-    parser.add_argument("--arm", action="append", required=True, metavar="NAME=FLAGS",
-                        help="an arm: its name and its flags in one argument, e.g. 'k4=--hasp-interval 4'")
-    parser.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default: 0,1,2)")
-    parser.add_argument("--ray", nargs="?", const=cluster.default_address(), metavar="ADDRESS",
-                        help="run the arms as Ray tasks side by side: alone, on a Ray of this machine's cores (or "
-                             "the cluster in RAY_ADDRESS); with ADDRESS, on the cluster there")
-    args = parser.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
-    try:
-        seeds = [int(x) for x in args.seeds.split(",")]
-    except ValueError:
-        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    jobs = []
-    for arm in args.arm:
-        name, _, flags = arm.partition("=")
-        if not name or "/" in name:
-            parser.error(f"--arm {arm!r}: give NAME=FLAGS, the name a folder name")
-        jobs += [ppo.parse_config(config_cls, [*shared, *flags.split(), "--run-dir",
-                                               str(Path(args.root) / f"{name}_s{seed}"), seed_flag, str(seed)],
-                                  description) for seed in seeds]
-
-    def body() -> None:
-        for cfg in jobs:
-            validate(cfg)
-        if args.ray is None:
-            for cfg in jobs:
-                torch.set_num_threads(cfg.threads)
-                generals_env.set_threads(cfg.threads)
-                print(run(cfg), flush=True)
-            return
-        cluster.connect(args.ray)
-        for cfg in jobs:
-            for path in [*inputs(cfg), Path(cfg.run_dir)]:
-                if path.is_absolute() or ".." in path.parts:
-                    raise ValueError(f"--ray: {path} must lie under the current folder (a task rebuilds it there)")
-
-        def one(cfg) -> str:
-            folder = Path(cfg.run_dir)
-            sent = {str(p): p for p in [*inputs(cfg), *(f for f in folder.rglob("*") if f.is_file())]
-                    if not p.name.startswith(".")}
-            summary, files = cluster.call(benchmark_task, (run, cfg, cluster.ship(sent)), threads=cfg.threads,
-                                          gpus=cluster.gpus_for(cfg.device))
-            for name, content in files.items():
-                ppo.atomic_write(name, lambda f: f.write(content))
-            for stale in set(str(f) for f in folder.rglob("*") if f.is_file()) - set(files):
-                Path(stale).unlink()   # what the arm removed when it ended (its resume state)
-            print(summary, flush=True)
-            return summary
-        with ThreadPoolExecutor(len(jobs)) as pool:
-            for future in [pool.submit(one, cfg) for cfg in jobs]:
-                future.result()
-    return guarded(body, "every arm's folder holds what it had saved; rerun the same command to resume")
-
-
-def benchmark_task(run: Callable[[object], str], cfg, shipped: dict) -> tuple[str, dict[str, bytes]]:
-    """One arm of a sweep in a Ray task: its files written in a scratch folder at their paths
-    relative to the sweep's folder, run(cfg) there. -> (its summary, {path: bytes} of its folder)."""
-    with tempfile.TemporaryDirectory(prefix="hasp-arm-") as scratch:
-        cluster.unpack(shipped, Path(scratch))
-        home = os.getcwd()
-        os.chdir(scratch)   # a worker runs one task at a time: the arm's relative paths resolve here
-        try:
-            summary = run(cfg)
-            folder = Path(cfg.run_dir)
-            files = {str(f): f.read_bytes() for f in folder.rglob("*") if f.is_file() and not f.name.startswith(".")}
-        finally:
-            os.chdir(home)
-    return summary, files
 
 
 # =========================================================================== agents from a spec
@@ -1024,12 +75,12 @@ def hasp_sub_policy_files(path: Path, metadata: dict) -> list[Path]:
     """The sub-policies of a HASP checkpoint (named relative to its folder), checked by digest."""
     files = [path.parent / name for name in metadata.get("sub_policies", [])]
     if not files:
-        raise ppo.CheckpointError(f"checkpoint {path} is a MetaPolicy without its list of sub-policies")
+        raise nets.CheckpointError(f"checkpoint {path} is a MetaPolicy without its list of sub-policies")
     for f, digest in zip(files, metadata["sub_policy_sha256"]):
         if not f.is_file():
             raise FileNotFoundError(f"HASP checkpoint {path} needs its sub-policy {f}, which does not exist")
-        if ppo.file_digest(f) != digest:
-            raise ppo.CheckpointError(f"HASP checkpoint {path}: its sub-policy {f} changed after HASP was trained")
+        if nets.file_digest(f) != digest:
+            raise nets.CheckpointError(f"HASP checkpoint {path}: its sub-policy {f} changed after HASP was trained")
     return files
 
 
@@ -1040,8 +91,8 @@ def spec_files(spec: str) -> list[Path]:
         return []
     if spec.startswith(tuple(RANDOM_ENSEMBLES)):
         return random_ensemble_files(spec)
-    net, metadata = ppo.load_checkpoint(check_spec(spec))
-    return [Path(spec)] + (hasp_sub_policy_files(Path(spec), metadata) if type(net).__name__ in ppo.HIGH_LEVEL
+    net, metadata = nets.load_checkpoint(check_spec(spec))
+    return [Path(spec)] + (hasp_sub_policy_files(Path(spec), metadata) if type(net).__name__ in nets.HIGH_LEVEL
                            else [])
 
 
@@ -1063,27 +114,27 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
                 "idle": lambda n, seats: flobot.IdleAgent(n, seats),
                 "random": lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)}
     if spec in scripted:
-        make, nets = scripted[spec], []
+        make, networks = scripted[spec], []
     elif spec.startswith(tuple(RANDOM_ENSEMBLES)):
-        bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
+        bank = nets.SubPolicyBank([nets.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
                                  device, precision)
         interval = RANDOM_ENSEMBLES[spec.split(":", 1)[0] + ":"]
-        make, nets = (lambda n, seats: ppo.HASPAgent(None, bank, n, seats, device, seed=seed,
-                                                     interval=interval)), bank.nets
+        make, networks = (lambda n, seats: nets.HASPAgent(None, bank, n, seats, device, seed=seed,
+                                                         interval=interval)), bank.nets
     else:
         path = check_spec(spec)
-        net, metadata = ppo.load_checkpoint(path, device=device)
-        if type(net).__name__ in ppo.HIGH_LEVEL:
+        net, metadata = nets.load_checkpoint(path, device=device)
+        if type(net).__name__ in nets.HIGH_LEVEL:
             subs = hasp_sub_policy_files(path, metadata)
-            bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
+            bank = nets.SubPolicyBank([nets.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
             interval = metadata.get("interval", 1)  # HASP checkpoints made before the interval picked every tick
-            make = lambda n, seats: ppo.HASPAgent(net, bank, n, seats, device, seed=seed, interval=interval)  # noqa: E731
-            nets = [*bank.nets] + ([net] if "in_channels" in net.kwargs else [])
+            make = lambda n, seats: nets.HASPAgent(net, bank, n, seats, device, seed=seed, interval=interval)  # noqa: E731
+            networks = [*bank.nets] + ([net] if "in_channels" in net.kwargs else [])
         elif type(net).__name__ == "ConvPolicy":
-            make, nets = (lambda n, seats: ppo.PolicyAgent(net, n, seats, device, greedy, precision)), [net]
+            make, networks = (lambda n, seats: nets.PolicyAgent(net, n, seats, device, greedy, precision)), [net]
         else:
-            raise ppo.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
-    make.channels = max((n.kwargs["in_channels"] for n in nets), default=0)  # the planes its networks read
+            raise nets.CheckpointError(f"checkpoint {path} holds a {type(net).__name__}, not a generals agent")
+    make.channels = max((n.kwargs["in_channels"] for n in networks), default=0)  # the planes its networks read
     return make
 
 
@@ -1260,7 +311,7 @@ def play_shard(make_a: AgentFactory, make_b: AgentFactory, first: int, n: int, s
         if tally is not None:
             tally.add_shard({**shard, "out": stop.games}, ended=stop.games["ended"])
         raise
-    if isinstance(agent_a, ppo.HASPAgent):
+    if isinstance(agent_a, nets.HASPAgent):
         shard["choices"] = agent_a.choices
     if tally is not None:
         tally.add_shard(shard)
@@ -1354,7 +405,7 @@ def save_replays(recorder: ReplayRecorder, folder, seed: int, first: int, names:
         replay_id = f"{seed}_{first + e:04d}"
         usernames = names if seat_a[e] == 0 else names[::-1]
         text = json.dumps(recorder.replay(e, usernames, replay_id)).encode()
-        ppo.atomic_write(Path(folder) / f"{replay_id}.gioreplay", lambda f: f.write(text))
+        nets.atomic_write(Path(folder) / f"{replay_id}.gioreplay", lambda f: f.write(text))
 
 
 COLOUR_NAMES = ("red", "blue")  # generals_env.render_rgb's colours of seats 0 and 1
@@ -1371,7 +422,7 @@ class GifRecorder:
 
     def caption(self) -> str:
         acting = ""
-        if isinstance(self.agent_a, ppo.HASPAgent) and self.agent_a.last_choice[0] >= 0:
+        if isinstance(self.agent_a, nets.HASPAgent) and self.agent_a.last_choice[0] >= 0:
             acting = f" playing csp_{self.agent_a.last_choice[0]}"
         return f"{COLOUR_NAMES[0]}: {self.names[0]}{acting}\n{COLOUR_NAMES[1]}: {self.names[1]}"
 
@@ -1407,7 +458,7 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         raise ValueError(f"--against must be one of {', '.join(IMITATION_OPPONENTS)}, got {against!r}")
     if Path(checkpoint).suffix != ".pt":
         raise ValueError(f"imitation scores a ConvPolicy checkpoint (.pt) against FloBot's actions, got {checkpoint!r}")
-    net, _ = ppo.load_checkpoint(checkpoint, expected_class="ConvPolicy", device=device)
+    net, _ = nets.load_checkpoint(checkpoint, expected_class="ConvPolicy", device=device)
     net.eval()
     memory = needs_memory(net.kwargs["in_channels"])
     counts = dict(samples=0, correct=0, moves=0, correct_moves=0)
@@ -1419,11 +470,11 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
         o = torch.as_tensor(obs[games_now[:, None], scored].reshape(-1, *obs.shape[2:]), device=device)
         m = torch.as_tensor(info["action_mask"][games_now[:, None], scored].reshape(len(o), -1), device=device)
         rows = torch.as_tensor((games_now[:, None] * 2 + scored).reshape(-1), device=device)  # a recurrent net's
-        with ppo.autocast(precision, device):
-            logits, _, after = ppo.policy_step(net, o, None if net_memory is None else net_memory[rows])
+        with nets.autocast(precision, device):
+            logits, _, after = nets.policy_step(net, o, None if net_memory is None else net_memory[rows])
         if after is not None:
             net_memory[rows] = after.float()
-        predicted = ppo.masked_log_probs(logits, m).argmax(-1).cpu().numpy()
+        predicted = nets.masked_log_probs(logits, m).argmax(-1).cpu().numpy()
         executed = actions[games_now[:, None], scored].reshape(-1)
         moved = executed != env.pass_action
         counts["samples"] += len(executed)
@@ -1440,7 +491,7 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
             flobot_seats = ((first + np.arange(n)) % 2)[:, None]
             players = [flobot.FloBotAgent(n, flobot_seats), flobot.RandomAgent(n, 1 - flobot_seats, seed=seed + first)]
         # memory of each (game, seat) it follows; the games of a batch do not restart
-        net_memory = torch.zeros(n * 2, ppo.memory_size(net), device=device) if ppo.memory_size(net) else None
+        net_memory = torch.zeros(n * 2, nets.memory_size(net), device=device) if nets.memory_size(net) else None
         play(maps(n, seed, first, max_ticks, memory=memory), players, on_step=score)
     return dict(accuracy=counts["correct"] / counts["samples"], samples=counts["samples"],
                 move_accuracy=counts["correct_moves"] / max(counts["moves"], 1), moves=counts["moves"])
@@ -1497,7 +548,7 @@ def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_tick
     the game's last, if it ended before). Returns (n_states, C, H, W) int16."""
     rng = np.random.default_rng(seed)
     take_at = rng.integers(20, 150, size=n_states)
-    bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in sub_policies])
+    bank = nets.SubPolicyBank([nets.load_checkpoint(f, "ConvPolicy")[0] for f in sub_policies])
     memory = needs_memory(*(net.kwargs["in_channels"] for net in bank.nets))
     env = generals_env.GeneralsEnv(n_states, max_ticks=min(max_ticks, int(take_at.max()) + 1), seed=seed,
                                    autoreset=False, memory=memory)
@@ -1508,7 +559,7 @@ def probe_states(sub_policies: Sequence[str], n_states: int, seed: int, max_tick
         probes[now] = obs[now, 0]
 
     torch.manual_seed(seed)
-    play(env, [ppo.HASPAgent(None, bank, n_states, seat, seed=seed + seat) for seat in (0, 1)], on_step=keep)
+    play(env, [nets.HASPAgent(None, bank, n_states, seat, seed=seed + seat) for seat in (0, 1)], on_step=keep)
     return probes
 
 
@@ -1521,10 +572,53 @@ def tsne_inputs(sub_policies: Sequence[str], probes: np.ndarray, n_points: int) 
     size = min(len(g) for g in groups)  # equal lengths: t-SNE needs one dimension for all points
     points = []
     for f in sub_policies:
-        net = ppo.load_checkpoint(f, "ConvPolicy")[0].eval()
-        probs = torch.softmax(ppo.policy_step(net, torch.as_tensor(probes))[0], dim=-1).numpy()
+        net = nets.load_checkpoint(f, "ConvPolicy")[0].eval()
+        probs = torch.softmax(nets.policy_step(net, torch.as_tensor(probes))[0], dim=-1).numpy()
         points.append([probs[g[:size]].reshape(-1) for g in groups])
     return np.asarray(points, dtype=np.float32)
+
+
+def describe(result: dict) -> str:
+    """A match result in one line; each +- is a 95% interval's half-width."""
+    return (f"score {result['score']:.1%} +- {result['score_ci']:.1%} "
+            f"(W/D/L {result['wins']}/{result['draws']}/{result['losses']}), "
+            f"reward {result['mean_reward']:+.3f} +- {result['reward_ci']:.3f}, {result['mean_ticks']:.0f} ticks "
+            f"(+-: 95% intervals)")
+
+
+
+def cached(run: Run, name: str, a: str, b: str, games: int, seed: int, desc: str | None = None) -> dict:
+    """match(a, b) for a stage of ``run``, kept in its evaluations.json under ``name``: checkpoint specs
+    relative to the run directory (``random-ens`` and ``random-ens-game``: over the run's sub-policies);
+    a stored evaluation of the same agents (by digest), seed and game settings, with at least as many
+    games, is reused, and a smaller one never replaces it."""
+    resolved = [str(run.path(s)) if s.endswith(".pt") else f"{s}:{run.dir}" if f"{s}:" in RANDOM_ENSEMBLES
+                else s for s in (a, b)]
+    inputs = {}
+    for spec in resolved:
+        if spec.endswith(".pt") and not Path(spec).is_file() and run.recorded_digest(spec):
+            # a checkpoint left out of the tree (an ablation arm's): its stored results still count
+            inputs[str(Path(spec).relative_to(run.dir))] = run.recorded_digest(spec)
+            continue
+        inputs.update({str(p.relative_to(run.dir) if p.is_relative_to(run.dir) else p): nets.file_digest(p)
+                       for p in spec_files(spec)})
+    settings = dict(a=a, b=b, inputs=inputs, seed=seed, max_ticks=run.cfg.max_ticks,
+                    step_penalty=run.cfg.step_penalty)
+    run.evaluations = run.stored_evaluations()  # with what another command on this run may have added
+    stored = run.evaluations.get(name)
+    if stored is not None and {k: stored.get(k) for k in settings} == settings and stored["games"] >= games:
+        return stored
+    run.say_reused()
+    result = match(*resolved, games=games, seed=seed, max_ticks=run.cfg.max_ticks,
+                   step_penalty=run.cfg.step_penalty, device=run.cfg.device,
+                   progress=run.cfg.progress, desc=desc or name, precision=run.cfg.precision,
+                   ray=run.cfg.ray or None)
+    with run.locked():
+        run.evaluations = run.stored_evaluations()
+        run.evaluations[name] = {**settings, **result, "precision": run.cfg.precision}
+        write_json(run.evaluations_path, run.evaluations)
+    print(f"  {name}: {describe(result)}")
+    return run.evaluations[name]
 
 
 # =========================================================================== the protocol's tables
@@ -1580,9 +674,76 @@ def budget_curve(run: Run, games: int) -> list[dict]:
     points, samples = [], 0
     for name in run.members("curve", "python csp.py --game generals"):
         samples += run.manifest["stages"][Path(name).stem].get("samples", 0) if name != "bc.pt" else 0
-        result = run.evaluate(f"curve {Path(name).stem} vs FloBot", name, "flobot", games, run.cfg.seed + 2)
+        result = cached(run, f"curve {Path(name).stem} vs FloBot", name, "flobot", games, run.cfg.seed + 2)
         points.append(dict(policy=Path(name).stem, samples=samples, **result))
     return points
+
+
+# =========================================================================== zero-sum games and pools
+
+
+def solve_nash(payoff: np.ndarray) -> tuple[np.ndarray, float]:
+    """Maximin mixed strategy of the row player of a zero-sum matrix game.
+
+    payoff (n, m): row player's reward. Solves max_x min_j (x^T payoff)_j over the simplex
+    with scipy's HiGHS LP; returns (x (n,), game value).
+    """
+    payoff = np.asarray(payoff, dtype=np.float64)
+    if payoff.ndim != 2 or 0 in payoff.shape or not np.isfinite(payoff).all():
+        raise ValueError(f"payoff must be a finite non-empty 2-D matrix, got shape {payoff.shape}")
+    n, m = payoff.shape
+    # variables (x_1..x_n, v): minimise -v subject to v <= (x^T payoff)_j, sum x = 1, x >= 0
+    result = linprog(c=np.r_[np.zeros(n), -1.0],
+                     A_ub=np.c_[-payoff.T, np.ones(m)], b_ub=np.zeros(m),
+                     A_eq=np.r_[np.ones(n), 0.0][None], b_eq=[1.0],
+                     bounds=[(0, None)] * n + [(None, None)], method="highs")
+    if not result.success:
+        raise ValueError(f"the Nash LP failed: {result.message}")
+    x = result.x[:n].clip(min=0)
+    return x / x.sum(), float(result.x[-1])
+
+
+# Whether a selector over a pool can gain anything: a pool whose members counter each other has no
+# dominant member, a Nash mixture over several of them, and a best response to each opponent that
+# beats the best single member. The thresholds a pool must meet before HASP is trained over it:
+POOL_CRITERIA = dict(nash_weight=0.2, nash_members=2, gain_points=5.0, cycle_score=0.55)
+NASH_SUPPORT = 0.01   # the Nash weight below which a member is out of the support (LP round-off, noise)
+
+
+def pool_diversity(score: np.ndarray, names: list[str]) -> dict:
+    """The diversity of a pool from its score matrix (n, n) (row against column, 1/2 on the diagonal):
+    dominant: the members scoring >= 1/2 against every other;
+    nash: the Nash mixture of the zero-sum game A = 2 score - 1 (solve_nash), and its support;
+    effective_diversity: p^T [A]+ p with p the Nash mixture (Balduzzi et al. 2019): 0 when one member dominates;
+    gain: what a selector told its opponent wins over the best single member, in score points, in the
+    worst case over the pool's members as opponents (min_j max_i score_ij - max_i min_j score_ij: 0 when a
+    member dominates) and on average over them (mean_j max_i score_ij - max_i mean_j score_ij);
+    cycles: the 3-cycles a > b > c > a whose every edge scores >= POOL_CRITERIA's cycle_score;
+    criteria: which of POOL_CRITERIA the pool meets."""
+    score = np.asarray(score, dtype=np.float64)
+    n = len(names)
+    if score.shape != (n, n) or not np.allclose(score + score.T, 1.0):
+        raise ValueError(f"a pool's score matrix must be ({n}, {n}) with score + score.T = 1, got shape {score.shape}")
+    payoff = 2 * score - 1
+    nash, _ = solve_nash(payoff)
+    others = ~np.eye(n, dtype=bool)
+    dominant = [names[i] for i in range(n) if (score[i][others[i]] >= 0.5).all()]
+    worst_best = int(np.argmax(score.min(axis=1)))
+    mean_best = int(np.argmax(score.mean(axis=1)))
+    edge = score >= POOL_CRITERIA["cycle_score"]
+    cycles = [[names[a], names[b], names[c]] for a in range(n) for b in range(n) for c in range(n)
+              if a < b and a < c and b != c and edge[a, b] and edge[b, c] and edge[c, a]]
+    out = dict(members=list(names), score=score.tolist(), dominant=dominant, nash=nash.tolist(),
+               nash_support=[names[i] for i in range(n) if nash[i] >= NASH_SUPPORT],
+               effective_diversity=float(nash @ np.clip(payoff, 0, None) @ nash),
+               best_single=names[worst_best], gain=float(100 * (score.max(axis=0).min() - score[worst_best].min())),
+               best_single_mean=names[mean_best],
+               gain_mean=float(100 * (score.max(axis=0).mean() - score[mean_best].mean())), cycles=cycles)
+    out["criteria"] = dict(
+        no_dominant=not dominant,
+        nash_spread=int((nash >= POOL_CRITERIA["nash_weight"]).sum()) >= POOL_CRITERIA["nash_members"],
+        gain=out["gain"] >= POOL_CRITERIA["gain_points"], cycle=bool(cycles))
+    return out
 
 
 # =========================================================================== command line
@@ -1625,7 +786,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub.add_argument("--json", action="store_true", help="print one JSON object")
         sub.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     for sub in (m, i):
-        sub.add_argument("--precision", default="fp32", choices=["auto", *ppo.PRECISIONS],
+        sub.add_argument("--precision", default="fp32", choices=["auto", *nets.PRECISIONS],
                          help="the networks' passes: fp32, bf16 autocast, or auto (bf16 where the device has "
                               "native bf16 units) (default: fp32)")
         sub.add_argument("--seed", type=int, default=0, help="seeds the maps and the agents (default: 0)")
@@ -1634,10 +795,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop_on_sigterm()
     try:
-        ppo.check_device(args.device)
+        nets.check_device(args.device)
         if args.command != "curve" and args.max_ticks < 1:
             raise ValueError(f"--max-ticks must be at least 1, got {args.max_ticks}")
-        precision = ppo.resolve_precision(getattr(args, "precision", "fp32"), args.device)
+        precision = nets.resolve_precision(getattr(args, "precision", "fp32"), args.device)
         if args.command == "match":
             result = match(args.a, args.b, args.games, args.seed, args.max_ticks, device=args.device,
                            progress=not args.json, gif=args.gif, preset=args.preset, precision=precision,
@@ -1657,7 +818,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             keys = ("policy", "samples", "games", "wins", "draws", "losses", "score")
             out = [{k: p[k] for k in keys} for p in points]
             text = "\n".join(f"{p['policy']:>20} ({p['samples']:>9,} samples): {describe(p)}" for p in points)
-    except (FileNotFoundError, ppo.CheckpointError, ValueError, cluster.RayError) as e:
+    except (FileNotFoundError, nets.CheckpointError, ValueError, cluster.RayError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as stop:

@@ -28,8 +28,9 @@ saves the engine's games as .gioreplay.
 The standard APIs over it live beside it: ``gym_env.GeneralsGymEnv`` (Gymnasium, id
 ``gym_env:Generals-v0``) and ``pettingzoo_env.GeneralsParallelEnv`` (PettingZoo's Parallel API).
 
-`python generals_env.py bench` measures ticks per second; `python generals_env.py demo` prints a
-game between two random movers; `python generals_env.py replay FILE` plays a replay.
+`python generals_env.py demo` prints a game between two random movers; `python bench/engine_speed.py`
+measures ticks per second; `python replays.py FILE` plays a replay file. Imports no other module of
+the project: everything else builds on it.
 """
 from __future__ import annotations
 
@@ -37,7 +38,6 @@ import argparse
 import dataclasses
 import os
 import sys
-import time
 
 import numba
 import numpy as np
@@ -96,7 +96,7 @@ MEMORY_PLANES = (
 N_MEMORY_CHANNELS = N_CHANNELS + len(MEMORY_PLANES)
 TRAIL_MOVES = 8
 OBS_DTYPE = np.int16
-_INT16_MAX = 32767
+OBS_MAX = 32767  # the largest value of an observation plane: counts saturate there (int16)
 
 # Batches of at least this many games use all numba threads; smaller ones run on one thread,
 # where starting threads would cost more than it saves. On a machine shared with other busy
@@ -696,15 +696,15 @@ def _observe_game(e, kind, owner, army, tick, general, H, W, obs, mask):
     for p in range(P):
         _mark_visible(owner[e], p, H, W, own, row_visible, visible)
         x = obs[e, p]
-        own_total = min(total_army[p], _INT16_MAX)
-        enemy_total = min(all_army - total_army[p], _INT16_MAX)
-        own_land = min(land[p], _INT16_MAX)
-        enemy_land = min(all_land - land[p], _INT16_MAX)
+        own_total = min(total_army[p], OBS_MAX)
+        enemy_total = min(all_army - total_army[p], OBS_MAX)
+        own_land = min(land[p], OBS_MAX)
+        enemy_land = min(all_land - land[p], OBS_MAX)
         phase = tick[e] % FARM_RATE
         moves_first = 1 if p == first else 0
         for i in range(N):
             o, k, v = owner[e, i], kind[e, i], visible[i] == 1
-            a = min(army[e, i], _INT16_MAX)
+            a = min(army[e, i], OBS_MAX)
             x[0, i] = a if o == p else 0
             x[1, i] = a if v and o >= 0 and o != p else 0
             x[2, i] = a if v and o < 0 else 0
@@ -762,7 +762,7 @@ def _memory_game(e, kind, owner, army, tick, H, W, seen_tick, last_owner, last_a
     for p in range(P):
         _mark_visible(owner[e], p, H, W, own, row_visible, visible)
         x = obs[e, p]
-        x[c0, :] = min(t, _INT16_MAX)
+        x[c0, :] = min(t, OBS_MAX)
         for j in range(1, 4):
             x[c0 + j, :] = 0
         for m in range(TRAIL_MOVES):   # trail[e, p, m] = (source, destination, half), m = 0 the latest
@@ -779,8 +779,8 @@ def _memory_game(e, kind, owner, army, tick, H, W, seen_tick, last_owner, last_a
             if v:
                 a_now = army[e, i]
                 before = prev_army[e, p, i]
-                x[c0 + 11, i] = min(max(a_now - before, 0), _INT16_MAX) if before >= 0 else 0
-                x[c0 + 12, i] = min(max(before - a_now, 0), _INT16_MAX) if before >= 0 else 0
+                x[c0 + 11, i] = min(max(a_now - before, 0), OBS_MAX) if before >= 0 else 0
+                x[c0 + 12, i] = min(max(before - a_now, 0), OBS_MAX) if before >= 0 else 0
                 prev_army[e, p, i] = a_now
                 seen_tick[e, p, i] = t
                 last_owner[e, p, i] = owner[e, i]
@@ -794,9 +794,9 @@ def _memory_game(e, kind, owner, army, tick, H, W, seen_tick, last_owner, last_a
             fogged = seen and not v
             k = known_kind[e, p, i]
             x[c0 + 4, i] = seen
-            x[c0 + 5, i] = min(t - seen_tick[e, p, i], _INT16_MAX) if fogged else 0
+            x[c0 + 5, i] = min(t - seen_tick[e, p, i], OBS_MAX) if fogged else 0
             x[c0 + 6, i] = fogged and last_owner[e, p, i] >= 0 and last_owner[e, p, i] != p
-            x[c0 + 7, i] = min(last_army[e, p, i], _INT16_MAX) if fogged else 0
+            x[c0 + 7, i] = min(last_army[e, p, i], OBS_MAX) if fogged else 0
             x[c0 + 8, i] = fogged and k == MOUNTAIN
             x[c0 + 9, i] = fogged and k == CITY
             x[c0 + 10, i] = seen and k == GENERAL and last_owner[e, p, i] != p
@@ -1289,14 +1289,14 @@ def save_gif(frames, path: str, fps: float = 8.0):
         raise ValueError("save_gif: no frames")
     images = [Image.fromarray(f) for f in frames]
     folder, name = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # hidden, like ppo.atomic_write's
+    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # hidden, like nets.atomic_write's
     images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                    duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------
-# The agent interface: every player of batched games, scripted or learned (ppo.py, flobot.py)
+# The agent interface: every player of batched games, scripted or learned (nets.py, flobot.py)
 # ----------------------------------------------------------------------------------------------
 
 def seats_array(seats, n_envs: int) -> np.ndarray:
@@ -1313,7 +1313,7 @@ def seats_array(seats, n_envs: int) -> np.ndarray:
 
 
 class Agent:
-    """Plays some seats of every game of a batched env. Networks, pools, HASP (ppo.py), FloBot
+    """Plays some seats of every game of a batched env. Networks, pools, HASP (nets.py), FloBot
     and the scripted players (flobot.py) and PPO's training opponents all speak this API; it
     needs numpy only.
 
@@ -1363,76 +1363,24 @@ class Agent:
 
 
 # ----------------------------------------------------------------------------------------------
-# CLI: benchmark and demo
+# CLI: a demo
 # ----------------------------------------------------------------------------------------------
-
-def bench(n_envs_list=(1, 1024), seconds=3.0, seed=0, memories=(False, True), rules_list=RULES):
-    """Ticks per second of GeneralsEnv on 12x12 (one tick = both players act, obs and masks of
-    both produced), with the classic planes and with the memory planes, under each move order
-    (the memory planes under the classic order only); the cost of picking random legal moves is
-    timed separately."""
-    results = {}
-    cases = [(n, m, r) for r in rules_list for m in memories for n in n_envs_list if r == "classic" or not m]
-    for n_envs, memory, rules in cases:
-        env = GeneralsEnv(n_envs, seed=seed, memory=memory, rules=rules)
-        mover = RandomLegalMover(seed)
-        obs, info = env.reset()
-        for _ in range(5):  # warm-up (compilation)
-            obs, _, _, _, info = env.step(mover(info["action_mask"]))
-        steps, env_time, pick_time = 0, 0.0, 0.0
-        while env_time + pick_time < seconds:
-            t0 = time.perf_counter()
-            actions = mover(info["action_mask"])
-            t1 = time.perf_counter()
-            obs, _, _, _, info = env.step(actions)
-            t2 = time.perf_counter()
-            pick_time += t1 - t0
-            env_time += t2 - t1
-            steps += 1
-        result = results[n_envs, memory, rules] = dict(ticks_per_s=steps * n_envs / env_time,
-                                                       pick_ticks_per_s=steps * n_envs / pick_time)
-        print(f"n_envs={n_envs:5d}, {rules} rules, {'memory' if memory else 'classic'} planes: "
-              f"{result['ticks_per_s']:12,.0f} "
-              f"ticks/s (engine: step + obs + masks, both players); random-legal picking alone "
-              f"{result['pick_ticks_per_s']:12,.0f} ticks/s")
-    print(f"numba threads: {numba.get_num_threads()}")
-    return results
-
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("command", choices=["bench", "demo", "replay"],
-                        help="bench: ticks per second; demo: a game of random movers; replay FILE: play a .gior or "
-                             ".gioreplay file in the engine and print its result")
-    parser.add_argument("file", nargs="?", help="replay: the replay file")
-    parser.add_argument("--seconds", type=float, default=3.0, help="bench: time per batch size (default: 3)")
-    parser.add_argument("--seed", type=int, default=0, help="bench, demo: seed (default: 0)")
-    parser.add_argument("--preset", default=None, choices=[None, "1v1"], help="demo: map preset")
+    parser.add_argument("command", choices=["demo"], help="demo: a game of random movers, printed")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    parser.add_argument("--preset", default=None, choices=[None, "1v1"], help="map preset")
     args = parser.parse_args(argv)
-    if args.command == "replay":
-        if not args.file:
-            parser.error("replay needs a FILE (.gior or .gioreplay)")
-        import replays  # here, not at the top: replays.py builds on this module
-        try:
-            replay = replays.load_replay(args.file)
-            print(replays.describe_replay(replay, replays.play_replay(replay)), flush=True)
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 1
-        except BrokenPipeError:  # the reader of a pipe (| head) stopped early: what it read is whole
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    if args.command == "bench":
-        bench(seconds=args.seconds, seed=args.seed)
-    else:
-        env = GeneralsEnv(1, seed=args.seed, preset=args.preset, autoreset=False)
-        mover = RandomLegalMover(args.seed)
-        obs, info = env.reset()
-        for _ in range(100):
-            obs, reward, terminated, truncated, info = env.step(mover(info["action_mask"]))
-            if terminated[0] or truncated[0]:
-                break
-        print(env.render(0))
+    env = GeneralsEnv(1, seed=args.seed, preset=args.preset, autoreset=False)
+    mover = RandomLegalMover(args.seed)
+    obs, info = env.reset()
+    for _ in range(100):
+        obs, reward, terminated, truncated, info = env.step(mover(info["action_mask"]))
+        if terminated[0] or truncated[0]:
+            break
+    print(env.render(0))
+    return 0
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from generals_env import _INT16_MAX, OBS_DTYPE, GeneralsEnv
+from generals_env import OBS_MAX, OBS_DTYPE, GeneralsEnv
 
 GYMNASIUM_ID = "Generals-v0"
 
@@ -37,7 +37,7 @@ class GeneralsGymEnv(gym.Env):
         self.opponent = opponent
         self.render_mode = render_mode
         H, W = self.env.height, self.env.width
-        self.observation_space = spaces.Box(-_INT16_MAX - 1, _INT16_MAX,
+        self.observation_space = spaces.Box(-OBS_MAX - 1, OBS_MAX,
                                             (self.env.n_channels, H, W), dtype=OBS_DTYPE)
         self.action_space = spaces.Discrete(self.env.n_actions)
 

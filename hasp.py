@@ -30,66 +30,45 @@ import dataclasses
 import os
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.optimize import linprog
 
-import learner
 import evaluate
 import generals_env
+import nets
+import options
+import pipeline
 import ppo
 import rewards
 import rps_env
-from evaluate import Run, option
-
-
-def solve_nash(payoff: np.ndarray) -> tuple[np.ndarray, float]:
-    """Maximin mixed strategy of the row player of a zero-sum matrix game.
-
-    payoff (n, m): row player's reward. Solves max_x min_j (x^T payoff)_j over the simplex
-    with scipy's HiGHS LP; returns (x (n,), game value).
-    """
-    payoff = np.asarray(payoff, dtype=np.float64)
-    if payoff.ndim != 2 or 0 in payoff.shape or not np.isfinite(payoff).all():
-        raise ValueError(f"payoff must be a finite non-empty 2-D matrix, got shape {payoff.shape}")
-    n, m = payoff.shape
-    # variables (x_1..x_n, v): minimise -v subject to v <= (x^T payoff)_j, sum x = 1, x >= 0
-    result = linprog(c=np.r_[np.zeros(n), -1.0],
-                     A_ub=np.c_[-payoff.T, np.ones(m)], b_ub=np.zeros(m),
-                     A_eq=np.r_[np.ones(n), 0.0][None], b_eq=[1.0],
-                     bounds=[(0, None)] * n + [(None, None)], method="highs")
-    if not result.success:
-        raise ValueError(f"the Nash LP failed: {result.message}")
-    x = result.x[:n].clip(min=0)
-    return x / x.sum(), float(result.x[-1])
+from pipeline import Run
 
 
 def run_rps(run: Run) -> None:
     """Algorithm 1's lines 10-14 replaced by linear programming, then Table 2."""
     subs = run.members("sub_policies", "python csp.py --game rps")
-    tables = [ppo.network_table(ppo.load_checkpoint(run.path(f))[0]) for f in subs]
+    tables = [nets.network_table(nets.load_checkpoint(run.path(f))[0]) for f in subs]
     payoff = rps_env.payoff_matrix(tables)
-    mixture, value = solve_nash(payoff)
+    mixture, value = evaluate.solve_nash(payoff)
     agents = {"HASP": evaluate.rps_scores(rps_env.mixture_table(tables, mixture)),
               "Random": evaluate.rps_scores(rps_env.mixture_table(tables, np.full(len(tables), 1 / len(tables))))}
     for f in run.members("selfplay", "python csp.py --game rps"):
         agents[f"Self-Play seed {f.removeprefix('selfplay_').removesuffix('.pt')}"] = evaluate.rps_scores(
-            ppo.network_table(ppo.load_checkpoint(run.path(f))[0]))
+            nets.network_table(nets.load_checkpoint(run.path(f))[0]))
     sub_policies = [dict(name=f.removesuffix(".pt"), policy_table=t.to_json(),
                          nearest_scripted=evaluate.nearest_scripted(t)) for f, t in zip(subs, tables)]
-    evaluate.write_json(run.path("results.json"), {"agents": agents, "mixture": mixture.tolist(),
+    pipeline.write_json(run.path("results.json"), {"agents": agents, "mixture": mixture.tolist(),
                                                    "payoff": payoff.tolist(), "sub_policies": sub_policies},
-                        evaluate.RESULTS_TOLERANCE)
+                        pipeline.RESULTS_TOLERANCE)
     print(f"Nash mixture over {len(tables)} sub-policies (game value {value:+.4f}): "
           + " ".join(f"{w:.2f}" for w in mixture))
     for name, r in agents.items():
         wins = " ".join(f"{k}={v:.0%}" for k, v in r["winrate"].items())
         print(f"{name:>18}: {wins}  min={min(r['winrate'].values()):.0%}  exploitability={r['exploitability']:.3f}")
     print(f"{run.report('results.json')} (exact evaluation, no sampling; rewritten only when a value moved by "
-          f"more than {evaluate.RESULTS_TOLERANCE:g})")
+          f"more than {pipeline.RESULTS_TOLERANCE:g})")
 
 
 # =========================================================================== generals.io
@@ -109,7 +88,7 @@ class HASPEnv:
     and the env shows HASP's seat 0 alone (n_players 1); None: HASP plays both seats (self-play,
     Algorithm 1). info["winner"] and info["episode_ticks"] are those of the games that ended."""
 
-    def __init__(self, env: generals_env.GeneralsEnv, bank: ppo.SubPolicyBank, interval: int = 1,
+    def __init__(self, env: generals_env.GeneralsEnv, bank: nets.SubPolicyBank, interval: int = 1,
                  opponent: ppo.Agent | None = None, reward_fn=None, gamma: float = 1.0):
         if interval < 1:
             raise ValueError(f"a HASP training step lasts at least one tick, not {interval}")
@@ -144,7 +123,7 @@ class HASPEnv:
         self.last = (obs, info)
         ended = terminated | truncated  # the env has started the next game of those that ended
         for memory in self.memories:
-            ppo.forget(memory, np.repeat(ended, self.n_players))
+            nets.forget(memory, np.repeat(ended, self.n_players))
         if self.opponent is not None:
             if isinstance(self.opponent, HardestFirstPool):  # before the next games' opponents are drawn
                 self.opponent.record(ended, info["winner"])
@@ -177,7 +156,7 @@ class HASPEnv:
         return obs[:, self.seats], total, terminated, truncated, info
 
 
-class HardestFirstPool(ppo.PoolAgent):
+class HardestFirstPool(nets.PoolAgent):
     """The pool of --hasp-opponent hardest, in seat 1: each game's member drawn with weight
     proportional to (1 - s)^2, s being HASP's running score against it (1 a win, 0.5 a draw, 0 a
     loss; an average over about its last 1 / rate games, 0.5 before any), mixed with a uniform
@@ -199,25 +178,25 @@ class HardestFirstPool(ppo.PoolAgent):
         self.weights = (1 - self.uniform) * hard / hard.sum() + self.uniform / len(hard)
 
 
-def opponent_pool(bank: ppo.SubPolicyBank, meta: torch.nn.Module, n_envs: int, interval: int, seed: int,
-                  device: str, hardest_first: bool = False) -> tuple[ppo.PoolAgent, torch.nn.Module]:
+def opponent_pool(bank: nets.SubPolicyBank, meta: torch.nn.Module, n_envs: int, interval: int, seed: int,
+                  device: str, hardest_first: bool = False) -> tuple[nets.PoolAgent, torch.nn.Module]:
     """HASP's training opponents in seat 1 (--hasp-opponent pool or hardest): each game one of the
     frozen sub-policies or HASP's own latest self (a copy of ``meta``, which the caller keeps in
     step), drawn uniformly or, with ``hardest_first``, by a HardestFirstPool -> (the pool, the copy)."""
     latest = copy.deepcopy(meta).requires_grad_(False)
-    members = [ppo.PolicyAgent(net, n_envs, 1, device, precision=bank.precision) for net in bank.nets]
-    members.append(ppo.HASPAgent(latest, bank, n_envs, 1, device, seed=seed, interval=interval))
+    members = [nets.PolicyAgent(net, n_envs, 1, device, precision=bank.precision) for net in bank.nets]
+    members.append(nets.HASPAgent(latest, bank, n_envs, 1, device, seed=seed, interval=interval))
     if hardest_first:
         return HardestFirstPool(members, n_envs, seed=seed), latest
-    return ppo.PoolAgent(members, [1 / len(members)] * len(members), n_envs, 1, seed=seed), latest
+    return nets.PoolAgent(members, [1 / len(members)] * len(members), n_envs, 1, seed=seed), latest
 
 
-def new_meta_policy(cfg, n_channels: int, n_options: int, clone: Path) -> ppo.MetaPolicy:
+def new_meta_policy(cfg, n_channels: int, n_options: int, clone: Path) -> nets.MetaPolicy:
     """A fresh high-level network with cfg's size and core, on the FloBot clone's shared layers with --meta-trunk clone."""
     if cfg.meta_trunk == "clone":
-        return ppo.MetaPolicy.from_clone(ppo.load_checkpoint(clone, "ConvPolicy")[0], n_options, cfg.meta_channels,
+        return nets.MetaPolicy.from_clone(nets.load_checkpoint(clone, "ConvPolicy")[0], n_options, cfg.meta_channels,
                                          cfg.meta_layers, cfg.meta_summary, cfg.meta_core)
-    return ppo.MetaPolicy(n_channels, n_options, channels=cfg.meta_channels, n_layers=cfg.meta_layers,
+    return nets.MetaPolicy(n_channels, n_options, channels=cfg.meta_channels, n_layers=cfg.meta_layers,
                           summary=cfg.meta_summary, core=cfg.meta_core)
 
 
@@ -225,11 +204,11 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
                   state: dict | None = None, on_iteration=None) -> tuple[torch.nn.Module, ppo.PPOConfig, list[dict]]:
     """A fresh high-level policy trained by PPO over the frozen sub-policies ``subs`` (paths; ``clone``:
     the run's FloBot clone, whose shared layers it starts on with --meta-trunk clone),
-    with the settings of ``cfg`` (a GeneralsConfig or HASPBenchConfig): against itself in both
+    with the settings of ``cfg`` (a GeneralsConfig or pipeline.HASPBenchConfig): against itself in both
     seats (Algorithm 1) or a pool, a pick every ``hasp_interval`` ticks. ``state``: a resume
     state (net, optimizer, history) to go on from; ``on_iteration(history, net, optimizer)`` runs
     after each iteration (True stops). -> (the policy, its PPOConfig, the metrics of every iteration)."""
-    bank = ppo.SubPolicyBank([ppo.load_checkpoint(f, "ConvPolicy")[0] for f in subs], cfg.device, cfg.precision)
+    bank = nets.SubPolicyBank([nets.load_checkpoint(f, "ConvPolicy")[0] for f in subs], cfg.device, cfg.precision)
     torch.manual_seed(seed)
     engine = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed,
                                       memory=cfg.observation == "memory")
@@ -260,16 +239,16 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
     return meta.cpu(), ppo_cfg, history
 
 
-def paper_config(cfg: evaluate.GeneralsConfig) -> evaluate.GeneralsConfig:
+def paper_config(cfg: pipeline.GeneralsConfig) -> pipeline.GeneralsConfig:
     """The paper's HASP on this run: a pick every tick, self-play (Algorithm 1), and every other
     setting of the high-level policy added since at the value runs had before it (so its stage key
     is the one the runs before the levers gave their HASP), for --paper-hasp-iterations iterations."""
-    hasp_fields = ppo.key_fields(type(cfg), "hasp")
-    before = {k: v for k, v in ppo.later_values(type(cfg)).items() if k in hasp_fields}
+    hasp_fields = options.key_fields(type(cfg), "hasp")
+    before = {k: v for k, v in options.later_values(type(cfg)).items() if k in hasp_fields}
     return dataclasses.replace(cfg, **before, hasp_iterations=cfg.paper_hasp_iterations)
 
 
-def train_hasp(run: Run, cfg: evaluate.GeneralsConfig, name: str, seed: int, subs: list[str]) -> dict:
+def train_hasp(run: Run, cfg: pipeline.GeneralsConfig, name: str, seed: int, subs: list[str]) -> dict:
     """Algorithm 1, lines 11-14: a fresh high-level policy over the run's frozen sub-policies with
     the settings of ``cfg``, saved as <name>.pt, resumable part-way as the PPO stages of csp.py are."""
     state, started = run.load_resume(), time.perf_counter()
@@ -280,11 +259,11 @@ def train_hasp(run: Run, cfg: evaluate.GeneralsConfig, name: str, seed: int, sub
                                                           cfg.hasp_iterations,
                                                           done_seconds + time.perf_counter() - started))
     seconds, samples = done_seconds + time.perf_counter() - started, history[-1]["samples"]
-    ppo.save_checkpoint(run.path(f"{name}.pt"), meta, dict(
+    nets.save_checkpoint(run.path(f"{name}.pt"), meta, dict(
         config=dataclasses.asdict(cfg), ppo_config=dataclasses.asdict(ppo_cfg), seed=seed,
         iterations=cfg.hasp_iterations, seconds=seconds, samples=samples, metrics=history[-1],
         interval=cfg.hasp_interval, sub_policies=list(subs),
-        sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in subs]))
+        sub_policy_sha256=[nets.file_digest(run.path(f)) for f in subs]))
     run.resume_path().unlink(missing_ok=True)
     return dict(files=[f"{name}.pt"], seconds=seconds, samples=samples)
 
@@ -304,7 +283,7 @@ def hasp_policies(run: Run, subs: list[str]) -> tuple[list[str], list[str]]:
 
         def stage(settings, name: str, seed: int):
             inputs = [*subs, *(["bc.pt"] if settings.meta_trunk == "clone" else [])]  # the clone's layers, if used
-            run.stage(name, evaluate.stage_key(settings, "hasp"), inputs,
+            run.stage(name, pipeline.stage_key(settings, "hasp"), inputs,
                       lambda: train_hasp(run, settings, name, seed, subs), remote=True)
         run.side_by_side(*[lambda r=r: stage(*r) for r in runs])
     ours = [f"{name}.pt" for _, name, _ in runs[:cfg.hasp_seeds]]
@@ -321,7 +300,7 @@ def score_matrix(run: Run, members: list[str], games: int, seed: int) -> np.ndar
     score = np.full((n, n), 0.5)
     for i in range(n):
         for j in range(i + 1, n):
-            result = run.evaluate(f"{Path(members[i]).stem} vs {Path(members[j]).stem}", members[i], members[j],
+            result = evaluate.cached(run, f"{Path(members[i]).stem} vs {Path(members[j]).stem}", members[i], members[j],
                                   games, seed)
             score[i, j], score[j, i] = result["score"], 1 - result["score"]
     return score
@@ -335,63 +314,18 @@ def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tupl
     -> (<stage>.pt, the payoff matrix, the mixture's weights in the order of ``members``)."""
     cfg = run.cfg
     payoff = 2 * score_matrix(run, members, cfg.nash_games, cfg.seed + 1) - 1
-    mixture, value = solve_nash(payoff)
+    mixture, value = evaluate.solve_nash(payoff)
     name = f"{stage}.pt"
 
     def build() -> dict:
-        ppo.save_checkpoint(run.path(name), ppo.MixturePolicy(mixture.tolist()), dict(
+        nets.save_checkpoint(run.path(name), nets.MixturePolicy(mixture.tolist()), dict(
             interval=0, payoff=payoff.tolist(), game_value=value, games_per_pair=cfg.nash_games,
-            sub_policies=list(members), sub_policy_sha256=[ppo.file_digest(run.path(f)) for f in members]))
+            sub_policies=list(members), sub_policy_sha256=[nets.file_digest(run.path(f)) for f in members]))
         return dict(files=[name], mixture=mixture.tolist(), game_value=value)
     record = run.stage(stage, dict(games_per_pair=cfg.nash_games, seed=cfg.seed + 1), members, build)
     print(f"  Nash mixture over {', '.join(f.removesuffix('.pt') for f in members)}: "
           + " ".join(f"{w:.2f}" for w in record["mixture"]) + f" (game value {record['game_value']:+.3f})")
     return name, payoff, record["mixture"]
-
-
-# =========================================================================== the pool's diversity
-#
-# Whether a selector over a pool can gain anything: a pool whose members counter each other has no
-# dominant member, a Nash mixture over several of them, and a best response to each opponent that
-# beats the best single member. The thresholds a pool must meet before HASP is trained over it:
-POOL_CRITERIA = dict(nash_weight=0.2, nash_members=2, gain_points=5.0, cycle_score=0.55)
-NASH_SUPPORT = 0.01   # the Nash weight below which a member is out of the support (LP round-off, noise)
-
-
-def pool_diversity(score: np.ndarray, names: list[str]) -> dict:
-    """The diversity of a pool from its score matrix (n, n) (row against column, 1/2 on the diagonal):
-    dominant: the members scoring >= 1/2 against every other;
-    nash: the Nash mixture of the zero-sum game A = 2 score - 1 (solve_nash), and its support;
-    effective_diversity: p^T [A]+ p with p the Nash mixture (Balduzzi et al. 2019): 0 when one member dominates;
-    gain: what a selector told its opponent wins over the best single member, in score points, in the
-    worst case over the pool's members as opponents (min_j max_i score_ij - max_i min_j score_ij: 0 when a
-    member dominates) and on average over them (mean_j max_i score_ij - max_i mean_j score_ij);
-    cycles: the 3-cycles a > b > c > a whose every edge scores >= POOL_CRITERIA's cycle_score;
-    criteria: which of POOL_CRITERIA the pool meets."""
-    score = np.asarray(score, dtype=np.float64)
-    n = len(names)
-    if score.shape != (n, n) or not np.allclose(score + score.T, 1.0):
-        raise ValueError(f"a pool's score matrix must be ({n}, {n}) with score + score.T = 1, got shape {score.shape}")
-    payoff = 2 * score - 1
-    nash, _ = solve_nash(payoff)
-    others = ~np.eye(n, dtype=bool)
-    dominant = [names[i] for i in range(n) if (score[i][others[i]] >= 0.5).all()]
-    worst_best = int(np.argmax(score.min(axis=1)))
-    mean_best = int(np.argmax(score.mean(axis=1)))
-    edge = score >= POOL_CRITERIA["cycle_score"]
-    cycles = [[names[a], names[b], names[c]] for a in range(n) for b in range(n) for c in range(n)
-              if a < b and a < c and b != c and edge[a, b] and edge[b, c] and edge[c, a]]
-    out = dict(members=list(names), score=score.tolist(), dominant=dominant, nash=nash.tolist(),
-               nash_support=[names[i] for i in range(n) if nash[i] >= NASH_SUPPORT],
-               effective_diversity=float(nash @ np.clip(payoff, 0, None) @ nash),
-               best_single=names[worst_best], gain=float(100 * (score.max(axis=0).min() - score[worst_best].min())),
-               best_single_mean=names[mean_best],
-               gain_mean=float(100 * (score.max(axis=0).mean() - score[mean_best].mean())), cycles=cycles)
-    out["criteria"] = dict(
-        no_dominant=not dominant,
-        nash_spread=int((nash >= POOL_CRITERIA["nash_weight"]).sum()) >= POOL_CRITERIA["nash_members"],
-        gain=out["gain"] >= POOL_CRITERIA["gain_points"], cycle=bool(cycles))
-    return out
 
 
 def pool_report(pool: dict) -> str:
@@ -403,7 +337,7 @@ def pool_report(pool: dict) -> str:
               f"effective diversity {pool['effective_diversity']:.3f}",
               f"  best-response gain {pool['gain']:.1f} points over {pool['best_single']} (worst case), "
               f"{pool['gain_mean']:.1f} over {pool['best_single_mean']} (mean); 3-cycles >= "
-              f"{POOL_CRITERIA['cycle_score']:.0%}: {len(pool['cycles'])}",
+              f"{evaluate.POOL_CRITERIA['cycle_score']:.0%}: {len(pool['cycles'])}",
               "  criteria: " + ", ".join(f"{k} {'met' if v else 'not met'}" for k, v in criteria.items())]
     return "\n".join(lines)
 
@@ -419,9 +353,6 @@ def best_per_opponent(evaluations: dict, agents: list[str], opponents: list[str]
     return rows
 
 
-PAPER_HASP = "HASP (paper's settings)"  # Table 4's method of the hasp_paper_<k> seeds
-
-
 def evaluate_table4(run: Run, hasp: list[str], subs: list[str], paper: list[str] = ()) -> dict:
     """Every agent of Table 4 (``hasp``: ours, ``paper``: the paper's HASP seeds) against every
     held-out agent and FloBot, on the same seeded maps;
@@ -431,10 +362,10 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str], paper: list[str]
     opponents = {**run.members("heldout", "python csp.py --game generals"), "FloBot": "flobot"}
 
     def against_all(agents: dict) -> dict:
-        return {agent: {o: run.evaluate(f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
+        return {agent: {o: evaluate.cached(run, f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
                         for o, opponent in opponents.items()} for agent, spec in agents.items()}
     agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)},
-              **{f"{PAPER_HASP} seed {k}": name for k, name in enumerate(paper)}, "Random-Ens": "random-ens"}
+              **{f"{pipeline.PAPER_HASP} seed {k}": name for k, name in enumerate(paper)}, "Random-Ens": "random-ens"}
     evaluations = against_all(agents)
     references = cfg.references or "references" in run.results().get("hasp", {})  # once asked for, kept
     if references:
@@ -448,7 +379,7 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str], paper: list[str]
                 for k, name in enumerate(run.members("selfplay", "python csp.py --game generals"))}
     evaluations.update(against_all(selfplay))
     methods = {"HASP": [a for a in agents if a.startswith("HASP seed")],
-               **({PAPER_HASP: [a for a in agents if a.startswith(PAPER_HASP)]} if paper else {}),
+               **({pipeline.PAPER_HASP: [a for a in agents if a.startswith(pipeline.PAPER_HASP)]} if paper else {}),
                "Random-Ens": ["Random-Ens"], "Self-Play": list(selfplay)}
     table5 = {o: np.mean([evaluations[a][o]["choices"] for a in methods["HASP"]], axis=0).tolist() for o in opponents}
     out = dict(table4=evaluate.table4(evaluations, methods), table5=table5)
@@ -549,7 +480,7 @@ def pool_main(argv: list[str]) -> int:
             parser.error(f"--{name.replace('_', '-')} must be at least {least}, got {getattr(args, name)}")
 
     def body() -> None:
-        run = Run.open(evaluate.GeneralsConfig, "generals", dict(run_dir=args.run_dir, threads=args.threads),
+        run = Run.open(pipeline.GeneralsConfig, "generals", dict(run_dir=args.run_dir, threads=args.threads),
                        existing=True)
         members = ([pool_member(run, c) for c in args.checkpoints] if args.checkpoints
                    else run.members("sub_policies", "python csp.py --game generals"))
@@ -564,10 +495,10 @@ def pool_main(argv: list[str]) -> int:
             clone = ["bc.pt"] if run.path("bc.pt").is_file() else []
             pool["style"] = {Path(m).stem: member_style(run, m, args.style_games) for m in [*clone, *members]}
         print(f"pool {name} ({games} games a pair, the maps of seed {run.cfg.seed + 1}):")
-        print(pool_report(pool_diversity(score, pool["members"])))
+        print(pool_report(evaluate.pool_diversity(score, pool["members"])))
         run.write_results("pool", {name: pool}, merge=True)
         print(run.report("results.json", "evaluations.json", "manifest.json"))
-    return evaluate.guarded(body, "the games played so far are kept in evaluations.json; rerun to go on")
+    return pipeline.guarded(body, "the games played so far are kept in evaluations.json; rerun to go on")
 
 
 # =========================================================================== the HASP benchmark
@@ -577,74 +508,17 @@ def pool_main(argv: list[str]) -> int:
 # maps (python hasp.py bench). Table 4's reference rows of that run (hasp.py --references) are
 # the bar: each sub-policy alone, the best per opponent, Random-Ens, the LP route, Self-Play.
 
-@dataclass
-class HASPBenchConfig:
-    """Every flag of ``python hasp.py bench``."""
-    run_dir: str = option("runs/hasp_bench/paper_s0", "this arm and seed's folder: bench.json, resume.pt (while "
-                                                      "unfinished), hasp.pt, logs/train.csv", "run", runtime=True)
-    sub_run: str = option("runs/generals_1m_value", "the finished run whose sub-policies HASP picks from and "
-                                                    "whose held-out agents and FloBot score it", "run")
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True)
-    threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
-    precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
-                            choices=["auto", *ppo.PRECISIONS], runtime=True)
-    compile: str = option("off", "torch.compile the high-level network in training (on, off, auto)", "run",
-                          choices=list(ppo.COMPILE_CHOICES), runtime=True)
-    progress: bool = option(True, "show a progress bar", "run", runtime=True)
-    seed: int = option(0, "seeds torch, the network and the training maps (stream 2000 + seed, never the "
-                          "evaluation's)", "run", minimum=0)
-    samples: int = option(500_000, "training budget in ticks played by HASP's learning seats (with a pick "
-                                   "every k ticks, k ticks per decision), the same for every interval", "budget",
-                          minimum=1)
-    eval_samples: str = option("0,500000,2000000,5000000", "tick counts at which HASP is saved and scored", "budget",
-                               runtime=True)
-    eval_games: int = option(200, "games per opponent per score (seats alternated)", "budget", minimum=2, runtime=True)
-    eval_seed: int = option(1, "seed of the evaluation maps (the sub-run's Table 4 maps: its --seed + 1)", "budget",
-                            minimum=0)
-    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
-    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
-    gamma: float = option(0.995, "discount per tick", "game", above=0, maximum=1)
-    observation: str = option("memory", "the planes the networks read (the sub-run's)", "game",
-                              choices=["classic", "memory"])
-    hasp_opponent: str = option("self", "self (both seats play HASP, Algorithm 1), pool (seat 1: each game one "
-                                        "of the frozen sub-policies or HASP's latest self) or hardest (the same "
-                                        "pool, each game's member drawn by how little HASP scores against it)",
-                                "hasp", choices=["self", "pool", "hardest"])
-    hasp_interval: int = option(1, "ticks each pick lasts (the paper: 1)", "hasp", minimum=1)
-    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice", "hasp")
-    hasp_ent_anneal: bool = option(False, "anneal the entropy bonus linearly to 0 over the budget", "hasp",
-                                   before=False)
-    hasp_update_epochs: int = option(4, "PPO passes over each rollout", "hasp", minimum=1)
-    meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
-    meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
-                              minimum=1)
-    meta_trunk: str = option("none", "none, or clone: below the high-level network's convs the sub-run's FloBot "
-                                     "clone's shared layers (its bc.pt), trained on", "hasp",
-                             choices=["none", "clone"], before="none")
-    meta_summary: bool = option(False, "the high-level network's heads also read where each side's land lies and "
-                                       "the public scores (ppo.opponent_summary)", "hasp", before=False)
-    meta_core: str = option("none", "none, or gru: the high-level network's heads also read a GRU memory of the "
-                                    "game, stepped at each pick", "hasp", choices=list(ppo.CORES), before="none")
-    n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
-    n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1)
-    lr: float = option(3e-4, "Adam learning rate", "hasp", above=0)
-
-    @property
-    def hasp_lr(self) -> float:
-        """The benchmark's --lr under the name a run's config gives it (hasp_training reads both)."""
-        return self.lr
-
 
 def sub_run_files(sub_run: Path) -> tuple[list[Path], Path, dict[str, Path]]:
     """A finished run's sub-policies, FloBot clone and held-out agents {name: path}, from its manifest."""
-    members = evaluate.read_json(sub_run / "manifest.json", "run manifest").get("members", {})
+    members = pipeline.read_json(sub_run / "manifest.json", "run manifest").get("members", {})
     if "sub_policies" not in members or "heldout" not in members:
         raise FileNotFoundError(f"--sub-run {sub_run} has no sub-policies or held-out agents; run csp.py first")
     return ([sub_run / f for f in members["sub_policies"]], sub_run / members.get("bc", "bc.pt"),
             {name: sub_run / f for name, f in members["heldout"].items()})
 
 
-def bench_inputs(cfg: HASPBenchConfig) -> list[Path]:
+def bench_inputs(cfg: pipeline.HASPBenchConfig) -> list[Path]:
     """Every file an arm of the benchmark reads: its sub-run's manifest, sub-policies, clone and held-out agents."""
     sub_run = Path(cfg.sub_run)
     if not (sub_run / "manifest.json").is_file():
@@ -659,41 +533,41 @@ class HASPBench:
     clock: all a rerun needs to resume; removed once finished), hasp.pt (the latest scored policy,
     playable by evaluate.py) and logs/train.csv."""
 
-    def __init__(self, cfg: HASPBenchConfig):
+    def __init__(self, cfg: pipeline.HASPBenchConfig):
         self.cfg, self.dir = cfg, Path(cfg.run_dir)
         sub_run = Path(cfg.sub_run)
         if not (sub_run / "manifest.json").is_file():
             raise FileNotFoundError(f"--sub-run {sub_run}: no such run directory (no manifest.json)")
         self.subs, self.clone, heldout = sub_run_files(sub_run)
         self.opponents = {**{name: str(f) for name, f in heldout.items()}, "FloBot": "flobot"}
-        self.precision = ppo.resolve_precision(cfg.precision, cfg.device)
-        self.compiled = ppo.resolve_compile(cfg.compile, cfg.device)
+        self.precision = nets.resolve_precision(cfg.precision, cfg.device)
+        self.compiled = nets.resolve_compile(cfg.compile, cfg.device)
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
-        ppo.remove_stale_temp_files(self.dir)
+        nets.remove_stale_temp_files(self.dir)
         self.record_path, self.state_path = self.dir / "bench.json", self.dir / "resume.pt"
         # what the arm is: not how it runs, and a setting added later left out at the value earlier runs had
-        runtime, before = ppo.runtime_fields(HASPBenchConfig), ppo.later_values(HASPBenchConfig)
+        runtime, before = options.runtime_fields(pipeline.HASPBenchConfig), options.later_values(pipeline.HASPBenchConfig)
         self.key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in runtime and before.get(k, ...) != v}
-        self.key["sub_policy_sha256"] = [ppo.file_digest(f) for f in self.subs]
-        self.record = (evaluate.read_json(self.record_path, "HASP benchmark record") if self.record_path.exists()
+        self.key["sub_policy_sha256"] = [nets.file_digest(f) for f in self.subs]
+        self.record = (pipeline.read_json(self.record_path, "HASP benchmark record") if self.record_path.exists()
                        else dict(key=self.key, points=[]))
         changed = [k for k in self.key if self.record["key"].get(k) != self.key[k]]
         if changed:
             raise ValueError(f"{self.dir} was trained with other settings or sub-policies ({', '.join(changed)}); "
                              f"use another --run-dir")
-        self.marks = learner.milestones(cfg.eval_samples, "--eval-samples")
+        self.marks = pipeline.milestones(cfg.eval_samples, "--eval-samples")
         seats = 2 if cfg.hasp_opponent == "self" else 1
         self.ticks_per_iteration = cfg.n_envs * cfg.n_steps * seats * cfg.hasp_interval
         self.iterations = -(-cfg.samples // self.ticks_per_iteration)
-        self.state = ppo.load_plain(self.state_path, "HASP benchmark state") if self.state_path.exists() else None
-        self.clock = learner.LearnerClock(*((self.state["train_seconds"], self.state["cpu_seconds"]) if self.state
+        self.state = nets.load_plain(self.state_path, "HASP benchmark state") if self.state_path.exists() else None
+        self.clock = pipeline.LearnerClock(*((self.state["train_seconds"], self.state["cpu_seconds"]) if self.state
                                         else (0.0, 0.0)))
         self.scored = {p["ticks"] for p in self.record["points"]}
 
     def save_policy(self, meta: torch.nn.Module, ticks: int) -> Path:
         """hasp.pt: the policy as a HASP checkpoint, its sub-policies named relative to this folder."""
         path = self.dir / "hasp.pt"
-        ppo.save_checkpoint(path, meta, dict(
+        nets.save_checkpoint(path, meta, dict(
             bench=self.key, ticks=ticks, interval=self.cfg.hasp_interval, cpu_seconds=self.clock.cpu,
             sub_policies=[os.path.relpath(f, self.dir) for f in self.subs],
             sub_policy_sha256=self.key["sub_policy_sha256"]))
@@ -717,18 +591,18 @@ class HASPBench:
         self.record["points"] = sorted([p for p in self.record["points"] if p["ticks"] != ticks] + [point],
                                        key=lambda p: p["ticks"])
         self.scored.add(ticks)
-        evaluate.write_json(self.record_path, self.record)
+        pipeline.write_json(self.record_path, self.record)
 
     def after_iteration(self, history: list[dict], net: torch.nn.Module, optimizer: torch.optim.Optimizer) -> bool:
         """hasp_training's hook: log, save the state, score at the milestones. The high-level network
         is small, so its state is saved after every iteration: a killed arm loses one at most."""
         self.clock.tick()
         ticks = len(history) * self.ticks_per_iteration
-        ppo.write_csv(self.dir / "logs" / "train.csv", [dict(row, ticks=(i + 1) * self.ticks_per_iteration)
+        nets.write_csv(self.dir / "logs" / "train.csv", [dict(row, ticks=(i + 1) * self.ticks_per_iteration)
                                                          for i, row in enumerate(history)])
         passed = [m for m in self.marks if ticks - self.ticks_per_iteration < m <= ticks]
         if ticks < self.iterations * self.ticks_per_iteration:
-            ppo.atomic_write(self.state_path, lambda f: torch.save(dict(
+            nets.atomic_write(self.state_path, lambda f: torch.save(dict(
                 net=net.state_dict(), optimizer=optimizer.state_dict(), history=history,
                 train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu), f))
         if passed and ticks not in self.scored:
@@ -755,12 +629,12 @@ class HASPBench:
             if ticks not in self.scored:
                 self.score(meta, ticks)
         self.record["final"] = self.record["points"][-1]
-        evaluate.write_json(self.record_path, self.record)
+        pipeline.write_json(self.record_path, self.record)
         self.state_path.unlink(missing_ok=True)  # finished: the resume state has done its job
         return self.record
 
 
-def bench_summary(cfg: HASPBenchConfig) -> str:
+def bench_summary(cfg: pipeline.HASPBenchConfig) -> str:
     final = HASPBench(cfg).run()["final"]
     return (f"{cfg.run_dir}: {final['ticks']:,} ticks, {final['cpu_seconds'] / 60:.1f} CPU min, min reward "
             f"{final['min_reward']:+.3f}, " + ", ".join(f"{o} {100 * r['score']:.1f}%"
@@ -770,15 +644,15 @@ def bench_summary(cfg: HASPBenchConfig) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["sweep"]:
-        return evaluate.benchmark_sweep(HASPBenchConfig, argv[1:], "Arms of the HASP benchmark on several seeds.",
+        return pipeline.benchmark_sweep(pipeline.HASPBenchConfig, argv[1:], "Arms of the HASP benchmark on several seeds.",
                                         bench_summary, bench_inputs)
     if argv[:1] == ["pool"]:
         return pool_main(argv[1:])
     if argv[:1] == ["bench"]:
-        return evaluate.benchmark_main(HASPBenchConfig, argv[1:], "The HASP benchmark: the high-level policy "
+        return pipeline.benchmark_main(pipeline.HASPBenchConfig, argv[1:], "The HASP benchmark: the high-level policy "
                                        "trained over a run's frozen sub-policies, scored at tick milestones against "
                                        "the run's held-out agents and FloBot.", bench_summary)
-    return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals},
+    return pipeline.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",
                                help_groups=("run", "game", "hasp", "evaluation", "figures"), existing=True,

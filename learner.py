@@ -1,6 +1,6 @@
 """The learner benchmark: a diagnostic of PPO itself, reported apart from the paper's results.
 
-    python learner.py --run-dir runs/learner/default_s0 --ppo-seed 0     # (or: python csp.py learn ...)
+    python learner.py --run-dir runs/learner/default_s0 --ppo-seed 0
     python plots.py ablation runs/learner                                 # its tables and curves
 
 The paper's agents never train against FloBot. Here PPO starts from a checkpoint (the committed
@@ -13,7 +13,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,16 +21,19 @@ import torch.nn as nn
 
 import evaluate
 import generals_env
+import nets
+import options
+import pipeline
 import ppo
 import rewards
-from evaluate import option
+from options import option
 
 # the self-play opponents of the learner -> its seats (samples per game tick: one per learner seat);
 # any other --opponent is an agent spec of evaluate.py (flobot, a checkpoint, ...) in seat 1
 SELF_PLAY_SEATS = {"self": (0, 1), "self-one-seat": (0,)}
 @dataclass
 class LearnerConfig:
-    """Every flag of ``python learner.py`` (also ``python csp.py learn``)."""
+    """Every flag of ``python learner.py``."""
     run_dir: str = option("runs/learner/default_s0", "run directory: learner.json, state.pt, policy_<samples>.pt, "
                                                      "logs/train.csv", "run", runtime=True)
     start: str = option("runs/generals_1m/bc.pt", "the ConvPolicy checkpoint PPO starts from (the FloBot clone "
@@ -39,11 +41,11 @@ class LearnerConfig:
     device: str = option("cpu", "cpu or cuda", "run", runtime=True)
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
-                            choices=["auto", *ppo.PRECISIONS], runtime=True)
+                            choices=["auto", *nets.PRECISIONS], runtime=True)
     compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
                                   "compiler is at hand); 1.5x the samples per CPU second in bf16 with AMX, its "
                                   "half minute of compiling counted", "run",
-                          choices=list(ppo.COMPILE_CHOICES), runtime=True)
+                          choices=list(nets.COMPILE_CHOICES), runtime=True)
     progress: bool = option(True, "show a progress bar", "run", runtime=True)
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)
@@ -103,25 +105,18 @@ class LearnerConfig:
                                        "(return normalisation, ppo.ReturnScale)", "ppo", before=False)
 
 
-def milestones(text: str, flag_name: str) -> list[float]:
-    try:
-        return sorted(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise ValueError(f"{flag_name} must be comma-separated numbers, got {text!r}") from None
-
-
 def learner_key(cfg: LearnerConfig) -> dict:
     """The fields that make a learner run what it is (a resumed run must not change them)."""
     # a flag added later is left out at the value runs made before it had: they keep their key
-    runtime, before = ppo.runtime_fields(LearnerConfig), ppo.later_values(LearnerConfig)
+    runtime, before = options.runtime_fields(LearnerConfig), options.later_values(LearnerConfig)
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in runtime and before.get(k, ...) != v}
-    key["start_digest"] = ppo.file_digest(cfg.start)
+    key["start_digest"] = nets.file_digest(cfg.start)
     if not cfg.anneal_lr:
         key.pop("samples")  # only the schedule depends on it: a constant-rate run may be extended
     for name in ("opponent", "eval_opponent"):  # an opponent checkpoint is what it holds, not its path
         spec = getattr(cfg, name).removeprefix("greedy:")
         if Path(spec).is_file():
-            key[f"{name}_digest"] = ppo.file_digest(spec)
+            key[f"{name}_digest"] = nets.file_digest(spec)
     return key
 
 
@@ -141,22 +136,6 @@ def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> pp
                            target_kl=cfg.target_kl or None, precision=precision, compile=compiled)
 
 
-class LearnerClock:
-    """Training seconds (wall and this process's CPU) accumulated across resumes, evaluations excluded."""
-
-    def __init__(self, wall: float = 0.0, cpu: float = 0.0):
-        self.wall, self.cpu = wall, cpu
-        self.resume()
-
-    def resume(self) -> None:
-        self.last_wall, self.last_cpu = time.perf_counter(), time.process_time()
-
-    def tick(self) -> None:
-        self.wall += time.perf_counter() - self.last_wall
-        self.cpu += time.process_time() - self.last_cpu
-        self.resume()
-
-
 class LearnerRun:
     """One run directory of the learner benchmark: learner.json (the settings' key, a score against
     FloBot at each milestone, ``final``), state.pt (weights, Adam's state, the EMA, the return scale,
@@ -166,33 +145,33 @@ class LearnerRun:
     def __init__(self, cfg: LearnerConfig):
         self.cfg, self.dir = cfg, Path(cfg.run_dir)
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
-        ppo.remove_stale_temp_files(self.dir)
-        self.precision = ppo.resolve_precision(cfg.precision, cfg.device)
-        self.compiled = ppo.resolve_compile(cfg.compile, cfg.device)
+        nets.remove_stale_temp_files(self.dir)
+        self.precision = nets.resolve_precision(cfg.precision, cfg.device)
+        self.compiled = nets.resolve_compile(cfg.compile, cfg.device)
         self.record_path, self.state_path = self.dir / "learner.json", self.dir / "state.pt"
         self.key = learner_key(cfg)
-        self.record = (evaluate.read_json(self.record_path, "learner record") if self.record_path.exists()
+        self.record = (pipeline.read_json(self.record_path, "learner record") if self.record_path.exists()
                        else dict(key=self.key, points=[]))
         changed = [k for k in self.key if self.record["key"].get(k) != self.key[k]]
         if changed:
             raise ValueError(f"{self.dir} was trained with other settings ("
-                             f"{', '.join(evaluate.flag(k) for k in changed)}: "
+                             f"{', '.join(pipeline.flag(k) for k in changed)}: "
                              f"{', '.join(repr(self.record['key'].get(k)) for k in changed)}); use another --run-dir")
         self.record["config"] = dataclasses.asdict(cfg)
-        self.net = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0]
+        self.net = nets.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0]
         self.ema = copy.deepcopy(self.net) if cfg.ema_decay else None
         self.ppo_cfg = learner_ppo_config(cfg, self.precision, self.compiled)
         reward = rewards.GeneralsReward(cfg.step_penalty, shaping=cfg.shaping, gamma=cfg.gamma,
                                         terms=cfg.shaping_terms)
         self.reward_fn = ppo.ReturnScale(reward, cfg.gamma) if cfg.norm_returns else reward
-        self.history, self.optimizer_state, self.iteration, self.clock = [], None, 0, LearnerClock()
+        self.history, self.optimizer_state, self.iteration, self.clock = [], None, 0, pipeline.LearnerClock()
         if self.state_path.exists():
-            state = ppo.load_plain(self.state_path, "learner state")
+            state = nets.load_plain(self.state_path, "learner state")
             self.net.load_state_dict(state["net"])
             if self.ema is not None:
                 self.ema.load_state_dict(state["ema"])
             self.optimizer_state, self.iteration, self.history = state["optimizer"], state["iteration"], state["history"]
-            self.clock = LearnerClock(state["train_seconds"], state["cpu_seconds"])
+            self.clock = pipeline.LearnerClock(state["train_seconds"], state["cpu_seconds"])
             if cfg.norm_returns:
                 self.reward_fn.load_state_dict(state["return_scale"])
             print(f"resuming {self.dir} at iteration {self.iteration} "
@@ -200,8 +179,8 @@ class LearnerRun:
         self.opponent_net = copy.deepcopy(self.net) if cfg.opponent == "self-one-seat" else None
         self.opponent_agents = self.opponents()   # a wrong --opponent or --eval-opponent fails here, not later
         evaluate.agent_factory(cfg.eval_opponent, cfg.device, cfg.eval_seed, self.precision)
-        self.sample_marks = milestones(cfg.eval_samples, "--eval-samples")
-        self.minute_marks = milestones(cfg.eval_minutes, "--eval-minutes")
+        self.sample_marks = pipeline.milestones(cfg.eval_samples, "--eval-samples")
+        self.minute_marks = pipeline.milestones(cfg.eval_minutes, "--eval-minutes")
         self.scored = {p["samples"] for p in self.record["points"]}
 
     def opponents(self) -> list[ppo.Agent]:
@@ -210,7 +189,7 @@ class LearnerRun:
         if cfg.opponent == "self":
             return []
         if cfg.opponent == "self-one-seat":
-            return [ppo.PolicyAgent(self.opponent_net, cfg.n_envs, 1, cfg.device, precision=self.precision)]
+            return [nets.PolicyAgent(self.opponent_net, cfg.n_envs, 1, cfg.device, precision=self.precision)]
         make = evaluate.agent_factory(cfg.opponent, cfg.device, self.ppo_cfg.seed, self.precision)
         if make.channels not in (0, generals_env.N_MEMORY_CHANNELS):
             raise ValueError(f"--opponent {cfg.opponent} reads {make.channels} planes; the learner's games give "
@@ -230,7 +209,7 @@ class LearnerRun:
     def score(self, samples: int, minute_mark: float | None = None) -> None:
         """Save the policy as policy_<samples>.pt and score it against --eval-opponent on the evaluation maps."""
         cfg, name = self.cfg, f"policy_{samples}.pt"
-        ppo.save_checkpoint(self.dir / name, self.policy, dict(learner=self.key, samples=samples,
+        nets.save_checkpoint(self.dir / name, self.policy, dict(learner=self.key, samples=samples,
                                                                cpu_seconds=self.clock.cpu))
         result = evaluate.match(str(self.dir / name), cfg.eval_opponent, cfg.eval_games, cfg.eval_seed, cfg.max_ticks,
                                 cfg.step_penalty, cfg.device, precision=self.precision)
@@ -240,11 +219,11 @@ class LearnerRun:
             **{k: result[k] for k in ("games", "wins", "draws", "losses", "score", "win_rate", "win_ci")})],
             key=lambda p: p["samples"])
         self.scored.add(samples)
-        evaluate.write_json(self.record_path, self.record)
+        pipeline.write_json(self.record_path, self.record)
         print(f"  {samples:>9,} samples, {self.clock.cpu / 60:5.1f} CPU min: {evaluate.describe(result)}")
 
     def save_state(self, optimizer: torch.optim.Optimizer) -> None:
-        ppo.atomic_write(self.state_path, lambda f: torch.save(dict(
+        nets.atomic_write(self.state_path, lambda f: torch.save(dict(
             net=self.net.state_dict(), ema=None if self.ema is None else self.ema.state_dict(),
             optimizer=optimizer.state_dict(), iteration=self.iteration, history=self.history,
             train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu,
@@ -256,7 +235,7 @@ class LearnerRun:
         before = self.history[-1]["cpu_seconds"] if self.history else 0.0
         self.iteration = row["iteration"]
         self.history.append(dict(row, train_seconds=self.clock.wall, cpu_seconds=self.clock.cpu))
-        ppo.write_csv(self.dir / "logs" / "train.csv", self.history)
+        nets.write_csv(self.dir / "logs" / "train.csv", self.history)
         if self.opponent_net is not None:
             self.opponent_net.load_state_dict(net.state_dict())  # seat 1 plays the latest policy
         batch = learner_batch(self.cfg)
@@ -277,7 +256,7 @@ class LearnerRun:
             self.score(0)
         if not self.finished():
             env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=self.ppo_cfg.seed, memory=True)
-            reference = ppo.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
+            reference = nets.load_checkpoint(cfg.start, expected_class="ConvPolicy")[0] if cfg.kl_coef else None
             self.clock.resume()
             ppo.train(env, self.net, self.ppo_cfg, learner_seats=learner_seats(cfg),
                       opponents=self.opponent_agents, reward_fn=self.reward_fn, reference=reference,
@@ -287,7 +266,7 @@ class LearnerRun:
         if self.history and self.history[-1]["samples"] not in self.scored:
             self.score(self.history[-1]["samples"])
         self.record["final"] = self.record["points"][-1]
-        evaluate.write_json(self.record_path, self.record)
+        pipeline.write_json(self.record_path, self.record)
         return self.record
 
 
@@ -308,9 +287,9 @@ def sweep_inputs(cfg: LearnerConfig) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["sweep"]:
-        return evaluate.benchmark_sweep(LearnerConfig, argv[1:], "Arms of the learner benchmark on several seeds "
+        return pipeline.benchmark_sweep(LearnerConfig, argv[1:], "Arms of the learner benchmark on several seeds "
                                         "(--seeds: each arm's --ppo-seed).", summary, sweep_inputs, seed_flag="--ppo-seed")
-    return evaluate.benchmark_main(LearnerConfig, argv, "The learner benchmark: PPO from a checkpoint trained "
+    return pipeline.benchmark_main(LearnerConfig, argv, "The learner benchmark: PPO from a checkpoint trained "
                                    "directly against FloBot, scored against FloBot on evaluation maps at fixed "
                                    "sample counts and CPU minutes (a diagnostic, not a paper result). Its arms x seeds in one "
                                    "command: learner.py sweep --help.", summary)

@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from generals_env import _INT16_MAX, OBS_DTYPE, GeneralsEnv
+from generals_env import OBS_MAX, OBS_DTYPE, GeneralsEnv
 
 
 class GeneralsParallelEnv(ParallelEnv):
@@ -48,7 +48,7 @@ class GeneralsParallelEnv(ParallelEnv):
     def observation_space(self, agent):
         H, W = self.env.height, self.env.width
         return spaces.Dict({
-            "observation": spaces.Box(-_INT16_MAX - 1, _INT16_MAX, (self.env.n_channels, H, W), dtype=OBS_DTYPE),
+            "observation": spaces.Box(-OBS_MAX - 1, OBS_MAX, (self.env.n_channels, H, W), dtype=OBS_DTYPE),
             "action_mask": spaces.Box(0, 1, (self.env.n_actions,), dtype=np.int8)})
 
     @functools.lru_cache(maxsize=None)

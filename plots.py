@@ -40,11 +40,11 @@ from matplotlib.ticker import EngFormatter
 from sklearn.manifold import TSNE
 
 import evaluate
-import hasp
-import ppo
+import nets
+import options
+import pipeline
 import rps_env
-from evaluate import Run
-from hasp import PAPER_HASP
+from pipeline import PAPER_HASP, Run
 
 # The paper's published numbers (sections 4.2 and 4.3), quoted for comparison only.
 PAPER_TABLE1 = [0.32, 0.26, 0.35, 0.0, 0.07, 0.0, 0.0, 0.0, 0.0, 0.0]  # sub-policies 1..10
@@ -76,7 +76,7 @@ def signed(x: float, digits: int = 2) -> str:
 
 
 def save_figure(fig, path: Path, dpi: int = 120) -> None:
-    ppo.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    nets.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
     plt.close(fig)
 
 
@@ -87,11 +87,11 @@ def tsne_embedding(cache: Path, points: np.ndarray, perplexity: float, seed: int
     inputs = hashlib.sha256(np.ascontiguousarray(points, dtype=np.float32).tobytes()
                             + f"{perplexity!r} {seed}".encode()).hexdigest()
     if cache.is_file():
-        stored = evaluate.read_json(cache, "t-SNE embedding")
+        stored = pipeline.read_json(cache, "t-SNE embedding")
         if stored.get("inputs_sha256") == inputs:
             return np.array(stored["embedding"], dtype=np.float64)
     embedding = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(points)
-    evaluate.write_json(cache, dict(inputs_sha256=inputs, embedding=np.round(embedding, 4).tolist()))
+    pipeline.write_json(cache, dict(inputs_sha256=inputs, embedding=np.round(embedding, 4).tolist()))
     return np.round(embedding, 4)
 
 
@@ -188,7 +188,7 @@ def run_rps(run: Run) -> None:
         raise FileNotFoundError(f"{run.path('results.json')} holds no HASP results; "
                                 f"run python hasp.py --game rps first")
     text = rps_tables(results)
-    ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+    nets.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
     rng = np.random.default_rng(cfg.seed)
     tables = [rps_env.PolicyTable.from_json(s["policy_table"]) for s in results["sub_policies"]]
     points = np.vstack([behaviour_samples(t, cfg.tsne_points, cfg.tsne_games, rng) for t in tables])
@@ -264,9 +264,9 @@ def phase1_tables(csp: dict) -> list[str]:
 
 
 def diversity_table(diversity: dict) -> str:
-    """hasp.pool_diversity's measures beside the criteria a pool must meet before HASP is trained over it."""
-    c, met = hasp.POOL_CRITERIA, diversity["criteria"]
-    nash = ", ".join(f"{n} {w:.2f}" for n, w in zip(diversity["members"], diversity["nash"]) if w >= hasp.NASH_SUPPORT)
+    """evaluate.pool_diversity's measures beside the criteria a pool must meet before HASP is trained over it."""
+    c, met = evaluate.POOL_CRITERIA, diversity["criteria"]
+    nash = ", ".join(f"{n} {w:.2f}" for n, w in zip(diversity["members"], diversity["nash"]) if w >= evaluate.NASH_SUPPORT)
     yes = lambda ok: "met" if ok else "not met"  # noqa: E731
     return markdown_table(["measure", "value", "criterion", ""], [
         ["dominant members (>= 50% against every other)", ", ".join(diversity["dominant"]) or "none", "none",
@@ -298,7 +298,7 @@ def pool_tables(name: str, pool: dict) -> list[str]:
     out = [f"### Pool `{name}`: its members against each other",
            f"{pool['games']} games per pair on the maps of seed {pool['seed']}, seats alternated "
            f"(`python hasp.py pool`).", *payoff_table((2 * score - 1).tolist(), pool["members"])[2:],
-           diversity_table(hasp.pool_diversity(score, pool["members"]))]
+           diversity_table(evaluate.pool_diversity(score, pool["members"]))]
     if "style" in pool:
         out += ["How each plays, in self-play games on the evaluation maps (the agent in both seats): the share "
                 "of its land in each half, the cities a seat holds (mean over ticks), the first tick the two "
@@ -366,8 +366,8 @@ def reference_tables(hasp: dict, opponents: list[str]) -> list[str]:
 
 
 def sub_policy_pool(payoff: list[list[float]], names: list[str]) -> list[str]:
-    """The sub-policies' payoff matrix and their diversity as a pool (hasp.pool_diversity)."""
-    diversity = hasp.pool_diversity((np.asarray(payoff) + 1) / 2, names)
+    """The sub-policies' payoff matrix and their diversity as a pool (evaluate.pool_diversity)."""
+    diversity = evaluate.pool_diversity((np.asarray(payoff) + 1) / 2, names)
     return [*payoff_table(payoff, names), "The sub-policies as a pool, against the criteria a pool must meet "
             "before HASP is trained over it:", diversity_table(diversity)]
 
@@ -518,11 +518,11 @@ def run_generals(run: Run) -> None:
         chain = chain_tables(results["csp"]["chain"]) if "chain" in results["csp"] else []
         text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + chain + pools
                            + curve_and_times(results, run.manifest)) + "\n"
-        ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+        nets.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
         print(text)
         print(f"{run.report('tables.md')} (a run without HASP: no figures)")
         return
-    missing = {section: key for section, key in evaluate.GENERALS_SECTIONS.items()
+    missing = {section: key for section, key in pipeline.GENERALS_SECTIONS.items()
                if key is not None and key not in results["csp"]}
     if missing:
         raise FileNotFoundError(f"{run.path('results.json')} has no {', '.join(missing.values())} results; run python "
@@ -531,7 +531,7 @@ def run_generals(run: Run) -> None:
         raise FileNotFoundError(f"{run.path('results.json')} has no hasp results; run python hasp.py --game generals first")
     text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + phase1_tables(results["csp"])
                        + phase2_tables(results["csp"], results["hasp"]) + pools + curve_and_times(results, run.manifest)) + "\n"
-    ppo.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+    nets.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
     data = np.load(run.path("tsne_inputs.npz"))
     points, names = data["points"].astype(np.float32), [str(n) for n in data["labels"]]
     n_subs, n_points = points.shape[:2]
@@ -557,8 +557,8 @@ def read_ablation(root: Path) -> dict[str, list[dict]]:
     arms: dict[str, list[dict]] = {}
     for d in sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()):
         arm, sep, seed = d.name.rpartition("_s")
-        results = evaluate.read_json(d / "results.json", "results file") if (d / "results.json").is_file() else {}
-        csp, manifest = results.get("csp", {}), evaluate.read_json(d / "manifest.json", "run manifest")
+        results = pipeline.read_json(d / "results.json", "results file") if (d / "results.json").is_file() else {}
+        csp, manifest = results.get("csp", {}), pipeline.read_json(d / "manifest.json", "run manifest")
         if not sep or not seed.isdigit() or "bc" not in csp:
             continue  # not an ablation run, or not finished
         run = dict(seed=int(seed), key=manifest["stages"]["bc"]["key"], bc=csp["bc"],
@@ -579,7 +579,7 @@ def arm_flags(arms: dict[str, list[dict]]) -> dict[str, str]:
     """Per arm, the settings its stage was trained with (the manifest's stage key) that differ
     from the arm named default, or, without one, from the other arms (seeds aside)."""
     # a field added after an arm ran is at the value it had then (its ``before``)
-    keys = {arm: {**ppo.later_values(evaluate.GeneralsConfig), **runs[0]["key"]} for arm, runs in arms.items()}
+    keys = {arm: {**options.later_values(pipeline.GeneralsConfig), **runs[0]["key"]} for arm, runs in arms.items()}
     names = [k for k in dict.fromkeys(k for key in keys.values() for k in key) if k not in ("ppo_seed", "seed_policy")]
     if "default" in keys:
         base = keys["default"]
@@ -671,12 +671,12 @@ def warm_start_ablation_table(arms: dict[str, list[dict]]) -> str:
 # =========================================================================== the learner benchmark
 
 def read_learner_runs(root: Path) -> dict[str, list[dict]]:
-    """The finished runs of ``csp.py learn`` under ``root``, by arm: each subdirectory ``<arm>_s<k>`` with a
+    """The finished runs of ``learner.py`` under ``root``, by arm: each subdirectory ``<arm>_s<k>`` with a
     learner.json (its scores at the milestones, and its ``final`` point) and logs/train.csv."""
     arms: dict[str, list[dict]] = {}
     for d in sorted(p for p in root.iterdir() if (p / "learner.json").is_file()):
         arm, sep, seed = d.name.rpartition("_s")
-        record = evaluate.read_json(d / "learner.json", "learner record")
+        record = pipeline.read_json(d / "learner.json", "learner record")
         if not sep or not seed.isdigit() or "final" not in record or not find_log(d / "logs/train.csv"):
             continue  # not a learner run, or still training
         # samples per iteration: every game's learner seats (both in self-play, learner.SELF_PLAY_SEATS)
@@ -819,9 +819,9 @@ def read_hasp_bench(root: Path) -> dict[str, list[dict]]:
     arms: dict[str, list[dict]] = {}
     for d in sorted(p for p in root.iterdir() if (p / "bench.json").is_file()):
         arm, sep, seed = d.name.rpartition("_s")
-        record = evaluate.read_json(d / "bench.json", "HASP benchmark record")
+        record = pipeline.read_json(d / "bench.json", "HASP benchmark record")
         if sep and seed.isdigit() and "final" in record:
-            key = {**ppo.later_values(hasp.HASPBenchConfig), **{k: v for k, v in record["key"].items()
+            key = {**options.later_values(pipeline.HASPBenchConfig), **{k: v for k, v in record["key"].items()
                                                  if k not in ("seed", "sub_policy_sha256")}}
             arms.setdefault(arm, []).append(dict(seed=int(seed), key=key, points=record["points"],
                                                  final=record["final"]))
@@ -839,10 +839,10 @@ def hasp_bench_table(arms: dict[str, list[dict]]) -> str:
     """One row per arm: what sets it apart, its final budget, win rate and reward against each
     opponent and the min reward over them (mean +- sd over seeds), how far its picks depend on the
     opponent, and its training CPU minutes."""
-    later = ppo.later_values(hasp.HASPBenchConfig)   # settings added later: an arm made before has their old value
+    later = options.later_values(pipeline.HASPBenchConfig)   # settings added later: an arm made before has their old value
     keys = {arm: {**runs[0]["key"], **{k: v for k, v in later.items() if k not in runs[0]["key"]}}
             for arm, runs in arms.items()}
-    defaults = dataclasses.asdict(hasp.HASPBenchConfig())
+    defaults = dataclasses.asdict(pipeline.HASPBenchConfig())
     opponents = list(next(iter(arms.values()))[0]["final"]["against"])
     rows = []
     for arm, runs in arms.items():
@@ -864,7 +864,7 @@ def hasp_bench_table(arms: dict[str, list[dict]]) -> str:
 def hasp_reference_table(sub_run: Path, opponents: list[str]) -> str:
     """The bar the benchmark's arms are measured against: Table 4's rows of the sub-run (HASP with the
     paper's settings, Random-Ens, Self-Play) and its reference rows (hasp.py --references)."""
-    hasp = evaluate.read_json(sub_run / "results.json", "results file").get("hasp", {})
+    hasp = pipeline.read_json(sub_run / "results.json", "results file").get("hasp", {})
     if "references" not in hasp:
         return f"({sub_run} has no reference rows: run python hasp.py --game generals --run-dir {sub_run} --references)"
     rows = []
@@ -918,13 +918,13 @@ def run_hasp_bench(root: Path, arms: dict[str, list[dict]], before: dict) -> Non
         f"The bar: `{sub_run}`'s own Table 4 rows and reference rows, on the same maps:",
         hasp_reference_table(sub_run, opponents)]) + "\n"
     plot_hasp_bench(root / "curves.png", arms)
-    ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+    nets.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
     print(text)
-    print(evaluate.report(root, ["tables.md", "curves.png"], before))
+    print(pipeline.report(root, ["tables.md", "curves.png"], before))
 
 
 def run_ablation(root: Path) -> None:
-    before = evaluate.snapshot(root)
+    before = pipeline.snapshot(root)
     hasp_arms = read_hasp_bench(root)
     if hasp_arms:
         run_hasp_bench(root, hasp_arms, before)
@@ -935,15 +935,15 @@ def run_ablation(root: Path) -> None:
         text = "\n\n".join([
             "### The learner benchmark: PPO from a checkpoint, trained against its `--opponent` (FloBot unless the "
             "flags name another; a diagnostic, not a paper result)",
-            "Each run: `csp.py learn --run-dir DIR/<arm>_s<k> --ppo-seed k` from the clone of its `--start` (the "
+            "Each run: `learner.py --run-dir DIR/<arm>_s<k> --ppo-seed k` from the clone of its `--start` (the "
             f"flags name any other than the default); wins against {against} "
             "in % over the same evaluation maps (never used in training) for every run, seats alternated; "
             "mean +- sd over seeds; CPU minutes of training alone.", learner_table(learner_arms)]) + "\n"
         plot_learner(root / "curves.png", learner_arms)
         levers = ["levers.png"] if plot_levers(root / "levers.png", learner_arms) else []
-        ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+        nets.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
         print(text)
-        print(evaluate.report(root, ["tables.md", "curves.png", *levers], before))
+        print(pipeline.report(root, ["tables.md", "curves.png", *levers], before))
         return
     arms = read_ablation(root)
     ppo_arms = {a: runs for a, runs in arms.items() if all("generation" in r for r in runs)}
@@ -963,16 +963,16 @@ def run_ablation(root: Path) -> None:
                   "unseen = games on maps of seed + 1000 that no demonstration used; mean +- sd over seeds.",
                   warm_start_ablation_table(bc_arms)]
     text = "\n\n".join(parts) + "\n"
-    ppo.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+    nets.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
     print(text)
-    print(evaluate.report(root, written, before))
+    print(pipeline.report(root, written, before))
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["ablation"]:
         usage = ("usage: python plots.py ablation DIR\n\nThe tables (DIR/tables.md) and curves of an ablation: DIR "
-                 "holds <arm>_s<seed>/ runs of csp.py --until csp_1, csp.py --until bc, csp.py learn or hasp.py bench.")
+                 "holds <arm>_s<seed>/ runs of csp.py --until csp_1, csp.py --until bc, learner.py or hasp.py bench.")
         if argv[1:2] in (["-h"], ["--help"]):
             print(usage)
             return 0
@@ -985,7 +985,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 1
         return 0
-    return evaluate.stage_main(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.",
+    return pipeline.stage_main(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.",
                                help_groups=("run", "figures"), existing=True,
                                subcommands={"ablation DIR": "the tables and curves of an ablation folder (csp.py --until, learner.py, hasp.py bench)"})
 

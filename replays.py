@@ -7,12 +7,15 @@
 .gioreplay files that ``load_replay`` and ``play_replay`` read back (docs/generals_rules.md,
 section 13).
 
-`python generals_env.py replay FILE` plays a replay file and prints ``describe_replay``'s lines.
+`python replays.py FILE` plays a replay file and prints ``describe_replay``'s lines.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
+import os
+import sys
 from typing import Callable
 
 import numpy as np
@@ -385,3 +388,23 @@ class ReplayRecorder:
                     mountains=np.flatnonzero(kind == MOUNTAIN).tolist(), moves=self.moves[e], afks=[], teams=None,
                     map_title=None, neutrals=neutrals.tolist(), neutralArmies=army[neutrals].tolist(),
                     generalTrades=self.trades[e])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Play a replay file (.gior or .gioreplay) in the engine and print "
+                                                 "its result.")
+    parser.add_argument("file", help="the replay file")
+    args = parser.parse_args(argv)
+    try:
+        replay = load_replay(args.file)
+        print(describe_replay(replay, play_replay(replay)), flush=True)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except BrokenPipeError:  # the reader of a pipe (| head) stopped early: what it read is whole
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

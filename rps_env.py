@@ -8,8 +8,8 @@ opponent's turn-1 action (zeros on turn 1).
 Every two-turn policy is a table (``PolicyTable``): turn-1 probabilities, and turn-2
 probabilities for each of the 9 turn-1 histories. Evaluation, best responses and
 exploitability are computed exactly from tables; sampling is only used to test that
-the env agrees with them. The networks that play it are in ppo.py (``ppo.TablePolicy`` plays a
-table, ``ppo.SymmetricPolicy`` is the sub-policies' network, ``ppo.network_table`` reads a
+the env agrees with them. The networks that play it are in nets.py (``nets.TablePolicy`` plays a
+table, ``nets.SymmetricPolicy`` is the sub-policies' network, ``nets.network_table`` reads a
 network's table).
 """
 from __future__ import annotations
@@ -210,7 +210,7 @@ def mixture_table(tables: list[PolicyTable], weights) -> PolicyTable:
     return PolicyTable(turn1, turn2)
 
 
-# --------------------------------------------------------------------------- observations, for the networks (ppo.py)
+# --------------------------------------------------------------------------- observations, for the networks (nets.py)
 
 
 def observation_parts(obs):

@@ -31,7 +31,9 @@ import flobot  # noqa: E402
 import generals_env  # noqa: E402
 import gym_env  # noqa: E402
 import learner  # noqa: E402
-import ppo  # noqa: E402
+import nets  # noqa: E402
+import options  # noqa: E402
+import pipeline  # noqa: E402
 import rewards  # noqa: E402
 
 try:
@@ -72,7 +74,7 @@ def clone_policy_class(start: str):
 
     class ClonePolicy(MaskableActorCriticPolicy):
         def _build(self, lr_schedule) -> None:
-            self.net = ppo.load_checkpoint(start, expected_class="ConvPolicy")[0]
+            self.net = nets.load_checkpoint(start, expected_class="ConvPolicy")[0]
             self.optimizer = self.optimizer_class(self.net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
         def _distribution(self, obs, action_masks):
@@ -104,14 +106,14 @@ def main(argv=None) -> int:
     if MaskablePPO is None:
         print("error: this cross-check needs sb3-contrib: pip install -r bench/requirements.txt", file=sys.stderr)
         return 1
-    cfg = ppo.parse_config(learner.LearnerConfig, argv, "The learner benchmark with sb3-contrib's MaskablePPO.")
+    cfg = options.parse_config(learner.LearnerConfig, argv, "The learner benchmark with sb3-contrib's MaskablePPO.")
     if (cfg.kl_coef or cfg.critic_warmup or cfg.adv_keep < 1 or cfg.ema_decay or cfg.lr_warmup or cfg.norm_returns
             or cfg.stop_samples):
         print("error: the cross-check runs none of ppo.train's own levers (--kl-coef, --critic-warmup, --adv-keep, "
               "--ema-decay, --lr-warmup, --norm-returns) and trains to --samples (no --stop-samples)", file=sys.stderr)
         return 1
     try:
-        evaluate.validate(cfg)
+        pipeline.validate(cfg)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -120,7 +122,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(cfg.threads)
     generals_env.set_threads(cfg.threads)
     torch.manual_seed(cfg.ppo_seed)
-    precision = ppo.resolve_precision(cfg.precision, cfg.device)  # of the scoring games, as csp.py learn's
+    precision = nets.resolve_precision(cfg.precision, cfg.device)  # of the scoring games, as learner.py's
     key = dict(learner.learner_key(cfg), implementation="sb3-contrib MaskablePPO")
     record = dict(key=key, config=dataclasses.asdict(cfg), points=[])
     marks = learner.milestones(cfg.eval_samples, "--eval-samples")
@@ -139,7 +141,7 @@ def main(argv=None) -> int:
 
     def score(samples: int, minute_mark=None) -> None:
         name = f"policy_{samples}.pt"
-        ppo.save_checkpoint(run_dir / name, model.policy.net, dict(learner=key, samples=samples,
+        nets.save_checkpoint(run_dir / name, model.policy.net, dict(learner=key, samples=samples,
                                                                    cpu_seconds=clock.cpu))
         result = evaluate.match(str(run_dir / name), "flobot", cfg.eval_games, cfg.eval_seed, cfg.max_ticks,
                                 cfg.step_penalty, cfg.device, precision=precision)
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
                                      cpu_seconds=clock.cpu, precision=precision,
                                      **{k: result[k] for k in ("games", "wins", "draws", "losses", "score",
                                                                "win_rate", "win_ci")}))
-        evaluate.write_json(run_dir / "learner.json", record)
+        pipeline.write_json(run_dir / "learner.json", record)
         print(f"  {samples:>9,} samples, {clock.cpu / 60:5.1f} CPU min: {evaluate.describe(result)}", flush=True)
 
     class Milestones(BaseCallback):
@@ -158,7 +160,7 @@ def main(argv=None) -> int:
             samples, batch = self.model.num_timesteps, cfg.n_envs * cfg.n_steps
             before = history[-1]["cpu_seconds"] if history else 0.0
             history.append(dict(samples=samples, cpu_seconds=clock.cpu, train_seconds=clock.wall))
-            ppo.write_csv(run_dir / "logs" / "train.csv", history)
+            nets.write_csv(run_dir / "logs" / "train.csv", history)
             minutes = [m for m in minute_marks if before < m * 60 <= clock.cpu]
             if samples and ([m for m in marks if samples - batch < m <= samples] or minutes):
                 score(samples, minutes[-1] if minutes else None)
@@ -174,7 +176,7 @@ def main(argv=None) -> int:
     clock.tick()
     score(int(model.num_timesteps))
     record["final"] = record["points"][-1]
-    evaluate.write_json(run_dir / "learner.json", record)
+    pipeline.write_json(run_dir / "learner.json", record)
     return 0
 
 

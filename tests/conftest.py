@@ -5,6 +5,7 @@ import torch
 
 import csp
 import generals_env
+import nets
 import ppo
 
 TINY_SUB_POLICIES = 3
@@ -21,12 +22,12 @@ def tiny_generals_run(tmp_path_factory):
     subs = [f"csp_{i}.pt" for i in range(TINY_SUB_POLICIES)]
     for seed, name in enumerate([*subs, "bc.pt"]):
         torch.manual_seed(seed)
-        net = ppo.ConvPolicy(generals_env.N_CHANNELS, channels=4, n_shared=1, n_head=0)
-        ppo.save_checkpoint(run_dir / name, net, dict(seed=seed))
+        net = nets.ConvPolicy(generals_env.N_CHANNELS, channels=4, n_shared=1, n_head=0)
+        nets.save_checkpoint(run_dir / name, net, dict(seed=seed))
     torch.manual_seed(10)
-    meta = ppo.MetaPolicy(generals_env.N_CHANNELS, TINY_SUB_POLICIES, channels=4, n_layers=1)
-    ppo.save_checkpoint(run_dir / "hasp_0.pt", meta, dict(
-        seed=10, interval=1, sub_policies=subs, sub_policy_sha256=[ppo.file_digest(run_dir / f) for f in subs]))
+    meta = nets.MetaPolicy(generals_env.N_CHANNELS, TINY_SUB_POLICIES, channels=4, n_layers=1)
+    nets.save_checkpoint(run_dir / "hasp_0.pt", meta, dict(
+        seed=10, interval=1, sub_policies=subs, sub_policy_sha256=[nets.file_digest(run_dir / f) for f in subs]))
     members = dict(bc="bc.pt", sub_policies=subs, hasp=["hasp_0.pt"])
     (run_dir / "manifest.json").write_text(json.dumps(dict(members=members), indent=1))
     return run_dir
@@ -60,8 +61,8 @@ def pytest_collection_modifyitems(items):
 def ppo_killed_in_iteration_3(monkeypatch):
     """ppo.train as if the command were interrupted (Ctrl-C) in its third iteration, with a resume
     state saved after every iteration; yields the real ppo.train, to put back for the rerun."""
-    import evaluate
-    monkeypatch.setattr(evaluate, "RESUME_EVERY", 1)
+    import pipeline
+    monkeypatch.setattr(pipeline, "RESUME_EVERY", 1)
     original = ppo.train
 
     def killed(*a, on_iteration=None, **k):

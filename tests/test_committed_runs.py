@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 
 import csp
-import evaluate
 import hasp
+import pipeline
 import plots
-import ppo
+import options
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_DIRS = sorted(p.parent for p in (ROOT / "runs").glob("**/tables.md"))
@@ -39,27 +39,27 @@ def test_committed_tables_are_what_plots_makes_of_the_committed_results(run_dir,
     assert (copy / "tables.md").read_text() == (run_dir / "tables.md").read_text()
 
 
-def expected_key(cfg: evaluate.GeneralsConfig, stage: str) -> dict | None:
+def expected_key(cfg: pipeline.GeneralsConfig, stage: str) -> dict | None:
     """The key csp.py and hasp.py give the stage named ``stage`` today (None: a stage without a config key)."""
     if stage == "bc":
         return csp.bc_key(cfg)
     if re.fullmatch(r"csp_\d+|heldout_\w+|vs_csp123", stage):
-        return evaluate.stage_key(cfg, "ppo")
+        return pipeline.stage_key(cfg, "ppo")
     if round_ := re.fullmatch(r"selfplay_\d+_round(\d+)", stage):
-        return evaluate.stage_key(cfg, "selfplay", round=int(round_.group(1)))
+        return pipeline.stage_key(cfg, "selfplay", round=int(round_.group(1)))
     if re.fullmatch(r"selfplay_\d+", stage):
-        return evaluate.stage_key(cfg, "selfplay")
+        return pipeline.stage_key(cfg, "selfplay")
     if re.fullmatch(r"hasp_\d+", stage):
-        return evaluate.stage_key(cfg, "hasp")
+        return pipeline.stage_key(cfg, "hasp")
     if re.fullmatch(r"hasp_paper_\d+", stage):
-        return evaluate.stage_key(hasp.paper_config(cfg), "hasp")
+        return pipeline.stage_key(hasp.paper_config(cfg), "hasp")
     return None
 
 
 @pytest.mark.parametrize("run_dir", GENERALS_RUNS, ids=[str(p.relative_to(ROOT)) for p in GENERALS_RUNS])
 def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
     monkeypatch.chdir(ROOT)
-    run = evaluate.Run.open(evaluate.GeneralsConfig, "generals", {"run_dir": str(run_dir.relative_to(ROOT))},
+    run = pipeline.Run.open(pipeline.GeneralsConfig, "generals", {"run_dir": str(run_dir.relative_to(ROOT))},
                             existing=True)
     checked, borrowed = 0, 0
     for stage, record in run.manifest["stages"].items():
@@ -77,8 +77,8 @@ def test_the_default_generals_run_is_what_the_defaults_make(monkeypatch):
     manifest holds exactly the flags' defaults (a field it lacks is at the value runs had before
     it), so the same commands in an empty directory would make the same run."""
     monkeypatch.chdir(ROOT)
-    cls = evaluate.GeneralsConfig
+    cls = pipeline.GeneralsConfig
     recorded = json.loads((ROOT / "runs/generals/manifest.json").read_text())["config"]
-    defaults = {k: v for k, v in dataclasses.asdict(cls()).items() if k not in ppo.runtime_fields(cls)}
-    effective = {**ppo.later_values(cls), **recorded}
+    defaults = {k: v for k, v in dataclasses.asdict(cls()).items() if k not in options.runtime_fields(cls)}
+    effective = {**options.later_values(cls), **recorded}
     assert {k: effective.get(k) for k in defaults} == defaults

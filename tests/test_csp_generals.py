@@ -10,10 +10,13 @@ import csp
 import evaluate
 import flobot
 import generals_env as ge
+import pipeline
 import plots
+import nets
+import options
 import ppo
 import rewards
-from evaluate import GeneralsConfig
+from pipeline import GeneralsConfig
 from generals_env import GENERAL
 
 
@@ -240,9 +243,9 @@ def test_quick_pipeline_makes_every_artefact_and_records_it(quick_generals_run):
     assert manifest["members"]["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
     assert manifest["members"]["curve"] == ["bc.pt"] + [f"selfplay_0_round{r}.pt" for r in range(4)]
     for name in NAMES:
-        net, metadata = ppo.load_checkpoint(run_dir / f"{name}.pt", expected_class="ConvPolicy")
+        net, metadata = nets.load_checkpoint(run_dir / f"{name}.pt", expected_class="ConvPolicy")
         record = manifest["stages"][name]
-        assert record["files"] == {f"{name}.pt": ppo.file_digest(run_dir / f"{name}.pt")}
+        assert record["files"] == {f"{name}.pt": nets.file_digest(run_dir / f"{name}.pt")}
         assert metadata["config"]["iterations"] == 2 and record["seconds"] > 0
     assert manifest["stages"]["csp_2"]["inputs"].keys() == {"bc.pt", "csp_1.pt"}
     rounds = [manifest["stages"][f"selfplay_0_round{r}"]["samples"] for r in range(4)]
@@ -288,7 +291,7 @@ def test_quick_rerun_keeps_done_stages_and_retrains_only_what_changed(quick_gene
     assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline
     assert not (run_dir / "selfplay_1_round4.pt").exists()
     # A retrained predecessor invalidates what was trained from it, whichever command retrained it.
-    ppo.save_checkpoint(run_dir / "csp_2.pt", ppo.load_checkpoint(run_dir / "csp_1.pt")[0], {"seconds": 1.0})
+    nets.save_checkpoint(run_dir / "csp_2.pt", nets.load_checkpoint(run_dir / "csp_1.pt")[0], {"seconds": 1.0})
     assert csp.main(quick + ["--curve-rounds", "1"]) == 0
     assert os.stat(run_dir / "csp_2.pt").st_mtime_ns != mtimes["csp_2"]
     assert os.stat(run_dir / "csp_3.pt").st_mtime_ns != mtimes["csp_3"]
@@ -298,19 +301,19 @@ def test_quick_rerun_keeps_done_stages_and_retrains_only_what_changed(quick_gene
 
 
 def test_stage_keys_come_from_the_fields_tags_and_nest():
-    chain = [ppo.key_fields(GeneralsConfig, stage) for stage in ("bc", "ppo", "selfplay")]
+    chain = [options.key_fields(GeneralsConfig, stage) for stage in ("bc", "ppo", "selfplay")]
     assert {"seed", "demo_games", "channels"} <= set(chain[0]) and "lr" not in chain[0]
     assert all(set(a) < set(b) for a, b in zip(chain, chain[1:]))   # a later stage depends on the earlier ones
-    hasp_key = ppo.key_fields(GeneralsConfig, "hasp")
+    hasp_key = options.key_fields(GeneralsConfig, "hasp")
     assert {"hasp_ent_coef", "seed", "lr"} <= set(hasp_key) and not {"channels", "iterations"} & set(hasp_key)
-    runtime = ppo.runtime_fields(GeneralsConfig)
+    runtime = options.runtime_fields(GeneralsConfig)
     assert {"run_dir", "threads", "eval_games"} <= runtime and not runtime & set(chain[-1] + hasp_key)
-    before = ppo.later_values(GeneralsConfig)
+    before = options.later_values(GeneralsConfig)
     assert before["core"] == "none" and before["n_minibatches"] == 4 and "seed" not in before
     cfg = GeneralsConfig(core="gru")
-    assert evaluate.stage_key(cfg, "bc")["core"] == "gru" and "core" not in evaluate.stage_key(GeneralsConfig(), "bc")
+    assert pipeline.stage_key(cfg, "bc")["core"] == "gru" and "core" not in pipeline.stage_key(GeneralsConfig(), "bc")
     with pytest.raises(ValueError, match="no field of GeneralsConfig is in the key of stage 'pp'"):
-        evaluate.stage_key(cfg, "pp")   # a misspelt stage: never an empty key
+        pipeline.stage_key(cfg, "pp")   # a misspelt stage: never an empty key
 
 
 def test_shadow_flobot_labels_what_flobot_plays_when_the_player_is_flobot():
@@ -327,11 +330,11 @@ def test_shadow_flobot_labels_what_flobot_plays_when_the_player_is_flobot():
 
 
 def test_dagger_adds_the_clones_states_to_the_warm_start(tmp_path):
-    run = evaluate.Run.open(GeneralsConfig, "generals", dict(
+    run = pipeline.Run.open(GeneralsConfig, "generals", dict(
         quick=True, run_dir=str(tmp_path), progress=False, dagger_rounds=1, dagger_games=2, bc_patience=1))
     facts = csp.build_bc(run)
     assert facts["dagger_samples"] > 2 * 20 and facts["demonstration_samples"] > 0
-    assert ppo.load_checkpoint(tmp_path / "bc.pt")[1]["samples"] == facts["demonstration_samples"] + facts["dagger_samples"]
+    assert nets.load_checkpoint(tmp_path / "bc.pt")[1]["samples"] == facts["demonstration_samples"] + facts["dagger_samples"]
 
 
 def test_until_bc_stops_after_the_warm_start_and_its_evaluation(tmp_path):
@@ -340,7 +343,7 @@ def test_until_bc_stops_after_the_warm_start_and_its_evaluation(tmp_path):
     assert sorted(p.name for p in tmp_path.glob("*.pt")) == ["bc.pt"]
     results = json.loads((tmp_path / "results.json").read_text())["csp"]
     assert list(results) == ["bc"] and 0 < results["bc"]["imitation"]["accuracy"] <= 1
-    assert ppo.load_checkpoint(tmp_path / "bc.pt")[0].kwargs["in_channels"] == ge.N_MEMORY_CHANNELS
+    assert nets.load_checkpoint(tmp_path / "bc.pt")[0].kwargs["in_channels"] == ge.N_MEMORY_CHANNELS
     assert plots.main(["--game", "generals", "--run-dir", str(tmp_path)]) == 0
     assert "| FloBot | 8 |" in (tmp_path / "tables.md").read_text()
 
@@ -387,7 +390,7 @@ def test_ppo_ablation_runs_share_a_seed_policy_and_plots_tabulate_them(quick_gen
         chain = json.loads((run_dir / "results.json").read_text())["csp"]["chain"]
         assert len(chain) == 1 and {"vs_predecessor", "start_vs_predecessor", "vs_flobot"} <= set(chain[0])
     # the two default seeds trained differently; the KL arm logged its distance to the clone
-    weights = [ppo.load_checkpoint(tmp_path / f"default_s{s}/csp_1.pt")[0].state_dict() for s in (0, 1)]
+    weights = [nets.load_checkpoint(tmp_path / f"default_s{s}/csp_1.pt")[0].state_dict() for s in (0, 1)]
     assert any(not torch.equal(a, b) for a, b in zip(weights[0].values(), weights[1].values()))
     assert "nan" not in (tmp_path / "shaped_s0/logs/csp_1.csv").read_text().splitlines()[-1].split(",")[8]
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path / "clone_s0"),
@@ -424,11 +427,11 @@ def test_heldout_from_takes_another_runs_test_agents_as_they_are(quick_generals_
 
 
 def test_every_ppo_lever_reaches_the_pipeline_and_keys_stay_as_they_were_at_its_default():
-    cfg = evaluate.GeneralsConfig(clip_coef=0.1, value_lr_scale=3.0, lr_warmup=5, adv_keep=0.5, target_kl=0.02)
+    cfg = pipeline.GeneralsConfig(clip_coef=0.1, value_lr_scale=3.0, lr_warmup=5, adv_keep=0.5, target_kl=0.02)
     ppo_cfg = ppo.config_from(cfg, seed=7, iterations=3)
     assert (ppo_cfg.clip_coef, ppo_cfg.value_lr_scale, ppo_cfg.lr_warmup, ppo_cfg.adv_keep) == (0.1, 3.0, 5, 0.5)
     assert ppo_cfg.seed == 7 and ppo_cfg.iterations == 3 and ppo_cfg.n_minibatches == cfg.n_minibatches
-    key = evaluate.stage_key(cfg, "ppo")
+    key = pipeline.stage_key(cfg, "ppo")
     assert key["clip_coef"] == 0.1 and key["value_lr_scale"] == 3.0
-    default = evaluate.stage_key(evaluate.GeneralsConfig(), "ppo")
+    default = pipeline.stage_key(pipeline.GeneralsConfig(), "ppo")
     assert not {"clip_coef", "value_lr_scale", "lr_warmup", "adv_keep", "target_kl", "vf_coef"} & set(default)

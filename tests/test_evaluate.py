@@ -10,7 +10,8 @@ import torch
 import evaluate
 import flobot
 import generals_env
-import ppo
+import nets
+import pipeline
 import replays
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tiny nets: threads only add contention
@@ -94,12 +95,12 @@ def test_match_is_reproducible_and_seats_alternate(tiny_generals_run, tmp_path):
 
 def save_passer(path: Path) -> None:
     """A ConvPolicy whose most likely legal action is always the pass (move logits 0, pass logit 10)."""
-    net = ppo.ConvPolicy(generals_env.N_CHANNELS, channels=4, n_shared=1, n_head=0)
+    net = nets.ConvPolicy(generals_env.N_CHANNELS, channels=4, n_shared=1, n_head=0)
     with torch.no_grad():
         for p in (net.move_logits.weight, net.move_logits.bias, net.pass_logit.weight):
             p.zero_()
         net.pass_logit.bias.fill_(10.0)
-    ppo.save_checkpoint(path, net, {})
+    nets.save_checkpoint(path, net, {})
 
 
 def test_imitation_scores_a_checkpoint_on_flobots_states(tmp_path, capsys):
@@ -179,8 +180,8 @@ def test_gif_says_who_is_who_and_who_won(tmp_path, capsys):
 
 def test_greedy_spec_plays_the_masked_argmax_of_its_network(tmp_path):
     torch.manual_seed(0)
-    net = ppo.ConvPolicy(generals_env.N_CHANNELS, channels=8, n_shared=1, n_head=1)
-    ppo.save_checkpoint(tmp_path / "net.pt", net, {})
+    net = nets.ConvPolicy(generals_env.N_CHANNELS, channels=8, n_shared=1, n_head=1)
+    nets.save_checkpoint(tmp_path / "net.pt", net, {})
     env = generals_env.GeneralsEnv(6, seed=3)
     obs, info = env.reset()
     for _ in range(25):   # armies to move: several legal actions per board
@@ -226,7 +227,7 @@ def perturbed(value, by):
 def test_results_from_slightly_perturbed_inputs_leave_a_stored_file_unchanged(tmp_path):
     path = tmp_path / "results.json"
     # shaped as a run's results.json: nested sections, floats of every size and zero, ints, names, flags
-    assert evaluate.write_json(path, {
+    assert pipeline.write_json(path, {
         "agents": {"HASP": {"exploitability": 1.3877787807814457e-17, "games": 3000, "exact": True,
                             "winrate": {"R": 0.5000000000000001, "repeat": 0.6666666666666666, "c2": 0.0}},
                    "Self-Play seed 0": {"exploitability": 0.22183740139007568, "scored_against": "csp_5"}},
@@ -235,22 +236,22 @@ def test_results_from_slightly_perturbed_inputs_leave_a_stored_file_unchanged(tm
         "reward": -1.0962500274181365, "samples": 1048576})
     committed = path.read_bytes()
     results = json.loads(committed)
-    assert not evaluate.write_json(path, perturbed(results, 2.2e-7), evaluate.RESULTS_TOLERANCE)
+    assert not pipeline.write_json(path, perturbed(results, 2.2e-7), pipeline.RESULTS_TOLERANCE)
     assert path.read_bytes() == committed            # byte for byte, on any CPU
-    assert evaluate.write_json(path, perturbed(results, 1e-4), evaluate.RESULTS_TOLERANCE)
+    assert pipeline.write_json(path, perturbed(results, 1e-4), pipeline.RESULTS_TOLERANCE)
     assert path.read_bytes() != committed            # a real change is written
-    assert evaluate.same_within({"a": [1, "x", True]}, {"a": [1, "x", True]}, 0.0)
-    assert not evaluate.same_within({"a": [1.0]}, {"a": [1.0, 2.0]}, 1.0)
-    assert not evaluate.same_within({"a": True}, {"a": 1}, 0.0)
+    assert pipeline.same_within({"a": [1, "x", True]}, {"a": [1, "x", True]}, 0.0)
+    assert not pipeline.same_within({"a": [1.0]}, {"a": [1.0, 2.0]}, 1.0)
+    assert not pipeline.same_within({"a": True}, {"a": 1}, 0.0)
 
 
 def test_commands_say_what_they_reused_and_what_they_left_unchanged(tmp_path, capsys):
-    run = evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": str(tmp_path / "r"), "quick": True})
+    run = pipeline.Run.open(pipeline.RPSConfig, "rps", {"run_dir": str(tmp_path / "r"), "quick": True})
     run.write_results("x", {"value": 1.0})
     assert run.report("results.json", "manifest.json") == f"wrote results.json; manifest.json unchanged in {run.dir}"
     run.stage("s", {"k": 1}, [], lambda: dict(files=["results.json"]))
     assert "s: made results.json in" in capsys.readouterr().out
-    again = evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": str(tmp_path / "r"), "quick": True})
+    again = pipeline.Run.open(pipeline.RPSConfig, "rps", {"run_dir": str(tmp_path / "r"), "quick": True})
     again.stage("s", {"k": 1}, [], lambda: pytest.fail("an up-to-date stage must not be rebuilt"))
     assert "s: up to date (reused results.json)" in capsys.readouterr().out
     again.write_results("x", {"value": 1.0 + 1e-9})
@@ -258,7 +259,7 @@ def test_commands_say_what_they_reused_and_what_they_left_unchanged(tmp_path, ca
 
 
 def _write_stages(run_dir: str, prefix: str, count: int) -> None:
-    run = evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": run_dir, "quick": True})
+    run = pipeline.Run.open(pipeline.RPSConfig, "rps", {"run_dir": run_dir, "quick": True})
     for i in range(count):
         run.stage(f"{prefix}{i}", {"i": i}, [], lambda: dict(files=[], seconds=0.0))
     run.set_members(**{prefix: [prefix]})
@@ -269,7 +270,7 @@ def test_two_commands_on_one_run_keep_each_others_records(tmp_path):
     """Two processes build stages of one run at once: every record, member and result of both is kept."""
     import multiprocessing
     run_dir = str(tmp_path / "r")
-    evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": run_dir, "quick": True}).save()
+    pipeline.Run.open(pipeline.RPSConfig, "rps", {"run_dir": run_dir, "quick": True}).save()
     context = multiprocessing.get_context("fork")
     workers = [context.Process(target=_write_stages, args=(run_dir, prefix, 40)) for prefix in ("a", "b")]
     for w in workers:
@@ -282,7 +283,7 @@ def test_two_commands_on_one_run_keep_each_others_records(tmp_path):
     assert manifest["members"] == {"a": ["a"], "b": ["b"]}
     assert json.loads((tmp_path / "r" / "results.json").read_text()) == {"a": {"done": 40}, "b": {"done": 40}}
     # a command opened before the other's stages existed sees them as up to date, and does not rebuild them
-    late = evaluate.Run.open(evaluate.RPSConfig, "rps", {"run_dir": run_dir, "quick": True})
+    late = pipeline.Run.open(pipeline.RPSConfig, "rps", {"run_dir": run_dir, "quick": True})
     _write_stages(run_dir, "c", 1)
     late.stage("c0", {"i": 0}, [], lambda: pytest.fail("a stage another command built must be reused"))
 

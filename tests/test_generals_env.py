@@ -1133,19 +1133,19 @@ def test_bad_gior_files_give_one_line_errors(tmp_path):
 
 
 def test_replay_command_prints_the_result(capsys, tmp_path):
-    assert ge.main(["replay", str(REPLAYS / "5XKpkibKU.gioreplay")]) == 0
+    assert replays.main([str(REPLAYS / "5XKpkibKU.gioreplay")]) == 0
     out = capsys.readouterr().out
     result = replays.play_replay(replays.load_replay(REPLAYS / "5XKpkibKU.gioreplay"))
     assert f"final tick {result['final_tick']}, winner: minukesis (player 1)" in out
     assert "tick 89: minukesis (player 1) captured the general of SarcasticSapcioPL3 (player 0)" in out
     assert f"minukesis (player 1): land {result['land'][1]}, army {result['army'][1]}" in out
     (tmp_path / "bad.gioreplay").write_text("hello")
-    assert ge.main(["replay", str(tmp_path / "bad.gioreplay")]) == 1
+    assert replays.main([str(tmp_path / "bad.gioreplay")]) == 1
     assert capsys.readouterr().err.count("\n") == 1
     negative = json.loads((REPLAYS / "5XKpkibKU.gioreplay").read_text())
     negative["mapWidth"] = -5
     (tmp_path / "negative.gioreplay").write_text(json.dumps(negative))
-    assert ge.main(["replay", str(tmp_path / "negative.gioreplay")]) == 1
+    assert replays.main([str(tmp_path / "negative.gioreplay")]) == 1
     assert "negative.gioreplay: not a readable .gioreplay (JSON) replay (mapWidth must be a positive" in \
         capsys.readouterr().err
 
@@ -1153,7 +1153,7 @@ def test_replay_command_prints_the_result(capsys, tmp_path):
 def test_replay_command_into_a_pipe_that_closes_early_ends_quietly():
     import subprocess
     import sys
-    done = subprocess.run(f"{sys.executable} generals_env.py replay {REPLAYS / '5XKpkibKU.gioreplay'} | true",
+    done = subprocess.run(f"{sys.executable} replays.py {REPLAYS / '5XKpkibKU.gioreplay'} | true",
                           shell=True, capture_output=True, text=True, cwd=Path(ge.__file__).parent)
     assert done.returncode == 0 and done.stderr in ("", ge.COMPILE_NOTICE + "\n")  # a cold numba cache says so
 

@@ -13,7 +13,8 @@ import evaluate
 import generals_env as ge
 import hasp
 import plots
-import ppo
+import nets
+import pipeline
 
 
 class FixedLogits(nn.Module):
@@ -31,8 +32,8 @@ class FixedLogits(nn.Module):
 
 
 def test_bank_runs_each_sub_policy_only_on_the_samples_that_chose_it():
-    nets = [FixedLogits(True), FixedLogits(False)]
-    bank = ppo.SubPolicyBank(nets)
+    sub_policies = [FixedLogits(True), FixedLogits(False)]
+    bank = nets.SubPolicyBank(sub_policies)
     env = ge.GeneralsEnv(16, seed=0)
     obs, info = env.reset()
     for _ in range(30):   # some armies to move
@@ -42,11 +43,11 @@ def test_bank_runs_each_sub_policy_only_on_the_samples_that_chose_it():
     assert (actions[choice == 0] == env.pass_action).all()
     assert (actions[choice == 1] != env.pass_action).all()
     assert info["action_mask"].reshape(32, -1)[np.arange(32), actions].all()
-    assert nets[0].rows_seen == 16 and nets[1].rows_seen == 16
+    assert sub_policies[0].rows_seen == 16 and sub_policies[1].rows_seen == 16
 
 
 def test_hasp_env_has_the_engine_interface_over_sub_policy_choices():
-    env = hasp.HASPEnv(ge.GeneralsEnv(4, seed=1), ppo.SubPolicyBank([FixedLogits(True), FixedLogits(False)]))
+    env = hasp.HASPEnv(ge.GeneralsEnv(4, seed=1), nets.SubPolicyBank([FixedLogits(True), FixedLogits(False)]))
     obs, info = env.reset(seed=1)
     assert obs.shape == (4, 2, ge.N_CHANNELS, 12, 12) and info["action_mask"].shape == (4, 2, 2)
     for _ in range(3):
@@ -59,16 +60,16 @@ def test_hasp_env_has_the_engine_interface_over_sub_policy_choices():
 
 @pytest.mark.parametrize("side", [6, 12])
 def test_meta_policy_shapes(side):
-    meta = ppo.MetaPolicy(ge.N_CHANNELS, 5, channels=8)
+    meta = nets.MetaPolicy(ge.N_CHANNELS, 5, channels=8)
     logits, value = meta(torch.zeros(3, ge.N_CHANNELS, side, side, dtype=torch.int16))
     assert logits.shape == (3, 5) and value.shape == (3,)
 
 
 def test_random_ensemble_picks_uniformly():
-    bank = ppo.SubPolicyBank([FixedLogits(True), FixedLogits(False), FixedLogits(True)])
+    bank = nets.SubPolicyBank([FixedLogits(True), FixedLogits(False), FixedLogits(True)])
     env = ge.GeneralsEnv(64, seed=2)
     obs, info = env.reset()
-    player = ppo.HASPAgent(None, bank, 64, 0, seed=0)
+    player = nets.HASPAgent(None, bank, 64, 0, seed=0)
     for _ in range(50):
         player.act(env, obs, info["action_mask"])
     share = player.choices / player.choices.sum()
@@ -80,16 +81,16 @@ def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path
     shutil.copytree(quick_generals_run, run_dir)
     quick = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]
     assert hasp.main(quick) == 0
-    meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
+    meta, metadata = nets.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
     assert meta.kwargs["n_options"] == 4 and metadata["iterations"] == 2
     assert metadata["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
     assert metadata["interval"] == 4 and metadata["config"]["hasp_opponent"] == "pool"   # ours: the benchmark's pick
     # Table 4's paper row: a pick every tick in self-play, at the lr and net size of the runs before the levers
-    _, paper = ppo.load_checkpoint(run_dir / "hasp_paper_0.pt", expected_class="MetaPolicy")
+    _, paper = nets.load_checkpoint(run_dir / "hasp_paper_0.pt", expected_class="MetaPolicy")
     assert paper["interval"] == 1 and paper["config"]["hasp_opponent"] == "self"
     assert paper["ppo_config"]["lr"] == 3e-4 and paper["samples"] == 2 * 8 * 16 * 2   # both seats learn
     results = json.loads((run_dir / "results.json").read_text())["hasp"]
-    assert set(results["table4"]) == {"HASP", hasp.PAPER_HASP, "Random-Ens", "Self-Play"}
+    assert set(results["table4"]) == {"HASP", pipeline.PAPER_HASP, "Random-Ens", "Self-Play"}
     for method, rows in results["table4"].items():
         assert set(rows) == {"expand_left", "expand_right", "expand_more", "FloBot", "min"}
         assert 0 <= rows["FloBot"]["win_rate"] <= 1 and rows["FloBot"]["games"] == 8
@@ -130,7 +131,7 @@ def test_hasp_evaluate_and_plots_on_quick_artefacts(quick_generals_run, tmp_path
     assert plots.main(["--game", "generals", "--run-dir", str(run_dir)]) == 0
     tables = (run_dir / "tables.md").read_text()
     assert "Table 3" in tables and "Table 4" in tables and "Table 5" in tables and "paper: 77%" in tables
-    assert "| HASP (paper) |" in tables and "| HASP (ours) |" in tables and f"| {hasp.PAPER_HASP} (ours) |" in tables
+    assert "| HASP (paper) |" in tables and "| HASP (ours) |" in tables and f"| {pipeline.PAPER_HASP} (ours) |" in tables
     assert "| csp_1 | csp_2 | csp_3 |" in tables and "| its start (BC) vs the same opponent |" in tables
     assert "| expand_left |" in tables and "| selfplay_0_round3 |" in tables
     assert not re.search(r"-0\.0+( |$)", tables)  # no negative zero in any cell
@@ -157,7 +158,7 @@ def test_references_rows_and_the_lp_route_on_quick_artefacts(quick_generals_run,
     for i, j in [(0, 1), (2, 4), (3, 4)]:
         assert payoff[i, j] == pytest.approx(2 * evaluations[f"{members[i]} vs {members[j]}"]["score"] - 1)
     for stage, matrix in (("hasp_nash", payoff[:4, :4]), ("hasp_nash_selfplay", payoff)):
-        mixture, metadata = ppo.load_checkpoint(run_dir / f"{stage}.pt", expected_class="MixturePolicy")
+        mixture, metadata = nets.load_checkpoint(run_dir / f"{stage}.pt", expected_class="MixturePolicy")
         weights = np.asarray(mixture.kwargs["weights"])
         assert metadata["sub_policies"] == [f"{m}.pt" for m in members[:len(matrix)]]
         # the maximin property: no column holds the mixture below the game value, which is 0 here
@@ -191,13 +192,13 @@ def test_hasp_uses_exactly_the_manifests_sub_policies(quick_generals_run, tmp_pa
     for stale in ("csp_4.pt", "csp_5.pt", "selfplay_1.pt"):  # files of another run, left in the folder
         shutil.copy(run_dir / "csp_3.pt", run_dir / stale)
     assert hasp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir)]) == 0
-    _, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt")
+    _, metadata = nets.load_checkpoint(run_dir / "hasp_0.pt")
     assert metadata["sub_policies"] == [f"csp_{i}.pt" for i in range(4)]
     evaluations = json.loads((run_dir / "evaluations.json").read_text())
     assert not any("seed 1" in name for name in evaluations)
     # a HASP checkpoint refuses to play over a sub-policy that changed after it was trained
     shutil.copy(run_dir / "csp_0.pt", run_dir / "csp_1.pt")
-    with pytest.raises(ppo.CheckpointError, match="csp_1.pt changed after HASP was trained"):
+    with pytest.raises(nets.CheckpointError, match="csp_1.pt changed after HASP was trained"):
         evaluate.agent_factory(str(run_dir / "hasp_0.pt"))
 
 

@@ -1,4 +1,4 @@
-"""HASP's levers (hasp.py, ppo.HASPAgent): how long a pick lasts, whom it trains against, the
+"""HASP's levers (hasp.py, nets.HASPAgent): how long a pick lasts, whom it trains against, the
 Nash-mixture route, and resuming a stage part-way; one known answer: facing a fixed sub-policy,
 the high-level policy learns to pick that sub-policy's counter."""
 import json
@@ -14,6 +14,8 @@ import csp
 import evaluate
 import generals_env as ge
 import hasp
+import nets
+import pipeline
 import ppo
 import rewards
 
@@ -66,8 +68,8 @@ class RepeatedRPS:
         return obs, reward.astype(np.float32), terminated, truncated, info
 
 
-def rps_bank() -> ppo.SubPolicyBank:
-    return ppo.SubPolicyBank([Always(k, 4) for k in range(3)])  # rock, paper, scissors
+def rps_bank() -> nets.SubPolicyBank:
+    return nets.SubPolicyBank([Always(k, 4) for k in range(3)])  # rock, paper, scissors
 
 
 @pytest.mark.parametrize("interval", [1, 4])
@@ -75,10 +77,10 @@ def test_facing_a_fixed_sub_policy_hasp_learns_to_pick_its_counter(interval, one
     """A game of ``interval`` rounds, one pick: each pick decides a game, so its value is known."""
     torch.manual_seed(0)
     bank = rps_bank()
-    opponent = ppo.PolicyAgent(Always(0, 4), 32, 1)  # always rock: paper (sub-policy 1) is the counter
+    opponent = nets.PolicyAgent(Always(0, 4), 32, 1)  # always rock: paper (sub-policy 1) is the counter
     env = hasp.HASPEnv(RepeatedRPS(32, length=interval), bank, interval, opponent, rewards.GeneralsReward(0.0),
                        0.99)
-    meta = ppo.MetaPolicy(1, 3, channels=4)
+    meta = nets.MetaPolicy(1, 3, channels=4)
     cfg = ppo.PPOConfig(seed=0, iterations=40, n_steps=8, update_epochs=4, lr=1e-2, ent_coef=0.0,
                         gamma=0.99 ** interval)
     history = ppo.train(env, meta, cfg, learner_seats=(0,), progress=False)
@@ -113,9 +115,9 @@ def test_a_recurrent_high_level_policy_answers_what_it_saw_earlier_in_the_game(c
     every game; a memoryless pick sees zeros on five rounds, where one fixed pick loses to a third
     of the opponents (about 2/3 of the games at best)."""
     torch.manual_seed(0)
-    pool = ppo.PoolAgent([ppo.PolicyAgent(Always(k, 4), 32, 1) for k in range(3)], [1 / 3] * 3, 32, 1, seed=0)
+    pool = nets.PoolAgent([nets.PolicyAgent(Always(k, 4), 32, 1) for k in range(3)], [1 / 3] * 3, 32, 1, seed=0)
     env = hasp.HASPEnv(RevealingRPS(32, length=6), rps_bank(), 1, pool, rewards.GeneralsReward(0.0), 0.99)
-    meta = ppo.MetaPolicy(1, 3, channels=8, core=core)
+    meta = nets.MetaPolicy(1, 3, channels=8, core=core)
     cfg = ppo.PPOConfig(seed=0, iterations=60, n_steps=12, update_epochs=4, lr=1e-2, ent_coef=0.0, gamma=0.99)
     history = ppo.train(env, meta, cfg, learner_seats=(0,), progress=False)
     late = np.mean([row["win_rate"] for row in history[-10:]])
@@ -127,7 +129,7 @@ def test_a_recurrent_high_level_policy_answers_what_it_saw_earlier_in_the_game(c
 
 def test_a_recurrent_high_level_policy_steps_as_its_sequence_and_saves_and_loads(tmp_path):
     torch.manual_seed(0)
-    meta = ppo.MetaPolicy(ge.N_CHANNELS, 3, channels=8, core="gru")
+    meta = nets.MetaPolicy(ge.N_CHANNELS, 3, channels=8, core="gru")
     obs = torch.randint(0, 5, (5, 4, ge.N_CHANNELS, 6, 7), dtype=torch.int16)
     starts = torch.zeros(5, 4, dtype=torch.bool)
     starts[2, 1] = True   # game 1 restarts at its third decision
@@ -138,21 +140,21 @@ def test_a_recurrent_high_level_policy_steps_as_its_sequence_and_saves_and_loads
         if t == 2:
             step_memory = step_memory.clone()
             step_memory[1] = 0.0
-        step_logits, step_value, step_memory = ppo.policy_step(meta, obs[t], step_memory)
+        step_logits, step_value, step_memory = nets.policy_step(meta, obs[t], step_memory)
         assert torch.allclose(step_logits, logits[t], atol=1e-5) and torch.allclose(step_value, value[t], atol=1e-5)
     with pytest.raises(ValueError, match="memory"):
         meta(obs[0])
-    ppo.save_checkpoint(tmp_path / "meta.pt", meta, {})
-    loaded = ppo.load_checkpoint(tmp_path / "meta.pt", "MetaPolicy")[0]
-    assert ppo.memory_size(loaded) == 8 and torch.equal(loaded.sequence(obs, torch.zeros(4, 8), starts)[0], logits)
+    nets.save_checkpoint(tmp_path / "meta.pt", meta, {})
+    loaded = nets.load_checkpoint(tmp_path / "meta.pt", "MetaPolicy")[0]
+    assert nets.memory_size(loaded) == 8 and torch.equal(loaded.sequence(obs, torch.zeros(4, 8), starts)[0], logits)
     with pytest.raises(ValueError, match="core"):
-        ppo.MetaPolicy(ge.N_CHANNELS, 3, core="lstm")
+        nets.MetaPolicy(ge.N_CHANNELS, 3, core="lstm")
 
 
 def test_hasp_agent_steps_a_recurrent_high_level_policy_at_its_picks_and_forgets_at_a_game_end():
     torch.manual_seed(0)
-    meta = ppo.MetaPolicy(1, 2, channels=4, core="gru")
-    agent = ppo.HASPAgent(meta, ppo.SubPolicyBank([Always(0, 4), Always(1, 4)]), 2, 0, interval=4)
+    meta = nets.MetaPolicy(1, 2, channels=4, core="gru")
+    agent = nets.HASPAgent(meta, nets.SubPolicyBank([Always(0, 4), Always(1, 4)]), 2, 0, interval=4)
     env = RepeatedRPS(2, length=100)
     obs, info = env.reset()
     obs = obs + 1   # a non-zero board, so that the memory moves off zero
@@ -163,7 +165,7 @@ def test_hasp_agent_steps_a_recurrent_high_level_policy_at_its_picks_and_forgets
         agent.act(env, obs, info["action_mask"])
     assert torch.equal(agent.meta_memory, after_one)
     agent.act(env, obs, info["action_mask"])   # the second pick
-    expected = ppo.policy_step(meta, torch.as_tensor(obs[:, 0]), after_one)[2]
+    expected = nets.policy_step(meta, torch.as_tensor(obs[:, 0]), after_one)[2]
     assert torch.allclose(agent.meta_memory, expected)
     agent.games_ended(np.array([True, False]))
     assert agent.meta_memory[0].abs().sum() == 0 and torch.equal(agent.meta_memory[1], expected[1])
@@ -173,7 +175,7 @@ def test_the_hardest_first_pool_draws_the_member_hasp_loses_to():
     """HASP always plays paper (sub-policy 1): it beats the rock member and loses to the scissors
     one, so its running scores go to 1 and 0 and the scissors member gets (1 - uniform) of the
     weight and the uniform share, 0.95 of the games."""
-    members = [ppo.PolicyAgent(Always(action, 4), 64, 1) for action in (0, 2)]  # rock, scissors
+    members = [nets.PolicyAgent(Always(action, 4), 64, 1) for action in (0, 2)]  # rock, scissors
     pool = hasp.HardestFirstPool(members, 64, seed=0, rate=0.1, uniform=0.1)
     env = hasp.HASPEnv(RepeatedRPS(64, length=2), rps_bank(), 1, pool)
     env.reset()
@@ -189,7 +191,7 @@ def test_the_hardest_first_pool_draws_the_member_hasp_loses_to():
 
 def test_a_step_of_k_ticks_sums_their_discounted_rewards_and_ends_with_its_game():
     bank = rps_bank()
-    opponent = ppo.PolicyAgent(Always(0, 4), 2, 1)
+    opponent = nets.PolicyAgent(Always(0, 4), 2, 1)
     engine = RepeatedRPS(2, length=6)
     env = hasp.HASPEnv(engine, bank, 4, opponent, lambda env, r, term, trunc, info: r - 0.1, 0.5)
     obs, info = env.reset()
@@ -223,7 +225,7 @@ class CountingMeta(nn.Module):
 @pytest.mark.parametrize("interval,picks", [(1, 10), (4, 3), (0, 1)])
 def test_hasp_agent_picks_at_the_start_and_every_interval_ticks(interval, picks):
     meta = CountingMeta()
-    agent = ppo.HASPAgent(meta, ppo.SubPolicyBank([Always(0, 4), Always(1, 4)]), 1, 0, interval=interval)
+    agent = nets.HASPAgent(meta, nets.SubPolicyBank([Always(0, 4), Always(1, 4)]), 1, 0, interval=interval)
     env = RepeatedRPS(1, length=100)
     obs, info = env.reset()
     for _ in range(10):
@@ -235,8 +237,8 @@ def test_hasp_agent_picks_at_the_start_and_every_interval_ticks(interval, picks)
 
 
 def test_random_ensemble_per_game_keeps_its_pick_through_the_game():
-    bank = ppo.SubPolicyBank([Always(k, 4) for k in range(3)])
-    agent = ppo.HASPAgent(None, bank, 64, 0, seed=0, interval=0)
+    bank = nets.SubPolicyBank([Always(k, 4) for k in range(3)])
+    agent = nets.HASPAgent(None, bank, 64, 0, seed=0, interval=0)
     env = RepeatedRPS(64, length=100)
     obs, info = env.reset()
     first = agent.act(env, obs, info["action_mask"])[:, 0]
@@ -246,18 +248,18 @@ def test_random_ensemble_per_game_keeps_its_pick_through_the_game():
 
 
 def test_mixture_policy_is_its_weights():
-    mixture = ppo.MixturePolicy([0.25, 0.75, 0.0])
+    mixture = nets.MixturePolicy([0.25, 0.75, 0.0])
     logits, value = mixture(torch.zeros(5, 1, 3, 3))
     assert torch.allclose(torch.softmax(logits, -1), torch.tensor([[0.25, 0.75, 0.0]] * 5))
     assert (value == 0).all()
     with pytest.raises(ValueError, match="summing to 1"):
-        ppo.MixturePolicy([0.5, 0.6])
+        nets.MixturePolicy([0.5, 0.6])
 
 
 def test_a_killed_ppo_stage_resumes_where_its_state_was_saved(quick_generals_run, tmp_path, monkeypatch):
     run_dir = tmp_path / "run"
     shutil.copytree(quick_generals_run, run_dir)
-    monkeypatch.setattr(evaluate, "RESUME_EVERY", 2)
+    monkeypatch.setattr(pipeline, "RESUME_EVERY", 2)
     args = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--until", "csp_1",
             "--iterations", "5", "--force"]
     calls = []
@@ -297,7 +299,7 @@ def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_
     args = ["--game", "generals", "--quick", "--no-progress", "--run-dir", str(run_dir), "--force",
             "--hasp-opponent", "pool", "--hasp-interval", "4", "--hasp-lr", "0.01"]
     assert hasp.main(args) == 0
-    meta, metadata = ppo.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
+    meta, metadata = nets.load_checkpoint(run_dir / "hasp_0.pt", expected_class="MetaPolicy")
     assert metadata["interval"] == 4 and metadata["config"]["hasp_opponent"] == "pool"
     # the high-level policy's own learning rate, not the sub-policies' (--lr)
     assert metadata["ppo_config"]["lr"] == 0.01 and metadata["config"]["lr"] == 3e-4
@@ -307,7 +309,7 @@ def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_
     assert manifest["stages"]["hasp_0"]["key"]["hasp_lr"] == 0.01
     # the paper's settings keep the key they had before the levers existed, so older runs stay up to date:
     # a run's paper row (hasp_paper_<k>) has the key the 1M run gave its HASP seeds, made before the levers
-    paper = evaluate.stage_key(hasp.paper_config(evaluate.GeneralsConfig()), "hasp")
+    paper = pipeline.stage_key(hasp.paper_config(pipeline.GeneralsConfig()), "hasp")
     assert not {"hasp_interval", "hasp_opponent", "meta_layers", "hasp_lr"} & set(paper) and "hasp_ent_coef" in paper
     older = json.loads((Path(__file__).parents[1] / "runs/generals_1m_value/manifest.json").read_text())
     assert paper == older["stages"]["hasp_0"]["key"]
@@ -323,7 +325,7 @@ def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_g
              "--eval-samples", "0,128", "--samples", "256", "--no-progress", "--precision", "fp32"]
     original = ppo_killed_in_iteration_3
     assert hasp.main(flags) == 130
-    assert ppo.load_plain(arm / "resume.pt", "HASP benchmark state")["history"][-1]["iteration"] == 2
+    assert nets.load_plain(arm / "resume.pt", "HASP benchmark state")["history"][-1]["iteration"] == 2
     monkeypatch.setattr(ppo, "train", original)
     assert hasp.main(flags) == 0
     assert "resuming" in capsys.readouterr().out and not (arm / "resume.pt").exists()
@@ -338,7 +340,7 @@ def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_g
     assert set(final["against"]) == {"expand_left", "expand_right", "expand_more", "FloBot"}
     assert final["min_reward"] == min(r["mean_reward"] for r in final["against"].values())
     assert np.isclose(sum(final["against"]["FloBot"]["choices"]), 1.0)
-    _, metadata = ppo.load_checkpoint(arm / "hasp.pt", expected_class="MetaPolicy")
+    _, metadata = nets.load_checkpoint(arm / "hasp.pt", expected_class="MetaPolicy")
     assert metadata["interval"] == 4 and metadata["ticks"] == 256
     assert evaluate.agent_factory(str(arm / "hasp.pt"))(2, np.array([[0], [1]])).interval == 4
     assert hasp.main(flags + ["--hasp-interval", "2"]) == 1   # not the same arm
@@ -372,23 +374,23 @@ def test_the_lp_route_mixes_a_cycle_of_counters_evenly():
     """Three sub-policies where each beats the one before it (a rock-paper-scissors cycle, as a
     counter chain makes): the Nash mixture of their payoff matrix is uniform."""
     payoff = np.array([[0.0, -0.4, 0.4], [0.4, 0.0, -0.4], [-0.4, 0.4, 0.0]])
-    mixture, value = hasp.solve_nash(payoff)
+    mixture, value = evaluate.solve_nash(payoff)
     assert np.allclose(mixture, 1 / 3, atol=1e-6) and abs(value) < 1e-9
 
 
 def test_a_high_level_policy_on_the_clones_shared_layers_sees_what_the_clone_sees():
     torch.manual_seed(0)
-    clone = ppo.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8, n_shared=3, n_head=1)
-    meta = ppo.MetaPolicy.from_clone(clone, 5, channels=6, n_layers=1)
+    clone = nets.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8, n_shared=3, n_head=1)
+    meta = nets.MetaPolicy.from_clone(clone, 5, channels=6, n_layers=1)
     obs = torch.as_tensor(ge.GeneralsEnv(3, seed=0, memory=True).reset()[0][:, 0])
     assert torch.equal(meta.shared(torch.log1p(obs.float().clamp(min=0))), clone.features(obs))
     logits, value = meta(obs)
     assert logits.shape == (3, 5) and value.shape == (3,)
-    rebuilt = ppo.MetaPolicy(**meta.kwargs)   # a checkpoint rebuilds it from its kwargs
+    rebuilt = nets.MetaPolicy(**meta.kwargs)   # a checkpoint rebuilds it from its kwargs
     assert rebuilt.load_state_dict(meta.state_dict()) is not None
-    assert "shared_channels" not in ppo.MetaPolicy(ge.N_CHANNELS, 4).kwargs   # older checkpoints' kwargs unchanged
+    assert "shared_channels" not in nets.MetaPolicy(ge.N_CHANNELS, 4).kwargs   # older checkpoints' kwargs unchanged
     with pytest.raises(ValueError, match="plain-trunk"):
-        ppo.MetaPolicy.from_clone(ppo.ConvPolicy(ge.N_CHANNELS, channels=8, trunk="board"), 5)
+        nets.MetaPolicy.from_clone(nets.ConvPolicy(ge.N_CHANNELS, channels=8, trunk="board"), 5)
 
 
 def test_the_opponent_summary_says_where_each_side_s_land_lies_on_a_hand_built_board(tmp_path):
@@ -401,20 +403,20 @@ def test_the_opponent_summary_says_where_each_side_s_land_lies_on_a_hand_built_b
     obs[0, plane["own_land"]], obs[0, plane["enemy_land"]] = 2, 3
     obs[0, plane["own_total_army"]], obs[0, plane["enemy_total_army"]] = 9, 20
     obs[0, memory["tick"]] = 40
-    summary = ppo.opponent_summary(obs)[0]
-    assert summary.shape == (ppo.N_SUMMARY,)
+    summary = nets.opponent_summary(obs)[0]
+    assert summary.shape == (nets.N_SUMMARY,)
     # own: left, right, top, bottom; enemy: the same (the middle row of 5 is in neither half)
     assert summary[:8].tolist() == [1.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.5]
     assert summary[8:].tolist() == pytest.approx(np.log1p([2, 3, 9, 20, 40]).tolist())
-    classic = ppo.opponent_summary(obs[:, :ge.N_CHANNELS])[0]   # no memory: the visible enemy alone
+    classic = nets.opponent_summary(obs[:, :ge.N_CHANNELS])[0]   # no memory: the visible enemy alone
     assert classic[4:8].tolist() == [0.0, 1.0, 0.0, 1.0]
-    meta = ppo.MetaPolicy(ge.N_MEMORY_CHANNELS, 3, channels=4, n_layers=1, summary=True)
+    meta = nets.MetaPolicy(ge.N_MEMORY_CHANNELS, 3, channels=4, n_layers=1, summary=True)
     logits, value = meta(obs)
     assert logits.shape == (1, 3) and value.shape == (1,)
-    ppo.save_checkpoint(tmp_path / "meta.pt", meta, {})
-    loaded = ppo.load_checkpoint(tmp_path / "meta.pt", "MetaPolicy")[0]
+    nets.save_checkpoint(tmp_path / "meta.pt", meta, {})
+    loaded = nets.load_checkpoint(tmp_path / "meta.pt", "MetaPolicy")[0]
     assert loaded.kwargs["summary"] and torch.equal(loaded(obs)[0], logits)
-    assert "summary" not in ppo.MetaPolicy(ge.N_CHANNELS, 3).kwargs   # older checkpoints' kwargs
+    assert "summary" not in nets.MetaPolicy(ge.N_CHANNELS, 3).kwargs   # older checkpoints' kwargs
 
 
 def test_the_payoff_table_names_each_best_response_and_its_gain_over_the_best_single_sub_policy():

@@ -9,11 +9,11 @@ import pytest
 import torch
 import torch.nn as nn
 
-import csp
 import learner
-import evaluate
 import flobot
 import generals_env
+import nets
+import pipeline
 import ppo
 import rewards
 
@@ -147,7 +147,7 @@ def test_compiled_training_is_the_same_training():
     def train(compile: bool):
         torch.manual_seed(0)
         env = HeadStart(4, height=5, width=5, max_ticks=20, seed=0)
-        net = ppo.ConvPolicy(env.n_channels, channels=8, n_shared=1, n_head=1)
+        net = nets.ConvPolicy(env.n_channels, channels=8, n_shared=1, n_head=1)
         cfg = ppo.PPOConfig(seed=0, iterations=2, n_steps=8, update_epochs=1, n_minibatches=2, compile=compile)
         history = ppo.train(env, net, cfg, opponents=[flobot.RandomAgent(4, 1, seed=0)], progress=False)
         return net, history
@@ -157,24 +157,24 @@ def test_compiled_training_is_the_same_training():
     assert eager.state_dict().keys() == compiled.state_dict().keys()   # checkpoints see the plain network
     for name, weight in eager.state_dict().items():
         assert torch.allclose(weight, compiled.state_dict()[name], atol=1e-5), name
-    assert any((w != ppo.ConvPolicy(compiled.kwargs["in_channels"], channels=8, n_shared=1, n_head=1).state_dict()[n])
+    assert any((w != nets.ConvPolicy(compiled.kwargs["in_channels"], channels=8, n_shared=1, n_head=1).state_dict()[n])
                .any() for n, w in compiled.state_dict().items())   # and it did learn
 
 
 def test_compile_auto_follows_the_machine_and_on_without_a_compiler_is_refused(monkeypatch, tmp_path):
     import shutil
-    assert ppo.resolve_compile("off", "cpu") is False
+    assert nets.resolve_compile("off", "cpu") is False
     monkeypatch.setattr(shutil, "which", lambda name: None)   # a machine without a C++ compiler
-    assert ppo.resolve_compile("auto", "cpu") is False
+    assert nets.resolve_compile("auto", "cpu") is False
     with pytest.raises(ValueError, match="C\\+\\+ compiler"):
-        ppo.resolve_compile("on", "cpu")
+        nets.resolve_compile("on", "cpu")
     with pytest.raises(ValueError, match="--compile must be one of"):
-        ppo.resolve_compile("yes", "cpu")
+        nets.resolve_compile("yes", "cpu")
     monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)
-    assert ppo.resolve_compile("auto", "cpu") is True
-    quick = evaluate.Run.open(evaluate.GeneralsConfig, "generals", dict(quick=True, run_dir=str(tmp_path / "q")))
+    assert nets.resolve_compile("auto", "cpu") is True
+    quick = pipeline.Run.open(pipeline.GeneralsConfig, "generals", dict(quick=True, run_dir=str(tmp_path / "q")))
     assert quick.cfg.compile == "off"   # --quick's stages are too short to repay compiling
-    full = evaluate.Run.open(evaluate.GeneralsConfig, "generals", dict(run_dir=str(tmp_path / "f")))
+    full = pipeline.Run.open(pipeline.GeneralsConfig, "generals", dict(run_dir=str(tmp_path / "f")))
     assert full.cfg.compile == "on"
 
 
@@ -187,7 +187,7 @@ def test_ppo_from_scratch_learns_to_win_a_small_generals_game(opponent):
     the idle agent and against the random mover (the paper's reward, no shaping)."""
     torch.manual_seed(0)
     env = HeadStart(32, height=5, width=5, max_ticks=40, seed=0)
-    net = ppo.ConvPolicy(env.n_channels, channels=8, n_shared=2, n_head=1)
+    net = nets.ConvPolicy(env.n_channels, channels=8, n_shared=2, n_head=1)
     other = flobot.IdleAgent(32, 1) if opponent == "idle" else flobot.RandomAgent(32, 1, seed=0)
     cfg = ppo.PPOConfig(seed=0, iterations=100, n_steps=16, lr=2e-3, anneal_lr=False, update_epochs=2,
                         ent_coef=0.01, gamma=0.99)
@@ -202,39 +202,39 @@ def test_ppo_from_scratch_learns_to_win_a_small_generals_game(opponent):
 
 
 def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_path, capsys):
-    """`csp.py learn` at tiny budgets: scores at 0 and at each milestone, a rerun with a larger budget
+    """`learner.py` at tiny budgets: scores at 0 and at each milestone, a rerun with a larger budget
     resumes from the saved state (the history goes on, nothing is scored twice), other settings are refused."""
     start = tmp_path / "start.pt"
-    ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
+    nets.save_checkpoint(start, nets.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     run = tmp_path / "arm_s0"
-    flags = ["learn", "--run-dir", str(run), "--start", str(start), "--n-envs", "4", "--n-steps", "8",
+    flags = ["--run-dir", str(run), "--start", str(start), "--n-envs", "4", "--n-steps", "8",
              "--max-ticks", "30", "--eval-games", "4", "--eval-samples", "0,64", "--no-anneal-lr",
              "--no-progress", "--precision", "fp32", "--compile", "off"]
-    assert csp.main(flags + ["--samples", "96"]) == 0
+    assert learner.main(flags + ["--samples", "96"]) == 0
     record = json.loads((run / "learner.json").read_text())
     assert [p["samples"] for p in record["points"]] == [0, 64, 96]   # the start, a milestone, the end
     assert all(p["games"] == 4 and (run / p["policy"]).is_file() for p in record["points"])
-    assert csp.main(flags + ["--samples", "160"]) == 0                 # a longer budget resumes
+    assert learner.main(flags + ["--samples", "160"]) == 0                 # a longer budget resumes
     record = json.loads((run / "learner.json").read_text())
     assert [p["samples"] for p in record["points"]] == [0, 64, 96, 160]
-    state = ppo.load_plain(run / "state.pt", "learner state")
+    state = nets.load_plain(run / "state.pt", "learner state")
     assert [r["iteration"] for r in state["history"]] == [1, 2, 3, 4, 5]
     assert "resuming" in capsys.readouterr().out
-    assert csp.main(flags + ["--samples", "160", "--lr", "1e-3"]) == 1  # not the same run any more
+    assert learner.main(flags + ["--samples", "160", "--lr", "1e-3"]) == 1  # not the same run any more
     assert "--lr" in capsys.readouterr().err
     normalised = tmp_path / "norm_s0"    # return normalisation: its statistics resume with the run
-    norm_flags = [*flags[:2], str(normalised), *flags[3:], "--norm-returns"]
-    assert csp.main(norm_flags + ["--samples", "64"]) == 0
-    scale = ppo.load_plain(normalised / "state.pt", "learner state")["return_scale"]
+    norm_flags = [flags[0], str(normalised), *flags[2:], "--norm-returns"]
+    assert learner.main(norm_flags + ["--samples", "64"]) == 0
+    scale = nets.load_plain(normalised / "state.pt", "learner state")["return_scale"]
     assert scale["count"] == 2 * 64 and scale["var"] > 0   # both seats of 4 games x 8 ticks x 2 iterations
-    assert csp.main(norm_flags + ["--samples", "96"]) == 0
-    assert ppo.load_plain(normalised / "state.pt", "learner state")["return_scale"]["count"] == 2 * 96
+    assert learner.main(norm_flags + ["--samples", "96"]) == 0
+    assert nets.load_plain(normalised / "state.pt", "learner state")["return_scale"]["count"] == 2 * 96
     assert "norm_returns" not in json.loads((run / "learner.json").read_text())["key"]  # older runs keep their key
     stopped = tmp_path / "stop_s0"   # --stop-samples ends training early, the schedule still --samples'
     stop_flags = [f for f in flags if f != "--no-anneal-lr"]
-    stop_flags[2] = str(stopped)
-    assert csp.main(stop_flags + ["--samples", "320", "--stop-samples", "64"]) == 0
-    history = ppo.load_plain(stopped / "state.pt", "learner state")["history"]
+    stop_flags[1] = str(stopped)
+    assert learner.main(stop_flags + ["--samples", "320", "--stop-samples", "64"]) == 0
+    history = nets.load_plain(stopped / "state.pt", "learner state")["history"]
     assert [r["samples"] for r in history] == [32, 64] and np.isclose(history[1]["lr"], 3e-4 * (1 - 1 / 10))
     import plots  # the arms tabulated: one row each, seeds and milestones, the curves; levers where scored
     assert plots.main(["ablation", str(tmp_path)]) == 0
@@ -244,7 +244,7 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     arms = plots.read_learner_runs(tmp_path)
     assert plots.plot_levers(tmp_path / "levers.png", arms, samples=64) and (tmp_path / "levers.png").is_file()
     (run / "state.pt").write_bytes(b"not a checkpoint")
-    assert csp.main(flags + ["--samples", "192"]) == 1
+    assert learner.main(flags + ["--samples", "192"]) == 1
     assert "learner state" in capsys.readouterr().err
 
 
@@ -267,7 +267,7 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     tick; both are scored against FloBot; a checkpoint opponent (and --eval-opponent) enter the key by
     digest; --shaping-terms reaches the reward; a wrong name fails before any training."""
     start = tmp_path / "start.pt"
-    ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
+    nets.save_checkpoint(start, nets.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     common = dict(start=str(start), n_envs=4, n_steps=8, max_ticks=30, eval_games=4, eval_samples="0",
                   eval_minutes="", anneal_lr=False, progress=False, precision="fp32", compile="off", samples=128)
     both = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "self_s0"), opponent="self",
@@ -281,7 +281,7 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     assert [r["samples"] for r in one.history] == [32, 64, 96, 128]
     trained, copied = one.net.state_dict(), one.opponent_net.state_dict()
     assert all(torch.equal(trained[k], copied[k]) for k in trained)   # seat 1 played the latest policy
-    assert not all(torch.equal(trained[k], v) for k, v in ppo.load_checkpoint(start)[0].state_dict().items())
+    assert not all(torch.equal(trained[k], v) for k, v in nets.load_checkpoint(start)[0].state_dict().items())
     flobot_arm = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "flobot_s0"), **common))
     assert "opponent" not in flobot_arm.key and "shaping_terms" not in flobot_arm.key  # the defaults keep the key
     land = learner.LearnerRun(learner.LearnerConfig(run_dir=str(tmp_path / "land_s0"), shaping_terms="land", **common))
@@ -290,8 +290,8 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
                                               eval_opponent=str(start), **common))
     record = frozen.train()   # against a frozen checkpoint in seat 1, scored against it
     assert [r["samples"] for r in frozen.history] == [32, 64, 96, 128] and len(frozen.opponent_agents) == 1
-    assert record["key"]["opponent_digest"] == record["key"]["eval_opponent_digest"] == ppo.file_digest(start)
-    assert csp.main(["learn", "--run-dir", str(tmp_path / "nobody_s0"), "--start", str(start),
+    assert record["key"]["opponent_digest"] == record["key"]["eval_opponent_digest"] == nets.file_digest(start)
+    assert learner.main(["--run-dir", str(tmp_path / "nobody_s0"), "--start", str(start),
                      "--eval-opponent", "nobody"]) == 1
     assert "unknown agent 'nobody'" in capsys.readouterr().err
     import plots   # the tables say whom the runs were scored against; a self-play milestone is 2 seats' samples
@@ -299,7 +299,7 @@ def test_learner_bench_self_play_arms_and_shaping_terms(tmp_path, capsys):
     assert plots.scored_against(plots.read_learner_runs(tmp_path)) == "each arm's --eval-opponent (its flags)"
     assert plots.scored_against({"a": [dict(key={})]}) == "FloBot"
     assert plots.scored_against({"a": [dict(key=dict(eval_opponent="runs/x/csp_5.pt"))]}) == "csp_5"
-    assert csp.main(["learn", "--run-dir", str(tmp_path / "roads_s0"), "--start", str(start), "--shaping-terms",
+    assert learner.main(["--run-dir", str(tmp_path / "roads_s0"), "--start", str(start), "--shaping-terms",
                      "land,roads"]) == 1
     assert "roads" in capsys.readouterr().err
 
@@ -309,7 +309,7 @@ def test_the_maskable_ppo_cross_check_trains_the_same_network_and_scores_it(tmp_
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "bench"))
     import maskable_ppo
     start = tmp_path / "start.pt"
-    ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
+    nets.save_checkpoint(start, nets.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     run = tmp_path / "sb3_s0"
     assert maskable_ppo.main(["--run-dir", str(run), "--start", str(start), "--n-envs", "4", "--n-steps", "8",
                               "--samples", "64", "--eval-samples", "0", "--eval-games", "2", "--max-ticks", "30",
@@ -317,7 +317,7 @@ def test_the_maskable_ppo_cross_check_trains_the_same_network_and_scores_it(tmp_
                               "fp32"]) == 0
     record = json.loads((run / "learner.json").read_text())
     assert [p["samples"] for p in record["points"]] == [0, 64]
-    before, after = (ppo.load_checkpoint(run / p["policy"])[0] for p in record["points"])
+    before, after = (nets.load_checkpoint(run / p["policy"])[0] for p in record["points"])
     assert any((a != b).any() for a, b in zip(before.state_dict().values(), after.state_dict().values()))
     assert maskable_ppo.main(["--run-dir", str(run), "--start", str(start), "--ema-decay", "0.9"]) == 1
 
@@ -327,7 +327,7 @@ def test_a_gzipped_training_log_reads_as_its_csv(tmp_path):
 
     import plots
     rows = [dict(iteration=1, samples=2048, win_rate=0.25), dict(iteration=2, samples=4096, win_rate="nan")]
-    ppo.write_csv(tmp_path / "train.csv", rows)
+    nets.write_csv(tmp_path / "train.csv", rows)
     plain = plots.read_log(tmp_path / "train.csv")
     np.testing.assert_array_equal(plain["samples"], [2048, 4096])
     assert np.isnan(plain["win_rate"][1])
@@ -346,7 +346,7 @@ def test_learner_sweep_runs_each_arm_and_seed_in_its_folder_and_says_what_is_wro
     is the arm's --ppo-seed); a wrong arm or seed list is refused before anything trains."""
     import learner
     start = tmp_path / "start.pt"
-    ppo.save_checkpoint(start, ppo.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
+    nets.save_checkpoint(start, nets.ConvPolicy(generals_env.N_MEMORY_CHANNELS, channels=8, n_shared=1, n_head=0), {})
     shared = ["--", "--start", str(start), "--n-envs", "4", "--n-steps", "8", "--max-ticks", "30", "--eval-games",
               "2", "--eval-samples", "0", "--samples", "32", "--no-progress", "--precision", "fp32", "--compile", "off"]
     root = tmp_path / "sweep"

@@ -1,4 +1,4 @@
-"""The pool's diversity (hasp.pool_diversity, python hasp.py pool) and the ways csp.py makes a pool
+"""The pool's diversity (evaluate.pool_diversity, python hasp.py pool) and the ways csp.py makes a pool
 (--csp-styles, --csp-margin, --csp-opponent, --bc-from), against known answers and on --quick artefacts."""
 import json
 import shutil
@@ -10,6 +10,7 @@ import csp
 import evaluate
 import generals_env as ge
 import hasp
+import pipeline
 import plots
 import rewards
 
@@ -17,7 +18,7 @@ ROCK_PAPER_SCISSORS = np.array([[0.5, 0.0, 1.0], [1.0, 0.5, 0.0], [0.0, 1.0, 0.5
 
 
 def test_a_pool_of_rock_paper_and_scissors_players_is_as_diverse_as_a_pool_can_be():
-    pool = hasp.pool_diversity(ROCK_PAPER_SCISSORS, ["rock", "paper", "scissors"])
+    pool = evaluate.pool_diversity(ROCK_PAPER_SCISSORS, ["rock", "paper", "scissors"])
     assert pool["dominant"] == [] and pool["nash_support"] == ["rock", "paper", "scissors"]
     np.testing.assert_allclose(pool["nash"], [1 / 3] * 3, atol=1e-9)
     # p^T [A]+ p with A = 2 score - 1: three entries of +1, each weighted 1/9
@@ -30,7 +31,7 @@ def test_a_pool_of_rock_paper_and_scissors_players_is_as_diverse_as_a_pool_can_b
 
 def test_a_pool_with_a_dominant_member_gains_nothing_from_a_selector():
     score = np.array([[0.5, 0.7, 0.8, 0.6], [0.3, 0.5, 0.9, 0.4], [0.2, 0.1, 0.5, 0.6], [0.4, 0.6, 0.4, 0.5]])
-    pool = hasp.pool_diversity(score, ["a", "b", "c", "d"])
+    pool = evaluate.pool_diversity(score, ["a", "b", "c", "d"])
     assert pool["dominant"] == ["a"] and pool["nash_support"] == ["a"]
     assert pool["effective_diversity"] == pytest.approx(0.0) and pool["gain"] == pytest.approx(0.0)
     # on average over opponents a per-opponent pick still does better (b crushes c): not the criterion
@@ -41,11 +42,11 @@ def test_a_pool_with_a_dominant_member_gains_nothing_from_a_selector():
 
 def test_cycles_need_every_edge_at_the_threshold_and_bad_matrices_are_refused():
     weak = 0.5 + (ROCK_PAPER_SCISSORS - 0.5) * 0.09   # every edge 54.5%: a cycle, but not one that counts
-    assert hasp.pool_diversity(weak, ["r", "p", "s"])["cycles"] == []
+    assert evaluate.pool_diversity(weak, ["r", "p", "s"])["cycles"] == []
     with pytest.raises(ValueError, match="score \\+ score.T = 1"):
-        hasp.pool_diversity(np.full((3, 3), 0.6), ["r", "p", "s"])
+        evaluate.pool_diversity(np.full((3, 3), 0.6), ["r", "p", "s"])
     with pytest.raises(ValueError, match="must be \\(2, 2\\)"):
-        hasp.pool_diversity(ROCK_PAPER_SCISSORS, ["r", "p"])
+        evaluate.pool_diversity(ROCK_PAPER_SCISSORS, ["r", "p"])
 
 
 def test_style_stats_of_players_that_never_move_are_their_generals():
@@ -63,10 +64,10 @@ def test_style_stats_of_players_that_never_move_are_their_generals():
 
 
 def test_the_anneal_ends_after_the_first_third():
-    cfg = evaluate.GeneralsConfig(achievement_coef=0.3)
+    cfg = pipeline.GeneralsConfig(achievement_coef=0.3)
     assert [csp.style_coef(cfg, done, 30) for done in (0, 5, 10, 29)] == pytest.approx([0.3, 0.15, 0.0, 0.0])
     with pytest.raises(ValueError, match="--csp-styles takes"):
-        evaluate.validate(evaluate.GeneralsConfig(csp_styles="rush,middle"))
+        pipeline.validate(pipeline.GeneralsConfig(csp_styles="rush,middle"))
     assert set(rewards.STYLES) >= {"rush", "cities", "defence", "top", "bottom", "left", "right"}
 
 

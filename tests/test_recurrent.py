@@ -10,6 +10,8 @@ import csp
 import evaluate
 import generals_env as ge
 import hasp
+import nets
+import pipeline
 import ppo
 
 
@@ -21,10 +23,10 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def recurrent_net(in_channels: int, channels: int = 8, seed: int = 0) -> ppo.ConvPolicy:
+def recurrent_net(in_channels: int, channels: int = 8, seed: int = 0) -> nets.ConvPolicy:
     """A GRU ConvPolicy whose memory already matters (its memory bias starts at zero otherwise)."""
     torch.manual_seed(seed)
-    net = ppo.ConvPolicy(in_channels, channels=channels, core="gru")
+    net = nets.ConvPolicy(in_channels, channels=channels, core="gru")
     torch.nn.init.normal_(net.memory_bias.weight, std=0.5)
     torch.nn.init.normal_(net.move_logits.weight, std=0.5)
     return net
@@ -53,15 +55,15 @@ def test_sequence_equals_tick_by_tick_steps_with_restarts():
     with pytest.raises(ValueError, match="core='gru'.*step"):
         net(seq[0])
     with pytest.raises(ValueError, match="core one of"):
-        ppo.ConvPolicy(8, core="lstm")
-    assert net.kwargs["core"] == "gru" and "core" not in ppo.ConvPolicy(8).kwargs  # old checkpoints unchanged
+        nets.ConvPolicy(8, core="lstm")
+    assert net.kwargs["core"] == "gru" and "core" not in nets.ConvPolicy(8).kwargs  # old checkpoints unchanged
 
 
 def test_a_fresh_recurrent_network_plays_like_its_feedforward_twin():
     """The memory bias starts at zero: cloning starts from the feedforward network's function."""
     torch.manual_seed(3)
-    net = ppo.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8, core="gru")
-    twin = ppo.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8)
+    net = nets.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8, core="gru")
+    twin = nets.ConvPolicy(ge.N_MEMORY_CHANNELS, channels=8)
     twin.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith(("core", "memory_bias"))})
     obs = torch.as_tensor(ge.GeneralsEnv(3, memory=True, seed=1).reset(seed=1)[0][:, 0])
     torch.testing.assert_close(net.step(obs)[0], twin(obs)[0])
@@ -70,7 +72,7 @@ def test_a_fresh_recurrent_network_plays_like_its_feedforward_twin():
 def test_policy_agent_carries_each_games_memory_and_forgets_it_when_the_game_ends():
     env = ge.GeneralsEnv(3, memory=True, seed=2, autoreset=False, max_ticks=30)
     net = recurrent_net(env.n_channels)
-    agent = ppo.PolicyAgent(net, 3, 0, greedy=True)
+    agent = nets.PolicyAgent(net, 3, 0, greedy=True)
     obs, info = env.reset()
     boards = []
     for _ in range(4):
@@ -95,10 +97,10 @@ def test_ppo_replays_the_rollouts_memory_exactly():
     history = ppo.train(env, net, cfg, learner_seats=(0, 1), progress=False)
     assert all(abs(row["approx_kl"]) < 1e-6 and row["clip_frac"] == 0 and row["games"] > 0 for row in history)
     assert ppo.train(env, net, ppo.PPOConfig(iterations=2, n_steps=8, update_epochs=1), progress=False,
-                     opponents=[ppo.PolicyAgent(recurrent_net(env.n_channels, seed=1), 4, 1)])[-1]["approx_kl"] > 0
+                     opponents=[nets.PolicyAgent(recurrent_net(env.n_channels, seed=1), 4, 1)])[-1]["approx_kl"] > 0
     with pytest.raises(ValueError, match="4 games cannot fill 8 minibatches"):
         ppo.train(env, net, ppo.PPOConfig(iterations=1, n_steps=8, n_minibatches=8), progress=False,
-                  opponents=[ppo.PolicyAgent(recurrent_net(env.n_channels), 4, 1)])
+                  opponents=[nets.PolicyAgent(recurrent_net(env.n_channels), 4, 1)])
 
 
 def test_game_streams_lay_every_game_out_whole_and_in_order():
@@ -137,19 +139,19 @@ def test_imitate_learns_what_only_a_memory_can_know():
     scores = {}
     for core in ("none", "gru"):
         torch.manual_seed(0)
-        net = ppo.ConvPolicy(1, channels=8, n_shared=1, n_head=0, core=core)
+        net = nets.ConvPolicy(1, channels=8, n_shared=1, n_head=0, core=core)
         scores[core] = ppo.imitate(net, flat["obs"], flat["mask"], flat["actions"], sequences=flat["sequences"],
                                    epochs=60, batch_size=64, window=4, lr=3e-3, progress=False)["val_accuracy"]
     assert scores["none"] < 0.65 and scores["gru"] > 0.9, scores
     with pytest.raises(ValueError, match="recurrent network needs sequences"):
-        ppo.imitate(ppo.ConvPolicy(1, channels=8, core="gru"), flat["obs"], flat["mask"], flat["actions"], epochs=1)
+        ppo.imitate(nets.ConvPolicy(1, channels=8, core="gru"), flat["obs"], flat["mask"], flat["actions"], epochs=1)
 
 
 def test_hasp_bank_keeps_a_recurrent_sub_policys_memory_while_another_plays():
     env = ge.GeneralsEnv(2, memory=True, seed=4, autoreset=False)
     rnn = recurrent_net(env.n_channels)
-    bank = ppo.SubPolicyBank([rnn, ppo.ConvPolicy(env.n_channels, channels=8)])
-    agent = ppo.HASPAgent(None, bank, 2, 0, seed=0)
+    bank = nets.SubPolicyBank([rnn, nets.ConvPolicy(env.n_channels, channels=8)])
+    agent = nets.HASPAgent(None, bank, 2, 0, seed=0)
     obs, info = env.reset()
     boards = []
     for _ in range(5):
@@ -172,12 +174,12 @@ def test_pipeline_clones_and_trains_a_recurrent_policy(tmp_path):
     """--core gru through the warm start, one CSP generation and the imitation measure."""
     assert csp.main(["--game", "generals", "--quick", "--no-progress", "--run-dir", str(tmp_path),
                      "--observation", "memory", "--core", "gru", "--until", "csp_1"]) == 0
-    net = ppo.load_checkpoint(tmp_path / "csp_1.pt")[0]
-    assert net.kwargs["core"] == "gru" and ppo.memory_size(net) == net.kwargs["channels"]
+    net = nets.load_checkpoint(tmp_path / "csp_1.pt")[0]
+    assert net.kwargs["core"] == "gru" and nets.memory_size(net) == net.kwargs["channels"]
     results = json.loads((tmp_path / "results.json").read_text())["csp"]
     assert 0 < results["bc"]["imitation"]["accuracy"] <= 1 and len(results["chain"]) == 1
     key = json.loads((tmp_path / "manifest.json").read_text())["stages"]["bc"]["key"]
     assert key["core"] == "gru"
-    assert "core" not in evaluate.stage_key(evaluate.GeneralsConfig(), "bc")  # older runs stay up to date
+    assert "core" not in pipeline.stage_key(pipeline.GeneralsConfig(), "bc")  # older runs stay up to date
     out = evaluate.imitation(str(tmp_path / "bc.pt"), games=2, seed=5, max_ticks=60)
     assert out["samples"] > 0 and 0 <= out["accuracy"] <= 1

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-import hasp
-import ppo
+import evaluate
+import nets
 import rps_env as R
 
 UNIFORM = R.PolicyTable(np.full(3, 1 / 3), np.full((3, 3, 3), 1 / 3))
@@ -72,7 +72,7 @@ def test_table_players_act_by_their_table_in_the_env():
     torch.manual_seed(0)
     env = R.RPSEnv(3000)
     obs, info = env.reset()
-    players = [ppo.PolicyAgent(ppo.TablePolicy.of(R.scripted_table(n)), 3000, s)
+    players = [nets.PolicyAgent(nets.TablePolicy.of(R.scripted_table(n)), 3000, s)
                for s, n in enumerate(("counter_2", "repeat"))]
 
     def act(obs):
@@ -96,7 +96,7 @@ def test_exact_evaluation_agrees_with_sampling():
         a, b = random_table(rng), random_table(rng)
         env = R.RPSEnv(n)
         obs, info = env.reset()
-        players = [ppo.PolicyAgent(ppo.TablePolicy.of(t), n, s) for s, t in enumerate((a, b))]
+        players = [nets.PolicyAgent(nets.TablePolicy.of(t), n, s) for s, t in enumerate((a, b))]
         for _turn in range(2):
             actions = np.concatenate([p.act(env, obs, info["action_mask"]) for p in players], axis=1)
             obs, reward, terminated, *_ = env.step(actions)
@@ -109,31 +109,31 @@ def test_exact_evaluation_agrees_with_sampling():
 
 def test_network_table_reads_a_network_that_plays_the_same_in_the_env():
     torch.manual_seed(0)
-    net = ppo.MLPPolicy(R.OBS_DIM, 3, hidden=16)
+    net = nets.MLPPolicy(R.OBS_DIM, 3, hidden=16)
     for p in net.actor[-1].parameters():
         torch.nn.init.normal_(p, std=2.0)  # far from uniform, so a layout mix-up shows
-    table = ppo.network_table(net)
+    table = nets.network_table(net)
     env = R.RPSEnv(20000)
     obs, _ = env.reset()
     obs, *_ = env.step(np.random.default_rng(1).integers(0, 3, (20000, 2)))
     o = torch.as_tensor(obs[:, 0])
-    actions = ppo.PolicyAgent(net, 20000, 0).act(env, obs, np.ones((20000, 2, 3), dtype=bool))[:, 0]
+    actions = nets.PolicyAgent(net, 20000, 0).act(env, obs, np.ones((20000, 2, 3), dtype=bool))[:, 0]
     x, y = o[:, 2:5].argmax(1).numpy(), o[:, 5:8].argmax(1).numpy()
     for hx, hy in itertools.product(range(3), repeat=2):
         sel = (x == hx) & (y == hy)
         freq = np.bincount(actions[sel], minlength=3) / sel.sum()
         assert np.abs(freq - table.turn2[hx, hy]).max() < 4 * 0.5 / np.sqrt(sel.sum())
     t = R.scripted_table("counter_3")
-    back = ppo.network_table(ppo.TablePolicy.of(t))
+    back = nets.network_table(nets.TablePolicy.of(t))
     assert np.allclose(back.turn1, t.turn1) and np.allclose(back.turn2, t.turn2, atol=1e-12)
 
 
 def test_symmetric_policy_is_uniform_on_turn_one_and_equivariant():
     torch.manual_seed(0)
-    net = ppo.SymmetricPolicy(hidden=16)
+    net = nets.SymmetricPolicy(hidden=16)
     for p in net.mlp.actor[-1].parameters():
         torch.nn.init.normal_(p, std=2.0)
-    table = ppo.network_table(net)
+    table = nets.network_table(net)
     assert np.allclose(table.turn1, 1 / 3, atol=1e-6)
     for x, y, shift in itertools.product(range(3), range(3), range(3)):  # rotate every move by shift
         assert np.allclose(table.turn2[(x + shift) % 3, (y + shift) % 3], np.roll(table.turn2[x, y], shift),
@@ -194,18 +194,18 @@ def test_payoff_matrix_is_antisymmetric():
 
 def test_nash_lp_on_rps_and_biased_rps():
     rps = np.array([[0, -1, 1], [1, 0, -1], [-1, 1, 0]], dtype=float)
-    x, value = hasp.solve_nash(rps)
+    x, value = evaluate.solve_nash(rps)
     np.testing.assert_allclose(x, 1 / 3, atol=1e-9)
     assert abs(value) < 1e-9
     # rock loses 5 to paper and beats scissors by 10; scissors beats paper by 1
     biased = np.array([[0, -5, 10], [5, 0, -1], [-10, 1, 0]], dtype=float)
-    x, value = hasp.solve_nash(biased)
+    x, value = evaluate.solve_nash(biased)
     np.testing.assert_allclose(x, [1 / 16, 10 / 16, 5 / 16], atol=1e-9)
     assert abs(value) < 1e-9
     # a dominated strategy gets no weight; a non-square game has the right value
-    x, value = hasp.solve_nash(np.array([[1.0, 1.0], [0.0, 0.0]]))
+    x, value = evaluate.solve_nash(np.array([[1.0, 1.0], [0.0, 0.0]]))
     np.testing.assert_allclose(x, [1, 0], atol=1e-9)
-    x, value = hasp.solve_nash(np.array([[3.0, -1.0, 0.0], [-1.0, 1.0, 5.0]]))
+    x, value = evaluate.solve_nash(np.array([[3.0, -1.0, 0.0], [-1.0, 1.0, 5.0]]))
     assert value == pytest.approx(1 / 3) and x == pytest.approx([1 / 3, 2 / 3])
     with pytest.raises(ValueError, match="finite"):
-        hasp.solve_nash(np.array([[np.nan]]))
+        evaluate.solve_nash(np.array([[np.nan]]))

@@ -12,13 +12,13 @@ import pytest
 import torch
 
 import csp
-import evaluate
 import generals_env
 import hasp
+import pipeline
 import plots
-import ppo
+import nets
 import rps_env
-from evaluate import GeneralsConfig, RPSConfig, Run
+from pipeline import GeneralsConfig, RPSConfig, Run
 
 TINY = ["--n-subpolicies", "3", "--selfplay-seeds", "2", "--iterations", "3", "--n-envs", "16", "--no-progress"]
 
@@ -46,11 +46,11 @@ def test_rps_pipeline_end_to_end(tmp_path):
     assert manifest["members"] == {"sub_policies": ["csp_0.pt", "csp_1.pt", "csp_2.pt"],
                                    "selfplay": ["selfplay_0.pt", "selfplay_1.pt"]}
     for name in ("csp_1", "csp_2", "selfplay_0", "selfplay_1"):
-        net, metadata = ppo.load_checkpoint(tmp_path / f"{name}.pt")
+        net, metadata = nets.load_checkpoint(tmp_path / f"{name}.pt")
         assert type(net).__name__ == "SymmetricPolicy" and metadata["iterations"] == 3
         assert metadata["config"]["n_subpolicies"] == 3
         assert len((tmp_path / "logs" / f"{name}.csv").read_text().splitlines()) == 4
-    assert type(ppo.load_checkpoint(tmp_path / "csp_0.pt")[0]).__name__ == "TablePolicy"
+    assert type(nets.load_checkpoint(tmp_path / "csp_0.pt")[0]).__name__ == "TablePolicy"
 
     stamp = (tmp_path / "csp_2.pt").stat().st_mtime_ns
     assert csp.main(run + ["--no-progress"]) == 0  # a rerun takes the run's flags from its manifest, keeps everything
@@ -125,16 +125,16 @@ def test_flags_presets_and_validation_name_the_flag(tmp_path, capsys):
 def test_flags_work_with_or_without_game_and_help_lists_them(capsys):
     seen = {}
     stages = {game: (lambda run, game=game: seen.setdefault(game, run.cfg)) for game in ("rps", "generals")}
-    assert evaluate.stage_main(["--eval-only", "--hasp-seeds", "2", "--run-dir", "/nonexistent/x"], stages, "d") == 0
+    assert pipeline.stage_main(["--eval-only", "--hasp-seeds", "2", "--run-dir", "/nonexistent/x"], stages, "d") == 0
     assert seen["generals"].eval_only and seen["generals"].hasp_seeds == 2 and seen["rps"].run_dir == "/nonexistent/x"
-    assert evaluate.stage_main(["--help"], stages, "d", subcommands={"learn": "the learner"}) == 0
+    assert pipeline.stage_main(["--help"], stages, "d", subcommands={"learn": "the learner"}) == 0
     out = capsys.readouterr().out   # without --game: one screen, the subcommands and where the flags are
     assert len(out.splitlines()) < 15 and "learn" in out and "--game generals --help" in out
-    assert evaluate.stage_main(["--game", "generals", "--help"], stages, "d") == 0
+    assert pipeline.stage_main(["--game", "generals", "--help"], stages, "d") == 0
     out = capsys.readouterr().out
     assert "--hasp-seeds INT" in out and "HASP training runs (default: 3)" in out and "--tsne-games" not in out
     with pytest.raises(SystemExit):
-        evaluate.stage_main(["--game", "rps", "--eval-only"], stages, "d")  # a generals flag given to rps
+        pipeline.stage_main(["--game", "rps", "--eval-only"], stages, "d")  # a generals flag given to rps
 
 
 def test_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys):
