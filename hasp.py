@@ -641,6 +641,20 @@ def bench_summary(cfg: pipeline.HASPBenchConfig) -> str:
                                                       for o, r in final["against"].items()))
 
 
+# The sub-policies' PPO flags (csp.py's) that the high-level policy's PPO does not read: it has its
+# own (--hasp-iterations, --hasp-update-epochs, --hasp-lr, --hasp-ent-coef) and PPOConfig's defaults
+# for the rest. hasp.py refuses them, so that none is given to it in the belief that it applies.
+NOT_HASP_PPO = sorted(({f.name for f in dataclasses.fields(ppo.PPOConfig)}
+                       & {f.name for f in dataclasses.fields(pipeline.GeneralsConfig)
+                          if f.metadata.get("group") == "training"}) - {"n_steps"})
+
+
+def refused_flags(argv: list[str]) -> list[str]:
+    """The flags of ``argv`` that are NOT_HASP_PPO's."""
+    flags = {pipeline.flag(name) for name in NOT_HASP_PPO} | {f"--no-{pipeline.flag(name)[2:]}" for name in NOT_HASP_PPO}
+    return [a.split("=")[0] for a in argv if a.split("=")[0] in flags]
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["sweep"]:
@@ -652,6 +666,11 @@ def main(argv: list[str] | None = None) -> int:
         return pipeline.benchmark_main(pipeline.HASPBenchConfig, argv[1:], "The HASP benchmark: the high-level policy "
                                        "trained over a run's frozen sub-policies, scored at tick milestones against "
                                        "the run's held-out agents and FloBot.", bench_summary)
+    if refused_flags(argv):
+        print(f"error: {', '.join(refused_flags(argv))}: the sub-policies' PPO (csp.py); the high-level policy's PPO "
+              f"takes --hasp-iterations, --hasp-update-epochs, --hasp-lr and --hasp-ent-coef (python hasp.py --game "
+              f"generals --help)", file=sys.stderr)
+        return 1
     return pipeline.stage_main(argv, {"rps": run_rps, "generals": run_generals},
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",

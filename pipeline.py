@@ -230,12 +230,13 @@ class GeneralsConfig(StageFlags):
     bc_from: str = option("", "take bc.pt (and its record) from this run directory instead of imitating FloBot "
                               "again, when its warm-start flags are this run's: ablations of the later stages share "
                               "one clone ('': imitated here)", "training", before="")
-    seed_policy: str = option("runs/generals_1m_value/csp_0.pt", "take csp_0 from this checkpoint instead of "
-                                  "training it, so that every arm of an ablation of the later generations meets the "
-                                  "same csp_0 (the default run's: the 1M run's csp_0; '': trained)", "training")
-    heldout_from: str = option("runs/generals_1m_value", "take the held-out agents from this run directory instead "
-                                   "of training them (the same files), so that runs of other budgets meet the same "
-                                   "test agents ('': trained)", "training", before="")
+    seed_policy: str = option("", "take csp_0 from this checkpoint instead of training it, so that every arm of an "
+                                  "ablation of the later generations meets the same csp_0 (runs/generals states "
+                                  "its own in its manifest: the 1M run's csp_0; '': trained)", "training")
+    heldout_from: str = option("", "take the held-out agents from this run directory instead of training them (the "
+                                   "same files), so that runs of other budgets meet the same test agents "
+                                   "(runs/generals states its own in its manifest; '': trained)", "training",
+                               before="")
     selfplay_seeds: int = option(1, "self-play baseline runs", "training", minimum=1, why="Table 4 compares against it")
     selfplay_bc_weight: float = option(0.2, "share of self-play games against the FloBot imitator", "training",
                                        minimum=0, maximum=1, keys=SELFPLAY_KEY)
@@ -307,7 +308,7 @@ class GeneralsConfig(StageFlags):
 
     QUICK = dict(max_ticks=150, channels=8, n_head=1, demo_games=4, demo_random_games=2, bc_epochs=1, n_envs=8,
                  n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
-                 seed_policy="", heldout_from="", hasp_interval=4, paper_hasp_seeds=1, paper_hasp_iterations=2,
+                 hasp_interval=4, paper_hasp_seeds=1, paper_hasp_iterations=2,
                  hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, nash_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
 
     def budget(self, name: str) -> int:

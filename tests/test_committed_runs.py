@@ -75,10 +75,21 @@ def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
 def test_the_default_generals_run_is_what_the_defaults_make(monkeypatch):
     """`python csp.py && python hasp.py` on a fresh clone reuse the committed runs/generals: its
     manifest holds exactly the flags' defaults (a field it lacks is at the value runs had before
-    it), so the same commands in an empty directory would make the same run."""
+    it) but the parts it borrows from the 1M run, which it states, so that the same commands with
+    those two flags in an empty directory would make the same run."""
     monkeypatch.chdir(ROOT)
     cls = pipeline.GeneralsConfig
     recorded = json.loads((ROOT / "runs/generals/manifest.json").read_text())["config"]
     defaults = {k: v for k, v in dataclasses.asdict(cls()).items() if k not in options.runtime_fields(cls)}
     effective = {**options.later_values(cls), **recorded}
-    assert {k: effective.get(k) for k in defaults} == defaults
+    borrowed = dict(seed_policy="runs/generals_1m_value/csp_0.pt", heldout_from="runs/generals_1m_value")
+    assert {k: effective.get(k) for k in defaults} == {**defaults, **borrowed}
+
+
+def test_no_stage_config_default_points_into_a_run():
+    """A new run directory trains everything from scratch: no default of a stage's config names a
+    file or folder under runs/ (but --run-dir, where the run goes)."""
+    for cls in (pipeline.GeneralsConfig, pipeline.RPSConfig):
+        pointing = {f.name: f.default for f in dataclasses.fields(cls)
+                    if isinstance(f.default, str) and "runs/" in f.default and f.name != "run_dir"}
+        assert pointing == {}, cls.__name__

@@ -210,3 +210,17 @@ def test_missing_artefacts_give_a_clear_error(tmp_path, capsys):
         assert "--run-dir" in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
     assert evaluate.main(["curve", "--run-dir", str(tmp_path / "nowhere")]) == 1
     assert "no such run directory" in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
+
+
+def test_the_sub_policies_ppo_flags_are_refused_by_hasp_not_silently_ignored(capsys):
+    """hasp.py's high-level policy trains with its own --hasp-* PPO settings: a flag of the
+    sub-policies' PPO (csp.py's) given to it is refused, naming it, before any run is opened."""
+    for flags in (["--n-minibatches", "8"], ["--gae-lambda=0.9"], ["--clip-coef", "0.1"], ["--no-anneal-lr"]):
+        assert hasp.main(["--game", "generals", "--run-dir", "nowhere", *flags]) == 1
+        err = capsys.readouterr().err
+        assert flags[0].split("=")[0] in err and "--hasp-update-epochs" in err
+    assert {"n_minibatches", "gae_lambda", "clip_coef", "lr", "update_epochs"} <= set(hasp.NOT_HASP_PPO)
+    assert "n_steps" not in hasp.NOT_HASP_PPO   # the high-level policy's rollout length: it reads that one
+    with pytest.raises(SystemExit) as help_exit:   # the benchmark's own --lr (its learning rate) is not refused
+        hasp.main(["bench", "--lr", "0.01", "--help"])
+    assert help_exit.value.code == 0 and "--lr" in capsys.readouterr().out
