@@ -560,6 +560,10 @@ class LocalServer:
             await self.sio.emit("gio_error", "add_agent needs (the id of a room you are in, before it starts, "
                                              "an agent spec)", to=sid)
             return
+        if spec.startswith(evaluate.PYTHON_PREFIX):   # code from a path runs only when its owner names it
+            await self.sio.emit("gio_error", f"agent {spec}: a py: agent runs code from a file, so it is never taken "
+                                             f"over the network; play it with bot.py online or evaluate.py match", to=sid)
+            return
         cfg = BotConfig(spec, server=self.url, user_id=f"{evaluate.agent_name(spec)} (agent)", game_id=game_id,
                         seed=self.seed, start_seconds=60.0)
         try:

@@ -28,8 +28,9 @@ pipeline.py (the run directory): never a stage.
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
@@ -46,16 +47,27 @@ import nets
 import ppo
 import rewards
 import rps_env
-from pipeline import GeneralsConfig, Run, read_json, stop_on_sigterm, write_json
+from pipeline import GeneralsConfig, Run, read_json, stop_on_sigterm, writable_folder, write_json
 from replays import ReplayRecorder  # by name: in match, ``replays`` is the folder the games go to
 
 
 # =========================================================================== agents from a spec
 
+# Every agent spec, once: agent_factory builds them, and every command's --help lists them from here
+AGENTS = {
+    "flobot": "FloBot, the scripted bot of flobot.py",
+    "random": "a random legal mover",
+    "idle": "a player that never moves",
+    "PATH.pt": "a generals checkpoint: a ConvPolicy, or a HASP checkpoint, which brings its sub-policies",
+    "greedy:PATH.pt": "a ConvPolicy playing its most likely action instead of sampling",
+    "random-ens:RUN_DIR": "a uniformly random sub-policy of the run every tick",
+    "random-ens-game:RUN_DIR": "one random sub-policy of the run per game",
+    "py:FILE.py:CLASS": "your own bot, CLASS(n_envs, seats) from FILE.py (or py:MODULE:CLASS), a generals_env.Agent "
+                        "(docs/own_bot.md); only where named on the command line",
+}
+AGENT_SPECS = "; ".join(f"{spec} ({what})" for spec, what in AGENTS.items())
 SCRIPTED = ("flobot", "random", "idle")
-AGENT_SPECS = ("flobot, random, idle, a generals checkpoint (a ConvPolicy or a HASP checkpoint), greedy:PATH (a "
-               "ConvPolicy's most likely action), random-ens:RUN_DIR (a random sub-policy of the run every tick) "
-               "or random-ens-game:RUN_DIR (one per game)")
+PYTHON_PREFIX = "py:"   # an agent whose code is the user's own: never taken from the network
 RANDOM_ENSEMBLES = {"random-ens:": 1, "random-ens-game:": 0}  # spec prefix -> ticks a pick lasts (0: the game)
 AgentFactory = Callable[[int, np.ndarray], ppo.Agent]  # (n_envs, seats) -> Agent
 
@@ -84,11 +96,37 @@ def hasp_sub_policy_files(path: Path, metadata: dict) -> list[Path]:
     return files
 
 
+def python_agent(spec: str) -> type:
+    """The class a ``py:FILE.py:CLASS`` or ``py:MODULE:CLASS`` spec names, once it is known to be a
+    generals_env.Agent (its code runs here: only for a spec given on the command line)."""
+    source, _, name = spec.removeprefix(PYTHON_PREFIX).rpartition(":")
+    if not source or not name:
+        raise ValueError(f"agent {spec!r}: write py:FILE.py:CLASS or py:MODULE:CLASS")
+    if source.endswith(".py"):
+        if not Path(source).is_file():
+            raise FileNotFoundError(f"agent {spec!r}: no file {source}")
+        module_spec = importlib.util.spec_from_file_location(f"agent_{Path(source).stem}", source)
+        module = importlib.util.module_from_spec(module_spec)
+        module_spec.loader.exec_module(module)
+    else:
+        try:
+            module = importlib.import_module(source)
+        except ModuleNotFoundError:
+            raise ValueError(f"agent {spec!r}: no module {source} to import (a file needs its .py)") from None
+    cls = getattr(module, name, None)
+    if not (isinstance(cls, type) and issubclass(cls, generals_env.Agent)):
+        raise ValueError(f"agent {spec!r}: {source} has no class {name} deriving from generals_env.Agent")
+    return cls
+
+
 def spec_files(spec: str) -> list[Path]:
     """The checkpoint files an agent spec plays with (for the digests of an evaluation)."""
     spec = spec.removeprefix("greedy:")
     if spec in SCRIPTED:
         return []
+    if spec.startswith(PYTHON_PREFIX):   # its source file, where it has one
+        source = spec.removeprefix(PYTHON_PREFIX).rpartition(":")[0]
+        return [Path(source)] if source.endswith(".py") else []
     if spec.startswith(tuple(RANDOM_ENSEMBLES)):
         return random_ensemble_files(spec)
     net, metadata = nets.load_checkpoint(check_spec(spec))
@@ -99,8 +137,7 @@ def spec_files(spec: str) -> list[Path]:
 def check_spec(spec: str) -> Path:
     path = Path(spec)
     if path.suffix != ".pt":
-        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(SCRIPTED)}, random-ens[-game]:RUN_DIR, "
-                         f"a checkpoint path (.pt) or greedy:PATH (a ConvPolicy playing its most likely action)")
+        raise ValueError(f"unknown agent {spec!r}: choose {', '.join(AGENTS)}")
     return path
 
 
@@ -113,8 +150,14 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
     scripted = {"flobot": lambda n, seats: flobot.FloBotAgent(n, seats),
                 "idle": lambda n, seats: flobot.IdleAgent(n, seats),
                 "random": lambda n, seats: flobot.RandomAgent(n, seats, seed=seed)}
+    if greedy and (spec in scripted or spec.startswith((PYTHON_PREFIX, *RANDOM_ENSEMBLES))):
+        raise ValueError(f"agent greedy:{spec}: greedy: plays a ConvPolicy checkpoint's most likely action; "
+                         f"{spec} is not one")
     if spec in scripted:
         make, networks = scripted[spec], []
+    elif spec.startswith(PYTHON_PREFIX):
+        cls = python_agent(spec)
+        make, networks = (lambda n, seats: cls(n, seats)), []
     elif spec.startswith(tuple(RANDOM_ENSEMBLES)):
         bank = nets.SubPolicyBank([nets.load_checkpoint(f, "ConvPolicy")[0] for f in random_ensemble_files(spec)],
                                  device, precision)
@@ -125,6 +168,9 @@ def agent_factory(spec: str, device: str = "cpu", seed: int = 0, precision: str 
         path = check_spec(spec)
         net, metadata = nets.load_checkpoint(path, device=device)
         if type(net).__name__ in nets.HIGH_LEVEL:
+            if greedy:
+                raise ValueError(f"agent greedy:{spec}: greedy: plays a ConvPolicy's most likely action; {spec} is "
+                                 f"a HASP checkpoint (play it as {spec}: its sub-policies sample)")
             subs = hasp_sub_policy_files(path, metadata)
             bank = nets.SubPolicyBank([nets.load_checkpoint(f, "ConvPolicy")[0] for f in subs], device, precision)
             interval = metadata.get("interval", 1)  # HASP checkpoints made before the interval picked every tick
@@ -249,17 +295,20 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
     generals_env.make_map_spec(preset, None, None, np.random.default_rng(0))  # an unknown preset fails here
+    if seed < 0:
+        raise ValueError(f"--seed must be at least 0, got {seed}")
+    if gif is not None and Path(gif).is_dir():
+        raise ValueError(f"--gif {gif}: that is a folder; name the file to write, e.g. {Path(gif) / 'game.gif'}")
     if gif is not None and not Path(gif).resolve().parent.is_dir():
         raise ValueError(f"--gif {gif}: folder {Path(gif).resolve().parent} does not exist")
+    if gif is not None:
+        writable_folder(Path(gif).resolve().parent, "--gif", make=False)
     if gif is not None and ray is not None:
         raise ValueError("--gif draws game 0 in this process: leave out --ray or --gif")
+    if ray is not None and any(spec.startswith(PYTHON_PREFIX) for spec in (a, b)):
+        raise ValueError("a py: agent plays in this process: leave out --ray")
     if replays is not None:  # a folder it cannot write fails here, before the first game
-        try:
-            Path(replays).mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise ValueError(f"--replays {replays}: cannot make that folder ({error.strerror or error})") from None
-        if not os.access(replays, os.W_OK):
-            raise ValueError(f"--replays {replays}: that folder is not writable")
+        writable_folder(replays, "--replays")
     make_a, make_b = agent_factory(a, device, seed, precision), agent_factory(b, device, seed, precision)
     shards = [(first, min(batch, games - first)) for first in range(0, games, batch)]
     game = dict(seed=seed, max_ticks=max_ticks, step_penalty=step_penalty, preset=preset,
@@ -454,6 +503,8 @@ def imitation(checkpoint: str, games: int, seed: int, max_ticks: int = 400, devi
     (``move_accuracy``, ``moves``)."""
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
+    if seed < 0:
+        raise ValueError(f"--seed must be at least 0, got {seed}")
     if against not in IMITATION_OPPONENTS:
         raise ValueError(f"--against must be one of {', '.join(IMITATION_OPPONENTS)}, got {against!r}")
     if Path(checkpoint).suffix != ".pt":
@@ -579,7 +630,10 @@ def tsne_inputs(sub_policies: Sequence[str], probes: np.ndarray, n_points: int) 
 
 
 def describe(result: dict) -> str:
-    """A match result in one line; each +- is a 95% interval's half-width."""
+    """A match result in one line; each +- is a 95% interval's half-width (none for a single game)."""
+    if result["games"] < 2:
+        return (f"score {result['score']:.1%} (W/D/L {result['wins']}/{result['draws']}/{result['losses']}), "
+                f"reward {result['mean_reward']:+.3f}, {result['mean_ticks']:.0f} ticks (one game: no interval)")
     return (f"score {result['score']:.1%} +- {result['score_ci']:.1%} "
             f"(W/D/L {result['wins']}/{result['draws']}/{result['losses']}), "
             f"reward {result['mean_reward']:+.3f} +- {result['reward_ci']:.3f}, {result['mean_ticks']:.0f} ticks "
@@ -753,7 +807,8 @@ def match_report(a: str, b: str, result: dict | None, asked: int | None = None) 
     """match's JSON object and line for A's side. ``asked``: the match was interrupted after
     result["games"] of that many games (result None: before any had ended), and both say so."""
     keys = ("games", "wins", "draws", "losses", "score", "win_rate", "mean_reward")
-    out = dict(a=a, b=b, **({k: result[k] for k in keys} if result else {"games": 0}))
+    none = dict(games=0, wins=0, draws=0, losses=0, score=None, win_rate=None, mean_reward=None)   # no game ended
+    out = dict(a=a, b=b, **({k: result[k] for k in keys} if result else none))
     text = f"{a} vs {b}: {describe(result) if result else 'no game had ended'}"
     if asked is not None:
         out.update(interrupted=True, games_asked=asked)

@@ -1290,9 +1290,13 @@ def save_gif(frames, path: str, fps: float = 8.0):
     images = [Image.fromarray(f) for f in frames]
     folder, name = os.path.split(os.path.abspath(path))
     tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # hidden, like nets.atomic_write's
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                   duration=int(1000 / fps), loop=0)
-    os.replace(tmp, path)
+    try:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=int(1000 / fps), loop=0)
+        os.replace(tmp, path)
+    finally:   # a failed write leaves nothing beside the target
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 # ----------------------------------------------------------------------------------------------

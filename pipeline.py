@@ -65,7 +65,8 @@ class RPSConfig(StageFlags):
     run_dir: str = option("runs/rps", "run directory: checkpoints, logs, manifest, results", "run", runtime=True)
     threads: int = option(1, "CPU threads of torch and the simulator (1 is fastest for these tiny nets)", "run",
                           minimum=1, runtime=True)
-    seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training", keys=("policy",))
+    seed: int = option(0, "sub-policy i trains with seed+i, self-play seed k with seed+k", "training", minimum=0,
+                       keys=("policy",))
     n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
     iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training",
@@ -115,7 +116,8 @@ class GeneralsConfig(StageFlags):
     run_dir: str = option("runs/generals", "run directory: checkpoints, logs, manifest, results", "run", runtime=True)
     threads: int = option(2, "CPU threads of torch and of the simulator's batched kernels", "run",
                           minimum=1, runtime=True)
-    seed: int = option(0, "seeds maps, demonstrations, networks and evaluation", "game", keys=(*BC_KEY, "hasp"))
+    seed: int = option(0, "seeds maps, demonstrations, networks and evaluation", "game", minimum=0,
+                       keys=(*BC_KEY, "hasp"))
     max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game",
                             minimum=1, keys=(*BC_KEY, "hasp"))
     step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game",
@@ -478,6 +480,25 @@ def report(folder: Path, names: Sequence[str], before: dict[str, str]) -> str:
     return f"{'; '.join(parts)} in {folder}"
 
 
+def writable_folder(path: str | Path, flag: str, make: bool = True) -> Path:
+    """``path`` as a folder this command can write in (made, with ``make``, if it is missing), checked
+    before any work starts; else a ValueError that names ``flag`` and what is wrong."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path}: that is a file, not a folder")
+    existing = next((p for p in [path, *path.parents] if p.exists()), Path("."))
+    if not existing.is_dir():
+        raise ValueError(f"{flag} {path}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: {existing} is not writable")
+    if make:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ValueError(f"{flag} {path}: cannot make that folder ({error.strerror or error})") from None
+    return path
+
+
 class Run:
     """A run directory and its ``manifest.json``: the run's config (every non-runtime flag), each
     stage's record (the config fields it depends on, the SHA-256 of the files it read and wrote,
@@ -557,6 +578,7 @@ class Run:
             what = "no such run directory" if not run_dir.exists() else "not a run directory (no manifest.json)"
             raise FileNotFoundError(f"--run-dir {run_dir}: {what}; make the run first with python csp.py --game "
                                     f"{game} --run-dir {run_dir}")
+        writable_folder(run_dir, "--run-dir", make=False)
         recorded = {}
         if (run_dir / "manifest.json").exists():
             recorded = read_json(run_dir / "manifest.json", "run manifest").get("config", {})

@@ -388,7 +388,8 @@ def test_an_interrupted_match_reports_and_keeps_the_games_that_ended(tmp_path, c
     assert (stop.value.result["games"], stop.value.games) == (3, 6)
     _interrupt_once_games_ended(monkeypatch, 0)  # before any game ended: no result, and it says so
     assert evaluate.main(args + ["--json"]) == 130
-    assert json.loads(capsys.readouterr().out) == dict(a="flobot", b="idle", games=0, interrupted=True,
+    assert json.loads(capsys.readouterr().out) == dict(a="flobot", b="idle", games=0, wins=0, draws=0, losses=0,
+                                                       score=None, win_rate=None, mean_reward=None, interrupted=True,
                                                        games_asked=6)
     monkeypatch.undo()  # the saved games play back to FloBot's wins
     for file in folder.iterdir():
@@ -414,3 +415,41 @@ def test_table4_on_a_hand_built_case():
     assert table["B"]["min"]["reward"] == pytest.approx(-1.0)
     assert table["B"]["y"]["win_ci"] == pytest.approx([0.0, 0.2775], abs=1e-4)  # 0 of 10: Wilson's 95% interval
     assert table["A"]["x"]["win_ci"] == pytest.approx([0.2993, 0.7007], abs=1e-4)  # 10 of 20, pooled over seeds
+
+
+def test_every_output_path_is_checked_before_the_work_starts(tmp_path, monkeypatch, capsys):
+    """A folder given where a file goes, a file given where a folder goes, and a folder this user
+    cannot write are each one line naming the flag, before any game is played or stage is built;
+    a single game's line has no interval and a failed GIF write leaves no temp file."""
+    import csp
+    import plots
+    played = []
+    monkeypatch.setattr(evaluate, "play", lambda *a, **k: played.append(1))
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    cases = [(["match", "flobot", "random", "--games", "1", "--gif", str(tmp_path)], "that is a folder; name the file"),
+             (["match", "flobot", "random", "--games", "1", "--seed", "-5"], "--seed must be at least 0, got -5"),
+             (["imitation", "x.pt", "--games", "1", "--seed", "-1"], "--seed must be at least 0, got -1"),
+             (["match", "flobot", "random", "--games", "1", "--replays", str(a_file / "r")], "is a file, not a folder")]
+    for argv, words in cases:
+        assert evaluate.main(argv) == 1
+        assert words in capsys.readouterr().err
+    assert csp.main(["--game", "generals", "--run-dir", str(a_file)]) == 1
+    assert "--run-dir" in capsys.readouterr().err
+    assert csp.main(["--game", "generals", "--run-dir", str(a_file / "new")]) == 1
+    assert f"{a_file} is a file, not a folder" in capsys.readouterr().err
+    read_only = tmp_path / "read_only"
+    read_only.mkdir()
+    (read_only / "manifest.json").write_text(json.dumps(dict(game="generals", config={}, stages={}, members={})))
+    monkeypatch.setattr(pipeline.os, "access", lambda path, mode: Path(path) != read_only)  # root may write anywhere
+    for main, argv in ((evaluate.main, ["match", "flobot", "random", "--games", "1", "--gif", str(read_only / "g.gif")]),
+                       (csp.main, ["--game", "generals", "--run-dir", str(read_only / "new")]),
+                       (plots.main, ["--game", "generals", "--run-dir", str(read_only)])):
+        assert main(argv) == 1
+        assert f"{read_only} is not writable" in capsys.readouterr().err
+    assert played == [] and not list(tmp_path.glob("**/.*.tmp"))
+    one = dict(games=1, wins=1, draws=0, losses=0, score=1.0, score_ci=float("nan"), mean_reward=0.5,
+               reward_ci=float("nan"), mean_ticks=100.0)
+    assert "nan" not in evaluate.describe(one) and "one game: no interval" in evaluate.describe(one)
+    out, text = evaluate.match_report("a", "b", None, 10)
+    assert out["games"] == 0 and out["wins"] == 0 and out["score"] is None and "no game had ended" in text
