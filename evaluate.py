@@ -135,9 +135,18 @@ def spec_files(spec: str) -> list[Path]:
 
 
 def check_spec(spec: str) -> Path:
+    """A checkpoint spec's path; one that lives in a run directory must still be the file its run
+    recorded (a checkpoint saved before checkpoints carried their weights' digest is checked so)."""
     path = Path(spec)
     if path.suffix != ".pt":
         raise ValueError(f"unknown agent {spec!r}: choose {', '.join(AGENTS)}")
+    manifest = path.parent / "manifest.json"
+    if path.is_file() and manifest.is_file():
+        stages = read_json(manifest, "run manifest").get("stages", {})
+        recorded = next((r["files"][path.name] for r in stages.values() if path.name in r.get("files", {})), None)
+        if recorded is not None and recorded != nets.file_digest(path):
+            raise nets.CheckpointError(f"checkpoint {path} differs from the file its run recorded ({manifest}): it "
+                                       f"changed or is corrupt")
     return path
 
 

@@ -783,8 +783,19 @@ def save_checkpoint(path: str | Path, net: nn.Module, metadata: dict) -> None:
         raise ValueError(f"{name} is not a registered network class; decorate it with @register_network")
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
     checkpoint = dict(format_version=CHECKPOINT_FORMAT, network_class=name, network_kwargs=dict(net.kwargs),
-                      state_dict=state, metadata=metadata)
+                      state_dict=state, metadata=metadata, tensor_sha256=tensor_digest(state))
     atomic_write(path, lambda f: torch.save(checkpoint, f))
+
+
+def tensor_digest(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a state dict's names, dtypes, shapes and bytes: what a checkpoint's weights must
+    still hash to when it is loaded (a flipped byte inside a tensor unzips and loads without it)."""
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        tensor = state[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def load_error_reason(error: Exception) -> str:
@@ -835,6 +846,10 @@ def load_checkpoint(path: str | Path, expected_class: str | None = None,
                               f"(known: {sorted(NETWORKS)})")
     if expected_class is not None and name != expected_class:
         raise CheckpointError(f"checkpoint {path} holds a {name}, expected a {expected_class}")
+    recorded = checkpoint.get("tensor_sha256")   # checkpoints saved before it carry none
+    if recorded is not None and recorded != tensor_digest(checkpoint.get("state_dict", {})):
+        raise CheckpointError(f"checkpoint {path} is corrupt: its weights do not hash to the digest they were saved "
+                              f"with")
     try:
         net = NETWORKS[name](**checkpoint["network_kwargs"])
         net.load_state_dict(checkpoint["state_dict"])

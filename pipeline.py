@@ -667,8 +667,15 @@ class Run:
                 return stored == key
             return ({k: v for k, v in stored.items() if k != at_least} == {k: v for k, v in key.items() if k != at_least}
                     and stored.get(at_least, -1) >= key[at_least])
-        if record is not None and same_key(record["key"]) and self.digests(list(record["inputs"])) == record["inputs"] \
-                and self.digests(list(record["files"])) == record["files"] and set(record["inputs"]) == set(inputs):
+        current = record is not None and same_key(record["key"]) and set(record["inputs"]) == set(inputs) \
+            and self.digests(list(record["inputs"])) == record["inputs"]
+        changed = [n for n in (record or {}).get("files", {}) if current and self.path(n).is_file()
+                   and nets.file_digest(self.path(n)) != record["files"][n]]
+        if changed and not getattr(self.cfg, "force", False):   # corrupt, or overwritten by hand: never silently
+            raise ValueError(f"{', '.join(changed)} in {self.dir} differ{'s' if len(changed) == 1 else ''} from what "
+                             f"stage {name} made (the SHA-256 in manifest.json): restore "
+                             f"{'it' if len(changed) == 1 else 'them'}, or rerun with --force to rebuild {name}")
+        if current and self.digests(list(record["files"])) == record["files"]:
             if getattr(self.local, "group", None) is None:
                 print(f"  {name}: up to date (reused {', '.join(record['files']) or 'its record'})")
             else:

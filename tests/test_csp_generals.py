@@ -290,9 +290,13 @@ def test_quick_rerun_keeps_done_stages_and_retrains_only_what_changed(quick_gene
     assert manifest["members"]["curve"][-1] == "selfplay_0_round4.pt" and manifest["config"]["curve_rounds"] == 1
     assert os.stat(run_dir / "selfplay_0.pt").st_mtime_ns == baseline
     assert not (run_dir / "selfplay_1_round4.pt").exists()
-    # A retrained predecessor invalidates what was trained from it, whichever command retrained it.
+    # A stage's file changed by hand (or corrupt) stops the run, naming it; --force rebuilds it, and a
+    # retrained predecessor invalidates what was trained from it.
     nets.save_checkpoint(run_dir / "csp_2.pt", nets.load_checkpoint(run_dir / "csp_1.pt")[0], {"seconds": 1.0})
-    assert csp.main(quick + ["--curve-rounds", "1"]) == 0
+    assert csp.main(quick + ["--curve-rounds", "1"]) == 1
+    assert "csp_2.pt in" in capsys.readouterr().err
+    assert os.stat(run_dir / "csp_3.pt").st_mtime_ns == mtimes["csp_3"]
+    assert csp.main(quick + ["--curve-rounds", "1", "--force"]) == 0
     assert os.stat(run_dir / "csp_2.pt").st_mtime_ns != mtimes["csp_2"]
     assert os.stat(run_dir / "csp_3.pt").st_mtime_ns != mtimes["csp_3"]
     assert os.stat(run_dir / "csp_1.pt").st_mtime_ns == mtimes["csp_1"]

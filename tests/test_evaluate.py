@@ -453,3 +453,17 @@ def test_every_output_path_is_checked_before_the_work_starts(tmp_path, monkeypat
     assert "nan" not in evaluate.describe(one) and "one game: no interval" in evaluate.describe(one)
     out, text = evaluate.match_report("a", "b", None, 10)
     assert out["games"] == 0 and out["wins"] == 0 and out["score"] is None and "no game had ended" in text
+
+
+def test_a_run_checkpoint_that_differs_from_its_record_is_refused(tmp_path, capsys):
+    """A checkpoint saved before checkpoints carried their weights' digest is checked against the
+    SHA-256 its run's manifest recorded."""
+    torch.manual_seed(0)
+    nets.save_checkpoint(tmp_path / "csp_1.pt", nets.ConvPolicy(generals_env.N_CHANNELS, channels=4, n_head=0), {})
+    stages = {"csp_1": dict(files={"csp_1.pt": "0" * 64})}
+    (tmp_path / "manifest.json").write_text(json.dumps(dict(game="generals", config={}, stages=stages, members={})))
+    assert evaluate.main(["match", str(tmp_path / "csp_1.pt"), "idle", "--games", "2"]) == 1
+    assert "differs from the file its run recorded" in capsys.readouterr().err
+    stages["csp_1"]["files"]["csp_1.pt"] = nets.file_digest(tmp_path / "csp_1.pt")
+    (tmp_path / "manifest.json").write_text(json.dumps(dict(game="generals", config={}, stages=stages, members={})))
+    assert evaluate.main(["match", str(tmp_path / "csp_1.pt"), "idle", "--games", "2"]) == 0

@@ -526,3 +526,21 @@ def test_bench_times_the_network_it_is_asked_for():
     for key, result in results.items():
         assert result["flops_per_sample"] == pytest.approx(13 * forward[key])
         assert result["end_to_end_samples_per_s"] > 0 and result["batch"] == 8
+
+
+def test_a_checkpoint_whose_weights_were_corrupted_is_refused(tmp_path):
+    """200 bytes flipped inside a tensor: the file still unzips and torch loads it, but its weights
+    no longer hash to the digest it was saved with."""
+    torch.manual_seed(0)
+    net = nets.ConvPolicy(4, channels=16, n_head=1)
+    path = tmp_path / "net.pt"
+    nets.save_checkpoint(path, net, {})
+    data = bytearray(path.read_bytes())
+    weights = max(net.state_dict().values(), key=lambda t: t.numel()).numpy().tobytes()
+    start = data.find(weights[:64])
+    assert start > 0
+    data[start + 100:start + 300] = bytes(b ^ 0xFF for b in data[start + 100:start + 300])
+    path.write_bytes(bytes(data))
+    torch.load(path, weights_only=True)   # what went unnoticed before
+    with pytest.raises(nets.CheckpointError, match="corrupt: its weights do not hash"):
+        nets.load_checkpoint(path)
