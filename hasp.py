@@ -665,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["bench"]:
         return pipeline.benchmark_main(pipeline.HASPBenchConfig, argv[1:], "The HASP benchmark: the high-level policy "
                                        "trained over a run's frozen sub-policies, scored at tick milestones against "
-                                       "the run's held-out agents and FloBot.", bench_summary)
+                                       "the run's held-out agents and FloBot.", bench_summary, subcommand="bench")
     if refused_flags(argv):
         print(f"error: {', '.join(refused_flags(argv))}: the sub-policies' PPO (csp.py); the high-level policy's PPO "
               f"takes --hasp-iterations, --hasp-update-epochs, --hasp-lr and --hasp-ent-coef (python hasp.py --game "

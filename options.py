@@ -84,6 +84,8 @@ def config_parser(config_cls, description: str, parser: argparse.ArgumentParser 
     return parser
 
 
-def parse_config(config_cls, argv: Sequence[str] | None, description: str = ""):
-    """Parse ``argv`` into a ``config_cls`` instance (argparse exits with a message on bad flags)."""
-    return config_cls(**vars(config_parser(config_cls, description).parse_args(argv)))
+def parse_config(config_cls, argv: Sequence[str] | None, description: str = "", prog: str | None = None):
+    """Parse ``argv`` into a ``config_cls`` instance (argparse exits with a message on bad flags);
+    ``prog``: the command its usage line names (a subcommand's, e.g. ``hasp.py bench``)."""
+    return config_cls(**vars(config_parser(config_cls, description, argparse.ArgumentParser(
+        prog=prog, description=description)).parse_args(argv)))

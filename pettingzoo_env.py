@@ -32,7 +32,7 @@ class GeneralsParallelEnv(ParallelEnv):
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "name": "generals_v0", "render_fps": 8}
 
-    def __init__(self, n_players=2, height=None, width=None, preset=None, max_ticks=1000, render_mode=None,
+    def __init__(self, n_players=2, height=None, width=None, preset=None, max_ticks=400, render_mode=None,
                  memory=False, rules="classic"):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be one of {', '.join(self.metadata['render_modes'])} or None, "
@@ -43,6 +43,8 @@ class GeneralsParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.possible_agents = [f"player_{p}" for p in range(n_players)]
         self.agents = []
+        H, W = self.env.height, self.env.width   # state()'s planes: kind (0-3), owner (-1 neutral), army
+        self.state_space = spaces.Box(np.int32(-1), np.int32(np.iinfo(np.int32).max), (3, H, W), dtype=np.int32)
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):

@@ -900,8 +900,7 @@ def stage_main(argv: Sequence[str] | None, stages: dict[str, Callable[[Run], Non
                 print(f"  {script} {name:<14} {what}")
             print("\nEach game's flags: " + ", ".join(f"{script} --game {g} --help" for g in stages))
             return 0
-        print(description + "\n")
-        parsers[known.game].print_help()
+        parsers[known.game].print_help()   # its description first
         return 0
     parsed = {g: parsers[g].parse_known_args(rest) for g in games}
     unknown = set.intersection(*(set(a for a in extra if a.startswith("-")) for _, extra in parsed.values()))
@@ -937,11 +936,13 @@ def guarded(body: Callable[[], None], after_interrupt: str) -> int:
     return 0
 
 
-def benchmark_main(config_cls, argv: Sequence[str] | None, description: str, run: Callable[[object], str]) -> int:
+def benchmark_main(config_cls, argv: Sequence[str] | None, description: str, run: Callable[[object], str],
+                   subcommand: str = "") -> int:
     """Entry point of a resumable benchmark (learner.py, hasp.py bench): its flags, checked, then
     ``run(cfg)`` on --threads threads, whose summary line is printed. A user's mistake prints one
     line and returns 1; Ctrl-C one line and 130 (what was saved is whole: a rerun resumes)."""
-    cfg = options.parse_config(config_cls, sys.argv[1:] if argv is None else argv, description)
+    cfg = options.parse_config(config_cls, sys.argv[1:] if argv is None else argv, description,
+                               prog=" ".join(filter(None, (Path(sys.argv[0]).name, subcommand))))
 
     def body() -> None:
         validate(cfg)

@@ -1382,3 +1382,26 @@ def test_a_cold_numba_cache_is_announced_and_a_warm_one_is_not(tmp_path):
             for _ in range(2)]
     assert [r.returncode for r in runs] == [0, 0], runs[0].stderr + runs[1].stderr
     assert [r.stderr for r in runs] == [ge.COMPILE_NOTICE + "\n", ""]
+
+
+def test_gymnasium_takes_an_agent_spec_as_opponent_and_follows_its_render_conventions():
+    import gymnasium
+    env = gymnasium.make("gym_env:Generals-v0", opponent="flobot")
+    obs, info = env.reset(seed=3)
+    assert env.unwrapped.env.max_ticks == 400 and env.render() is None   # no render mode: nothing drawn
+    ended, ticks = False, 0
+    while not ended:
+        obs, reward, terminated, truncated, info = env.step(env.unwrapped.env.pass_action)
+        ended, ticks = terminated or truncated, ticks + 1
+    assert terminated and info["winner"] == 1 and reward == -1.0   # FloBot finds a general that never moves
+    assert ticks < 400
+    with pytest.raises(ValueError, match="render_mode must be one of"):
+        gym_env.GeneralsGymEnv(render_mode="human")
+    with pytest.raises(ValueError, match="unknown agent"):
+        gym_env.GeneralsGymEnv(opponent="nobody")
+
+
+def test_pettingzoo_state_lies_in_its_state_space():
+    env = pettingzoo_env.GeneralsParallelEnv(height=7, width=9)
+    env.reset(seed=2)
+    assert env.state_space.contains(env.state()) and env.state().shape == (3, 7, 9)
