@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import torch
 
 import evaluate
 import generals_env
@@ -863,9 +864,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-ticks", type=int, default=2000, help="a game still running then is a draw (default: 2000)")
     for sub in (o, s, p):
         sub.add_argument("--seed", type=int, default=0, help="seeds the maps and the agents (default: 0)")
+        sub.add_argument("--threads", type=int, default=1, help="CPU threads of torch and the simulator's kernels "
+                                                                "(default: 1: more only spin on these small networks)")
     for sub in (o, p):
         sub.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"--threads must be at least 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    generals_env.set_threads(args.threads)
     try:
         if args.command == "online":
             nets.check_device(args.device)

@@ -846,6 +846,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--run-dir", required=True, help="a generals run directory; its missing points are played and "
                    "stored in its evaluations.json and results.json (named explicitly: it may be a committed run)")
     for sub, games in ((m, 200), (i, 100), (c, 200)):
+        sub.add_argument("--threads", type=int, default=1,
+                         help="CPU threads of torch and the simulator's kernels (default: 1: more only spin on "
+                              "these small networks, and slow every command beside them)")
         sub.add_argument("--games", type=int, default=games, help=f"games (default: {games})")
         sub.add_argument("--json", action="store_true", help="print one JSON object")
         sub.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
@@ -859,6 +862,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop_on_sigterm()
     try:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+        generals_env.set_threads(args.threads)
         nets.check_device(args.device)
         if args.command != "curve" and args.max_ticks < 1:
             raise ValueError(f"--max-ticks must be at least 1, got {args.max_ticks}")
@@ -875,7 +882,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             text = (f"{args.checkpoint}: FloBot's action {result['accuracy']:.1%} of {result['samples']} states, "
                     f"its moves {result['move_accuracy']:.1%} of {result['moves']}")
         else:
-            given = {"run_dir": args.run_dir, "device": args.device}
+            given = {"run_dir": args.run_dir, "device": args.device, "threads": args.threads}
             run = Run.open(GeneralsConfig, "generals", given, existing=True)
             points = budget_curve(run, args.games)
             run.write_results("budget_curve", points)
