@@ -113,7 +113,8 @@ def set_threads(n: int) -> int:
     return numba.get_num_threads()
 
 
-COMPILE_NOTICE = "compiling the game engine (numba; once per install, about 15 s)..."
+COMPILE_NOTICE = ("compiling the game engine (numba: the first run after an install or a change of its source; "
+                  "about 15 s, then cached)...")
 _HERE = os.path.dirname(os.path.abspath(__file__))  # this repository: whose kernels the notice is about
 
 

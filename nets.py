@@ -766,6 +766,16 @@ def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], None]) -
         raise
 
 
+def write_if_changed(path: str | Path, data: bytes) -> bool:
+    """Write ``data`` to ``path`` atomically unless the file already holds exactly it (its
+    timestamp then stays, so "unchanged" means untouched); True if written."""
+    path = Path(path)
+    if path.is_file() and path.read_bytes() == data:
+        return False
+    atomic_write(path, lambda f: f.write(data))
+    return True
+
+
 def write_csv(path: str | Path, rows: list[dict]) -> None:
     """Rows of equal keys -> CSV file, atomically."""
     text = io.StringIO()

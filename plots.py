@@ -28,6 +28,7 @@ import csv
 import dataclasses
 import gzip
 import hashlib
+import io
 import sys
 from pathlib import Path
 
@@ -76,8 +77,11 @@ def signed(x: float, digits: int = 2) -> str:
 
 
 def save_figure(fig, path: Path, dpi: int = 120) -> None:
-    nets.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    """The figure as a PNG, written only if its bytes changed."""
+    image = io.BytesIO()
+    fig.savefig(image, format="png", dpi=dpi)
     plt.close(fig)
+    nets.write_if_changed(path, image.getvalue())
 
 
 def tsne_embedding(cache: Path, points: np.ndarray, perplexity: float, seed: int) -> np.ndarray:
@@ -188,7 +192,7 @@ def run_rps(run: Run) -> None:
         raise FileNotFoundError(f"{run.path('results.json')} holds no HASP results; "
                                 f"run python hasp.py --game rps first")
     text = rps_tables(results)
-    nets.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+    nets.write_if_changed(run.path("tables.md"), text.encode())
     rng = np.random.default_rng(cfg.seed)
     tables = [rps_env.PolicyTable.from_json(s["policy_table"]) for s in results["sub_policies"]]
     points = np.vstack([behaviour_samples(t, cfg.tsne_points, cfg.tsne_games, rng) for t in tables])
@@ -518,7 +522,7 @@ def run_generals(run: Run) -> None:
         chain = chain_tables(results["csp"]["chain"]) if "chain" in results["csp"] else []
         text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + chain + pools
                            + curve_and_times(results, run.manifest)) + "\n"
-        nets.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+        nets.write_if_changed(run.path("tables.md"), text.encode())
         print(text)
         print(f"{run.report('tables.md')} (a run without HASP: no figures)")
         return
@@ -531,7 +535,7 @@ def run_generals(run: Run) -> None:
         raise FileNotFoundError(f"{run.path('results.json')} has no hasp results; run python hasp.py --game generals first")
     text = "\n\n".join(warm_start_tables(results["csp"]["bc"]) + phase1_tables(results["csp"])
                        + phase2_tables(results["csp"], results["hasp"]) + pools + curve_and_times(results, run.manifest)) + "\n"
-    nets.atomic_write(run.path("tables.md"), lambda f: f.write(text.encode()))
+    nets.write_if_changed(run.path("tables.md"), text.encode())
     data = np.load(run.path("tsne_inputs.npz"))
     points, names = data["points"].astype(np.float32), [str(n) for n in data["labels"]]
     n_subs, n_points = points.shape[:2]
@@ -918,7 +922,7 @@ def run_hasp_bench(root: Path, arms: dict[str, list[dict]], before: dict) -> Non
         f"The bar: `{sub_run}`'s own Table 4 rows and reference rows, on the same maps:",
         hasp_reference_table(sub_run, opponents)]) + "\n"
     plot_hasp_bench(root / "curves.png", arms)
-    nets.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+    nets.write_if_changed(root / "tables.md", text.encode())
     print(text)
     print(pipeline.report(root, ["tables.md", "curves.png"], before))
 
@@ -941,7 +945,7 @@ def run_ablation(root: Path) -> None:
             "mean +- sd over seeds; CPU minutes of training alone.", learner_table(learner_arms)]) + "\n"
         plot_learner(root / "curves.png", learner_arms)
         levers = ["levers.png"] if plot_levers(root / "levers.png", learner_arms) else []
-        nets.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+        nets.write_if_changed(root / "tables.md", text.encode())
         print(text)
         print(pipeline.report(root, ["tables.md", "curves.png", *levers], before))
         return
@@ -963,7 +967,7 @@ def run_ablation(root: Path) -> None:
                   "unseen = games on maps of seed + 1000 that no demonstration used; mean +- sd over seeds.",
                   warm_start_ablation_table(bc_arms)]
     text = "\n\n".join(parts) + "\n"
-    nets.atomic_write(root / "tables.md", lambda f: f.write(text.encode()))
+    nets.write_if_changed(root / "tables.md", text.encode())
     print(text)
     print(pipeline.report(root, written, before))
 

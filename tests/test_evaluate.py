@@ -467,3 +467,16 @@ def test_a_run_checkpoint_that_differs_from_its_record_is_refused(tmp_path, caps
     stages["csp_1"]["files"]["csp_1.pt"] = nets.file_digest(tmp_path / "csp_1.pt")
     (tmp_path / "manifest.json").write_text(json.dumps(dict(game="generals", config={}, stages=stages, members={})))
     assert evaluate.main(["match", str(tmp_path / "csp_1.pt"), "idle", "--games", "2"]) == 0
+
+
+def test_an_evaluation_command_runs_on_one_thread_unless_told(monkeypatch):
+    import numba
+    threads, kernel_threads = torch.get_num_threads(), numba.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert evaluate.main(["match", "idle", "idle", "--games", "1", "--max-ticks", "5", "--json"]) == 0
+        assert torch.get_num_threads() == 1 and numba.get_num_threads() == 1
+        assert evaluate.main(["match", "idle", "idle", "--games", "1", "--threads", "0"]) == 1
+    finally:
+        torch.set_num_threads(threads)
+        numba.set_num_threads(kernel_threads)

@@ -78,6 +78,9 @@ def test_rps_pipeline_end_to_end(tmp_path):
     for png in ("tsne.png", "payoff.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(tmp_path.rglob(".*.tmp"))
+    stamps = {name: (tmp_path / name).stat().st_mtime_ns for name in ("tables.md", "tsne.png", "payoff.png")}
+    assert plots.main(run) == 0   # "unchanged" means untouched: the same bytes are not written again
+    assert {name: (tmp_path / name).stat().st_mtime_ns for name in stamps} == stamps
 
 
 def test_hasp_uses_only_the_manifests_sub_policies(tmp_path):
