@@ -425,8 +425,8 @@ def curve_and_times(results: dict, manifest: dict) -> list[str]:
     out += ["### Training time of each stage",
             "As each stage's checkpoint recorded it, on the machine that trained it.",
             markdown_table(["stage", "minutes", "PPO samples"],
-                           [[name, f"{r['seconds'] / 60:.1f}", f"{r.get('samples', 0):,}"]
-                            for name, r in stages.items()])]
+                           [[name + (f" (borrowed: {r['copied_from']})" if "copied_from" in r else ""),
+                             f"{r['seconds'] / 60:.1f}", f"{r.get('samples', 0):,}"] for name, r in stages.items()])]
     return out
 
 
