@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import socket
 import tempfile
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -46,6 +47,8 @@ def connect(address: str) -> None:
     ray = import_ray()
     if ray.is_initialized():
         return
+    if address != LOCAL:
+        check_reachable(address)
     try:
         if address == LOCAL:
             ray.init(include_dashboard=False, log_to_driver=False, logging_level="warning")
@@ -54,6 +57,22 @@ def connect(address: str) -> None:
                      runtime_env={"working_dir": str(ROOT), "excludes": UPLOAD_EXCLUDES})
     except ConnectionError as error:
         raise RayError(f"--ray {address}: no Ray cluster there ({error})") from None
+
+
+REACH_SECONDS = 5.0   # how long --ray ADDRESS waits for its host to answer before it says no Ray is there
+
+
+def check_reachable(address: str) -> None:
+    """A RayError, within REACH_SECONDS, when nothing listens at ``address`` (host:port, or
+    ray://host:port): Ray's own client would retry there for minutes."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return   # not host:port (e.g. "auto"): Ray resolves it
+    try:
+        socket.create_connection((host, int(port)), timeout=REACH_SECONDS).close()
+    except OSError as error:
+        raise RayError(f"--ray {address}: nothing answers there ({error.strerror or error}); start the cluster "
+                       f"(ray start --head) or give its address") from None
 
 
 def import_ray():

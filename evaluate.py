@@ -323,6 +323,8 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     game = dict(seed=seed, max_ticks=max_ticks, step_penalty=step_penalty, preset=preset,
                 record=replays is not None)
     tally = MatchTally(games, replays, seed, [agent_name(a), agent_name(b)])
+    if ray is not None:   # an unreachable cluster fails here, before the progress bar
+        cluster.connect(ray)
     bar = tqdm(total=games, desc=desc, disable=not progress, leave=False, unit="game")
     try:
         if ray is None:
@@ -333,7 +335,6 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
                 if shard["frames"] is not None:
                     shard["frames"].save(gif, shard["out"])
         else:
-            cluster.connect(ray)
             agents = [(prefix, name, cluster.ship(files)) for prefix, name, files in map(spec_shipment, (a, b))]
             for (first, n), shard in zip(shards, cluster.ordered(play_remote_shard, [
                     (agents, device, precision, first, n, game) for first, n in shards],
@@ -872,12 +873,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         precision = nets.resolve_precision(getattr(args, "precision", "fp32"), args.device)
         if args.command == "match":
             result = match(args.a, args.b, args.games, args.seed, args.max_ticks, device=args.device,
-                           progress=not args.json, gif=args.gif, preset=args.preset, precision=precision,
+                           progress=not args.json or sys.stderr.isatty(), gif=args.gif, preset=args.preset, precision=precision,
                            replays=args.replays, ray=args.ray)
             out, text = match_report(args.a, args.b, result)
         elif args.command == "imitation":
             result = imitation(args.checkpoint, args.games, args.seed, args.max_ticks, args.device,
-                               progress=not args.json, precision=precision, against=args.against)
+                               progress=not args.json or sys.stderr.isatty(), precision=precision, against=args.against)
             out = {k: result[k] for k in ("accuracy", "samples")}
             text = (f"{args.checkpoint}: FloBot's action {result['accuracy']:.1%} of {result['samples']} states, "
                     f"its moves {result['move_accuracy']:.1%} of {result['moves']}")

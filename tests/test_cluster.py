@@ -177,3 +177,11 @@ def test_a_stage_killed_here_resumes_on_ray_from_the_state_it_saved(local_ray, t
     after = (run_dir / "logs" / "csp_0.csv").read_text().splitlines()
     assert after[:3] == before and len(after) == 5 and not (run_dir / "csp_0.state.pt").exists()
     assert json.loads((run_dir / "manifest.json").read_text())["stages"]["csp_0"]["samples"] > 0
+
+
+def test_an_address_where_nothing_listens_fails_in_seconds_naming_it(capsys):
+    import time
+    started = time.perf_counter()
+    assert evaluate.main(["match", "flobot", "random", "--games", "2", "--ray", "127.0.0.1:1"]) == 1
+    assert time.perf_counter() - started < 15
+    assert "--ray 127.0.0.1:1: nothing answers there" in capsys.readouterr().err
