@@ -239,13 +239,15 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
     return meta.cpu(), ppo_cfg, history
 
 
+# The paper's HASP (Algorithm 1, section 3.3): a pick every tick, trained in self-play, a small
+# network over the board alone, Adam at PPO's usual 3e-4, a constant entropy bonus
+PAPER_HASP_SETTINGS = dict(hasp_interval=1, hasp_opponent="self", hasp_lr=3e-4, hasp_ent_anneal=False,
+                           meta_layers=2, meta_trunk="none", meta_summary=False, meta_core="none")
+
+
 def paper_config(cfg: pipeline.GeneralsConfig) -> pipeline.GeneralsConfig:
-    """The paper's HASP on this run: a pick every tick, self-play (Algorithm 1), and every other
-    setting of the high-level policy added since at the value runs had before it (so its stage key
-    is the one the runs before the levers gave their HASP), for --paper-hasp-iterations iterations."""
-    hasp_fields = options.key_fields(type(cfg), "hasp")
-    before = {k: v for k, v in options.later_values(type(cfg)).items() if k in hasp_fields}
-    return dataclasses.replace(cfg, **before, hasp_iterations=cfg.paper_hasp_iterations)
+    """The paper's HASP on this run: PAPER_HASP_SETTINGS, for --paper-hasp-iterations iterations."""
+    return dataclasses.replace(cfg, **PAPER_HASP_SETTINGS, hasp_iterations=cfg.paper_hasp_iterations)
 
 
 def train_hasp(run: Run, cfg: pipeline.GeneralsConfig, name: str, seed: int, subs: list[str]) -> dict:

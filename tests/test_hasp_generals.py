@@ -14,6 +14,7 @@ import generals_env as ge
 import hasp
 import plots
 import nets
+import options
 import pipeline
 
 
@@ -224,3 +225,13 @@ def test_the_sub_policies_ppo_flags_are_refused_by_hasp_not_silently_ignored(cap
     with pytest.raises(SystemExit) as help_exit:   # the benchmark's own --lr (its learning rate) is not refused
         hasp.main(["bench", "--lr", "0.01", "--help"])
     assert help_exit.value.code == 0 and "--lr" in capsys.readouterr().out
+
+
+def test_the_papers_hasp_preset_keeps_the_key_its_runs_were_made_with():
+    """PAPER_HASP_SETTINGS states the paper's settings; they are the values the high-level policy's
+    settings had before each lever was added, so the committed hasp_paper_<k> stages stay current."""
+    hasp_fields = options.key_fields(pipeline.GeneralsConfig, "hasp")
+    before = {k: v for k, v in options.later_values(pipeline.GeneralsConfig).items() if k in hasp_fields}
+    assert hasp.PAPER_HASP_SETTINGS == before
+    cfg = hasp.paper_config(pipeline.GeneralsConfig(hasp_interval=16, hasp_opponent="pool", hasp_lr=1e-2))
+    assert (cfg.hasp_interval, cfg.hasp_opponent, cfg.hasp_lr) == (1, "self", 3e-4)
