@@ -2,6 +2,10 @@
 views rebuilt from the API against the engine's planes, full games through the real protocol on
 the loopback address, bad servers, and the terminal game."""
 import asyncio
+import json
+import shutil
+import subprocess
+import time
 import sys
 from pathlib import Path
 
@@ -430,3 +434,33 @@ def test_random_bad_events_get_gio_error_and_other_games_go_on():
         assert len(errors) >= 20 and "attack: you are in no game" in errors[-1]
         import urllib.request
         assert b"<title>" in urllib.request.urlopen(server.url + "/").read()   # still serving
+
+
+NODE_CLIENT = Path(__file__).parent / "data" / "js"
+
+
+def node_with_socketio_client() -> str | None:
+    """node, where it can load socket.io's JavaScript client (.ci/run installs it with npm)."""
+    node = shutil.which("node")
+    if node is None:
+        return None
+    found = subprocess.run([node, "-e", "require('socket.io-client')"], cwd=NODE_CLIENT, capture_output=True)
+    return node if found.returncode == 0 else None
+
+
+@pytest.mark.skipif(node_with_socketio_client() is None, reason="needs node and the npm package socket.io-client "
+                                                               "(npm install --prefix tests/data/js socket.io-client@4.8.4)")
+def test_a_client_the_project_did_not_write_plays_a_game_on_the_local_server():
+    """socket.io's own JavaScript client, running a minimal bot written from the bot API's
+    documented events (tests/data/js/random_bot.js), plays a whole game against FloBot."""
+    with bot.LocalServer(tick_seconds=0.01, max_ticks=300) as server:
+        js = subprocess.Popen([node_with_socketio_client(), "random_bot.js", server.url, "room", "js-user"],
+                              cwd=NODE_CLIENT, stdout=subprocess.PIPE, text=True)
+        time.sleep(0.5)   # the JS client joins first
+        results = play_clients([bot.BotConfig("flobot", server=server.url, user_id="flo", game_id="room",
+                                              max_game_seconds=60)])[1]
+        out = json.loads(js.communicate(timeout=60)[0].strip().splitlines()[-1])
+        (game,) = server.results
+    assert out["result"] in ("won", "lost") and out["updates"] > 10 and out["playerIndex"] in (0, 1)
+    assert results[0][0]["result"] == ("won" if out["result"] == "lost" else "lost")
+    assert game["winner"] == (out["playerIndex"] if out["result"] == "won" else 1 - out["playerIndex"])
