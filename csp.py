@@ -558,7 +558,11 @@ def tsne_data(run: Run) -> None:
               build, remote=True)
 
 
-AFTER_CHAIN = ("table3", "tsne")  # the sections that read the chain's sub-policies
+
+
+# what builds each of pipeline.GENERALS_SECTIONS
+SECTION_BUILDS = {"csp": counter_self_play, "heldout": held_out_agents, "table3": table3,
+                  "selfplay": self_play_baseline, "tsne": tsne_data}
 
 
 def run_generals(run: Run) -> None:
@@ -569,9 +573,6 @@ def run_generals(run: Run) -> None:
     only = cfg.only.split(",") if cfg.only else list(pipeline.GENERALS_SECTIONS)
     with run.group("warm start"):  # each section's up-to-date stages are said in one line
         results = {"bc": warm_start(run)}
-    builds = {"csp": ("sub-policies", counter_self_play), "heldout": ("held-out agents", held_out_agents),
-              "table3": ("Table 3's agent", table3), "selfplay": ("self-play baseline", self_play_baseline),
-              "tsne": ("t-SNE inputs", tsne_data)}
     sections = []
     for section in ({} if cfg.until == "bc" else pipeline.GENERALS_SECTIONS):
         if section in only:
@@ -580,15 +581,16 @@ def run_generals(run: Run) -> None:
             break
 
     def build(section: str):
-        label, build_section = builds[section]
-        with run.group(label):
-            return build_section(run)
+        with run.group(pipeline.GENERALS_SECTIONS[section].label):
+            return SECTION_BUILDS[section](run)
     # with --ray the chain, the held-out agents and the self-play seeds train side by side; then
     # what needs the whole chain
     built = {}
-    for wave in ([s for s in sections if s not in AFTER_CHAIN], [s for s in sections if s in AFTER_CHAIN]):
+    for after_chain in (False, True):
+        wave = [s for s in sections if pipeline.GENERALS_SECTIONS[s].after_chain == after_chain]
         built.update(zip(wave, run.side_by_side(*[lambda s=s: build(s) for s in wave])))
-    results.update({pipeline.GENERALS_SECTIONS[s]: built[s] for s in sections if pipeline.GENERALS_SECTIONS[s]})
+    results.update({pipeline.GENERALS_SECTIONS[s].results: built[s] for s in sections
+                    if pipeline.GENERALS_SECTIONS[s].results})
     run.write_results("csp", results, merge=bool(cfg.only))  # --only: the other sections' results stay
     print(run.report("results.json", "evaluations.json", "manifest.json"))
 

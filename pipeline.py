@@ -105,9 +105,22 @@ def stage_key(cfg, stage: str, **extra) -> dict:
 RESUME_EVERY = 25  # PPO iterations between two saves of a training stage's resume state
 
 
-# csp.py's sections after the warm start, in the order they run (--only names them), and the key
-# each fills in results.json's "csp" section (None: its stages' records are its results)
-GENERALS_SECTIONS = {"csp": "chain", "heldout": "heldout_land", "table3": "table3", "selfplay": None, "tsne": None}
+@dataclass(frozen=True)
+class Section:
+    """A section of csp.py's generals pipeline after the warm start (csp.py builds it)."""
+    label: str               # how its group of stages is named while it runs
+    results: str | None      # the key it fills in results.json's "csp" section (None: its stages' records are all)
+    after_chain: bool        # it reads the whole chain's sub-policies, so it runs after the others
+
+
+# the sections in the order they run: --only names them, --until stops after one (or after bc, the
+# warm start, or csp_1, the chain's first generation), plots.py names the one a run still lacks
+GENERALS_SECTIONS = {"csp": Section("sub-policies", "chain", False),
+                     "heldout": Section("held-out agents", "heldout_land", False),
+                     "table3": Section("Table 3's agent", "table3", True),
+                     "selfplay": Section("self-play baseline", None, False),
+                     "tsne": Section("t-SNE inputs", None, True)}
+UNTIL = ("bc", "csp_1", *GENERALS_SECTIONS, "all")
 
 
 @dataclass
@@ -283,7 +296,7 @@ class GeneralsConfig(StageFlags):
                              runtime=True)
     until: str = option("all", "csp.py: stop after this stage (bc: the warm start and its evaluation only; "
                                "csp_1: csp_0 and one generation against it, a PPO ablation)", "run",
-                        choices=["bc", "csp_1", "csp", "heldout", "table3", "all"], runtime=True)
+                        choices=list(UNTIL), runtime=True)
     only: str = option("", "csp.py: build the warm start (or reuse it), then only these sections, comma-separated "
                            f"({', '.join(GENERALS_SECTIONS)}; table3 and tsne need the whole chain): two commands "
                            "on one run directory may build different sections side by side", "run", runtime=True)

@@ -526,8 +526,8 @@ def run_generals(run: Run) -> None:
         print(text)
         print(f"{run.report('tables.md')} (a run without HASP: no figures)")
         return
-    missing = {section: key for section, key in pipeline.GENERALS_SECTIONS.items()
-               if key is not None and key not in results["csp"]}
+    missing = {name: section.results for name, section in pipeline.GENERALS_SECTIONS.items()
+               if section.results is not None and section.results not in results["csp"]}
     if missing:
         raise FileNotFoundError(f"{run.path('results.json')} has no {', '.join(missing.values())} results; run python "
                                 f"csp.py --game generals (or --only {','.join(missing)}) first")

@@ -1,4 +1,5 @@
 """The generals half of csp.py: rewards, evaluation games, demonstrations, and the --quick pipeline."""
+import dataclasses
 import json
 import os
 
@@ -439,3 +440,9 @@ def test_every_ppo_lever_reaches_the_pipeline_and_keys_stay_as_they_were_at_its_
     assert key["clip_coef"] == 0.1 and key["value_lr_scale"] == 3.0
     default = pipeline.stage_key(pipeline.GeneralsConfig(), "ppo")
     assert not {"clip_coef", "value_lr_scale", "lr_warmup", "adv_keep", "target_kl", "vf_coef"} & set(default)
+
+
+def test_one_table_of_sections_names_what_csp_builds_and_what_until_takes():
+    assert list(csp.SECTION_BUILDS) == list(pipeline.GENERALS_SECTIONS)
+    until = next(f for f in dataclasses.fields(GeneralsConfig) if f.name == "until").metadata["choices"]
+    assert until == ["bc", "csp_1", *pipeline.GENERALS_SECTIONS, "all"]
