@@ -230,7 +230,7 @@ def build_bc(run: Run) -> dict:
                            device=cfg.device, precision=cfg.precision, desc=desc, progress=cfg.progress)
     metrics = fit(cfg.bc_epochs, "behavioural cloning")
     for r in range(cfg.dagger_rounds):
-        labelled = shadow_labels(cfg, frozen(net, cfg), cfg.dagger_games, cfg.seed + 500 + r,
+        labelled = shadow_labels(cfg, frozen(net, cfg), cfg.dagger_games, cfg.seed + pipeline.DAGGER_SEEDS + r,
                                  first_game=(2 + r) * 10 ** 6)  # game ids unique across rounds
         data = {k: torch.cat([data[k], labelled[k]]) for k in data}
         metrics = fit(cfg.dagger_epochs, f"DAgger round {r + 1}/{cfg.dagger_rounds}")
@@ -255,9 +255,6 @@ def pool(members: list[nn.Module], weights: list[float], cfg: GeneralsConfig, se
     return lambda n, seats: nets.PoolAgent([make(n, seats) for make in makers], weights, n, seats, seed=seed)
 
 
-MILESTONE_MAPS = 3  # a margin's milestone games are on the maps of seed + 3: not the evaluation maps (seed + 1)
-
-
 def style_coef(cfg: GeneralsConfig, done: int, iterations: int) -> float:
     """--csp-styles' bonus after ``done`` of ``iterations``: --achievement-coef, annealed linearly to 0 over
     the first third of the iterations, then the paper's reward alone."""
@@ -271,7 +268,7 @@ def milestone_score(run: Run, net: nn.Module, name: str, against: str) -> float:
     cfg, path = run.cfg, run.path(f"logs/{Path(name).stem}_milestone.pt")
     nets.save_checkpoint(path, copy.deepcopy(net).cpu(), dict(milestone_of=name))
     try:
-        result = evaluate.match(str(path), str(run.path(against)), cfg.milestone_games, cfg.seed + MILESTONE_MAPS,
+        result = evaluate.match(str(path), str(run.path(against)), cfg.milestone_games, cfg.seed + pipeline.MILESTONE_MAPS,
                                 cfg.max_ticks, cfg.step_penalty, cfg.device, precision=cfg.precision)
     finally:
         path.unlink(missing_ok=True)
@@ -352,18 +349,18 @@ def warm_start(run: Run) -> dict:
             copy_file(str(source / "bc.pt"), run.path("bc.pt")), **borrowed_bc_facts(source)))
     else:
         record = run.stage("bc", bc_key(cfg), [], lambda: build_bc(run), remote=True)
-    against = {name: evaluate.cached(run, f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.seed + 1)
+    against = {name: evaluate.cached(run, f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.eval_maps)
                for name, label in (("flobot", "FloBot"), ("random", "random mover"))}
     # how well it imitates on FloBot-vs-FloBot games of maps it never trained on (seed + 1000)
     games = max(2, cfg.eval_games // 5)
-    imitation = run.stage("bc imitation", dict(games=games, seed=cfg.seed + 1000, max_ticks=cfg.max_ticks),
+    imitation = run.stage("bc imitation", dict(games=games, seed=cfg.imitation_maps, max_ticks=cfg.max_ticks),
                           ["bc.pt"], lambda: dict(
-        files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.seed + 1000, cfg.max_ticks,
+        files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.imitation_maps, cfg.max_ticks,
                                                     cfg.device, precision=cfg.precision)), at_least="games",
                            remote=True)
-    against_random = run.stage("bc imitation vs random", dict(games=games, seed=cfg.seed + 1000,
+    against_random = run.stage("bc imitation vs random", dict(games=games, seed=cfg.imitation_maps,
                                                               max_ticks=cfg.max_ticks), ["bc.pt"], lambda: dict(
-        files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.seed + 1000, cfg.max_ticks,
+        files=[], games=games, **evaluate.imitation(str(run.path("bc.pt")), games, cfg.imitation_maps, cfg.max_ticks,
                                                     cfg.device, precision=cfg.precision, against="random")),
         at_least="games", remote=True)
     run.say(f"  bc: held-out action accuracy {record['metrics']['val_accuracy']:.1%} on "
@@ -424,9 +421,9 @@ def counter_self_play(run: Run) -> list[dict]:
         name = Path(against).stem
         chain.append(dict(
             generation=i, vs_predecessor=evaluate.cached(run, f"csp_{i} vs {name}", f"csp_{i}.pt", against,
-                                                      cfg.eval_games, cfg.seed + 1),
-            start_vs_predecessor=evaluate.cached(run, f"bc vs {name}", "bc.pt", against, cfg.eval_games, cfg.seed + 1),
-            vs_flobot=evaluate.cached(run, f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.seed + 1),
+                                                      cfg.eval_games, cfg.eval_maps),
+            start_vs_predecessor=evaluate.cached(run, f"bc vs {name}", "bc.pt", against, cfg.eval_games, cfg.eval_maps),
+            vs_flobot=evaluate.cached(run, f"csp_{i} vs FloBot", f"csp_{i}.pt", "flobot", cfg.eval_games, cfg.eval_maps),
             **({k: run.manifest["stages"][f"csp_{i}"].get(k) for k in ("samples", "milestones")}
                if cfg.csp_margin else {}), **({"style": style} if style else {})))
     run.set_members(bc="bc.pt", sub_policies=[f"csp_{i}.pt" for i in range(last + 1)])
@@ -469,14 +466,14 @@ def held_out_agents(run: Run) -> dict:
                       lambda: copy_file(str(source), run.path(file)))
             return
         run.stage(f"heldout_{name}", pipeline.stage_key(cfg, "ppo"), ["bc.pt"], lambda: train_generals_policy(
-            run, file, "bc.pt", cfg.seed + 100 + rewards.REGIONS.index(region),
+            run, file, "bc.pt", cfg.seed + pipeline.HELDOUT_SEEDS + rewards.REGIONS.index(region),
             f"{name}: self-play + achievement", style=region), remote=True)
 
     def land_shares(name: str) -> dict:
         file = "bc.pt" if name == "bc" else f"heldout_{name}.pt"
         return run.stage(f"land {name}", dict(games=cfg.eval_games, max_ticks=cfg.max_ticks), [file],
                          lambda: dict(files=[], shares=evaluate.land_shares(
-                             str(run.path(file)), cfg.eval_games, cfg.seed + 1, cfg.max_ticks, cfg.device,
+                             str(run.path(file)), cfg.eval_games, cfg.eval_maps, cfg.max_ticks, cfg.device,
                              precision=cfg.precision)), remote=True)["shares"]
     run.side_by_side(*[lambda name=name, region=region: held_out_agent(name, region)
                        for name, region in HELD_OUT.items()])
@@ -493,13 +490,14 @@ def table3(run: Run) -> dict:
     the best sub-policy against each (its best response in the pool)."""
     cfg, against = run.cfg, ["csp_1.pt", "csp_2.pt", "csp_3.pt"]
     run.stage("vs_csp123", pipeline.stage_key(cfg, "ppo"), ["bc.pt", *against], lambda: train_generals_policy(
-        run, "vs_csp123.pt", "bc.pt", cfg.seed + 300, "trained vs sub-policies 1-3",
-        opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + 300)), remote=True)
+        run, "vs_csp123.pt", "bc.pt", cfg.seed + pipeline.TABLE3_SEED, "trained vs sub-policies 1-3",
+        opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + pipeline.TABLE3_SEED)), remote=True)
     table = {}
     for j in (1, 2, 3):
-        trained = evaluate.cached(run, f"vs_csp123 vs csp_{j}", "vs_csp123.pt", f"csp_{j}.pt", cfg.eval_games, cfg.seed + 1)
+        trained = evaluate.cached(run, f"vs_csp123 vs csp_{j}", "vs_csp123.pt", f"csp_{j}.pt", cfg.eval_games,
+                                  cfg.eval_maps)
         best = {i: evaluate.cached(run, f"csp_{i} vs csp_{j}", f"csp_{i}.pt", f"csp_{j}.pt", cfg.eval_games,
-                                cfg.seed + 1)["mean_reward"] for i in range(cfg.n_subpolicies + 1) if i != j}
+                                cfg.eval_maps)["mean_reward"] for i in range(cfg.n_subpolicies + 1) if i != j}
         best_i = max(best, key=best.get)
         table[str(j)] = dict(trained_vs_all=trained["mean_reward"], best_subpolicy=best[best_i],
                              best_subpolicy_index=best_i)
@@ -510,7 +508,7 @@ def self_play_round(run: Run, k: int, r: int, rounds: int) -> None:
     """Round r of self-play seed k: PPO from the previous round against a pool of the previous
     round (1 - selfplay_bc_weight of the games) and the FloBot imitator (the rest). Each round is
     its own checkpoint: a killed run loses one round, and the rounds give the budget curve."""
-    cfg, seed = run.cfg, run.cfg.seed + 200 + k
+    cfg, seed = run.cfg, run.cfg.seed + pipeline.SELFPLAY_SEEDS + k
     latest = "bc.pt" if r == 0 else f"selfplay_{k}_round{r - 1}.pt"
     run.stage(f"selfplay_{k}_round{r}", pipeline.stage_key(cfg, "selfplay", round=r), ["bc.pt", latest],
               lambda: train_generals_policy(

@@ -47,6 +47,7 @@ import nets
 import ppo
 import rewards
 import rps_env
+import pipeline
 from pipeline import GeneralsConfig, Run, read_json, stop_on_sigterm, writable_folder, write_json
 from replays import ReplayRecorder  # by name: in match, ``replays`` is the folder the games go to
 
@@ -738,7 +739,7 @@ def budget_curve(run: Run, games: int) -> list[dict]:
     points, samples = [], 0
     for name in run.members("curve", "python csp.py --game generals"):
         samples += run.manifest["stages"][Path(name).stem].get("samples", 0) if name != "bc.pt" else 0
-        result = cached(run, f"curve {Path(name).stem} vs FloBot", name, "flobot", games, run.cfg.seed + 2)
+        result = cached(run, f"curve {Path(name).stem} vs FloBot", name, "flobot", games, run.cfg.seed + pipeline.CURVE_MAPS)
         points.append(dict(policy=Path(name).stem, samples=samples, **result))
     return points
 

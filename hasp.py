@@ -315,7 +315,7 @@ def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tupl
     <stage>.pt: a MixturePolicy that draws one of them per game.
     -> (<stage>.pt, the payoff matrix, the mixture's weights in the order of ``members``)."""
     cfg = run.cfg
-    payoff = 2 * score_matrix(run, members, cfg.nash_games, cfg.seed + 1) - 1
+    payoff = 2 * score_matrix(run, members, cfg.nash_games, cfg.eval_maps) - 1
     mixture, value = evaluate.solve_nash(payoff)
     name = f"{stage}.pt"
 
@@ -324,7 +324,7 @@ def nash_mixture(run: Run, members: list[str], stage: str = "hasp_nash") -> tupl
             interval=0, payoff=payoff.tolist(), game_value=value, games_per_pair=cfg.nash_games,
             sub_policies=list(members), sub_policy_sha256=[nets.file_digest(run.path(f)) for f in members]))
         return dict(files=[name], mixture=mixture.tolist(), game_value=value)
-    record = run.stage(stage, dict(games_per_pair=cfg.nash_games, seed=cfg.seed + 1), members, build)
+    record = run.stage(stage, dict(games_per_pair=cfg.nash_games, seed=cfg.eval_maps), members, build)
     print(f"  Nash mixture over {', '.join(f.removesuffix('.pt') for f in members)}: "
           + " ".join(f"{w:.2f}" for w in record["mixture"]) + f" (game value {record['game_value']:+.3f})")
     return name, payoff, record["mixture"]
@@ -364,7 +364,7 @@ def evaluate_table4(run: Run, hasp: list[str], subs: list[str], paper: list[str]
     opponents = {**run.members("heldout", "python csp.py --game generals"), "FloBot": "flobot"}
 
     def against_all(agents: dict) -> dict:
-        return {agent: {o: evaluate.cached(run, f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.seed + 1)
+        return {agent: {o: evaluate.cached(run, f"{agent} vs {o}", spec, opponent, cfg.hasp_eval_games, cfg.eval_maps)
                         for o, opponent in opponents.items()} for agent, spec in agents.items()}
     agents = {**{f"HASP seed {k}": name for k, name in enumerate(hasp)},
               **{f"{pipeline.PAPER_HASP} seed {k}": name for k, name in enumerate(paper)}, "Random-Ens": "random-ens"}
@@ -449,9 +449,9 @@ def member_style(run: Run, member: str, games: int) -> dict:
     cfg = run.cfg
 
     def measure() -> dict:
-        return evaluate.style_stats(str(run.path(member)), games, cfg.seed + 1, cfg.max_ticks, cfg.device,
+        return evaluate.style_stats(str(run.path(member)), games, cfg.eval_maps, cfg.max_ticks, cfg.device,
                                     precision=cfg.precision)
-    key = dict(games=games, seed=cfg.seed + 1, max_ticks=cfg.max_ticks)
+    key = dict(games=games, seed=cfg.eval_maps, max_ticks=cfg.max_ticks)
     return run.stage(f"style {Path(member).stem}", key, [member], lambda: dict(files=[], style=measure()),
                      at_least="games")["style"]
 
@@ -490,13 +490,13 @@ def pool_main(argv: list[str]) -> int:
             raise ValueError(f"a pool needs at least two different members, got {', '.join(members) or 'none'}")
         name = args.name or ("sub_policies" if not args.checkpoints else ",".join(Path(m).stem for m in members))
         games = args.games or run.cfg.nash_games
-        score = score_matrix(run, members, games, run.cfg.seed + 1)
-        pool = dict(members=[Path(m).stem for m in members], files=members, games=games, seed=run.cfg.seed + 1,
+        score = score_matrix(run, members, games, run.cfg.eval_maps)
+        pool = dict(members=[Path(m).stem for m in members], files=members, games=games, seed=run.cfg.eval_maps,
                     score=score.tolist())
         if args.style_games:
             clone = ["bc.pt"] if run.path("bc.pt").is_file() else []
             pool["style"] = {Path(m).stem: member_style(run, m, args.style_games) for m in [*clone, *members]}
-        print(f"pool {name} ({games} games a pair, the maps of seed {run.cfg.seed + 1}):")
+        print(f"pool {name} ({games} games a pair, the maps of seed {run.cfg.eval_maps}):")
         print(pool_report(evaluate.pool_diversity(score, pool["members"])))
         run.write_results("pool", {name: pool}, merge=True)
         print(run.report("results.json", "evaluations.json", "manifest.json"))
@@ -677,8 +677,10 @@ def main(argv: list[str] | None = None) -> int:
                                "HASP high-level policy and the evaluation against the test players "
                                "(python hasp.py bench --help: the HASP benchmark).",
                                help_groups=("run", "game", "hasp", "evaluation", "figures"), existing=True,
-                               subcommands={"pool --help": "the diversity of a pool of checkpoints, before HASP is trained over it",
-                                            "bench --help": "the HASP benchmark: the high-level policy over a run's frozen sub-policies",
+                               subcommands={"pool --help": "the diversity of a pool of checkpoints, before HASP is "
+                                                           "trained over it",
+                                            "bench --help": "the HASP benchmark: the high-level policy over a run's "
+                                                            "frozen sub-policies",
                                             "sweep --help": "the HASP benchmark's arms x seeds, with --ray side by side"})
 
 

@@ -104,6 +104,17 @@ def stage_key(cfg, stage: str, **extra) -> dict:
 
 RESUME_EVERY = 25  # PPO iterations between two saves of a training stage's resume state
 
+# The seed streams of a generals run, as offsets from its --seed, named once so that no two uses
+# meet the same maps by accident
+EVAL_MAPS = 1          # every evaluation's maps (the tables', the pools'): never trained on
+CURVE_MAPS = 2         # the FloBot budget curve's games
+MILESTONE_MAPS = 3     # --csp-margin's milestone games: not the evaluation maps
+HELDOUT_SEEDS = 100    # + the region's index in rewards.REGIONS: a held-out agent's training
+SELFPLAY_SEEDS = 200   # + k: self-play seed k (each round r + 1000 r)
+TABLE3_SEED = 300      # Table 3's agent trained against csp_1-3
+DAGGER_SEEDS = 500     # + r: the games of DAgger round r
+IMITATION_MAPS = 1000  # the clone's imitation score: FloBot-vs-FloBot games no demonstration used
+
 
 @dataclass(frozen=True)
 class Section:
@@ -325,6 +336,16 @@ class GeneralsConfig(StageFlags):
                  n_steps=16, iterations=2, n_subpolicies=3, selfplay_seeds=1, eval_games=8, threads=1,
                  hasp_interval=4, paper_hasp_seeds=1, paper_hasp_iterations=2,
                  hasp_seeds=1, hasp_iterations=2, hasp_eval_games=8, nash_games=8, probe_states=16, tsne_points=4, gif_ticks=40)
+
+    @property
+    def eval_maps(self) -> int:
+        """The seed of every evaluation's maps (EVAL_MAPS from --seed)."""
+        return self.seed + EVAL_MAPS
+
+    @property
+    def imitation_maps(self) -> int:
+        """The seed of the imitation score's games (IMITATION_MAPS from --seed)."""
+        return self.seed + IMITATION_MAPS
 
     def budget(self, name: str) -> int:
         """A training budget after --scale: iterations, demo_games or demo_random_games."""
