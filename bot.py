@@ -724,11 +724,13 @@ class LocalServer:
             actions = np.array([[self._next_action(env, p, player) if player.alive else env.pass_action
                                  for p, player in enumerate(players)]], dtype=np.int64)
             _, reward, terminated, truncated, info = env.step(actions)
+            # the tick's board first, to the fallen too (the general they lost, taken), then who fell:
+            # the last tick's update reaches everyone, clients count every tick
+            await self._send_updates(game_id, env, players)
             for what, killer, victim in info["events"][0]:   # in the order they happened, each with its captor
                 if what == generals_env.CAPTURE:
                     await self.sio.emit("game_lost", dict(killer=int(killer)), to=players[victim].sid)
                     players[victim].alive = False
-            await self._send_updates(game_id, env, players)   # the last tick's too: clients count every tick
             if terminated[0] or truncated[0]:
                 winner = int(info["winner"][0])
                 break

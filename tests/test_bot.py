@@ -166,6 +166,7 @@ def test_two_clients_play_a_full_game_and_see_the_engines_views():
         assert outcomes == ["lost", "won"] and by_seat[game["winner"]]["result"] == "won"
         assert by_seat[1 - game["winner"]]["killer"] == game["winner"]
         assert by_seat[game["winner"]]["turns"] == game["turns"]   # client and server count the same ticks
+        assert by_seat[1 - game["winner"]]["turns"] == game["turns"]   # the loser saw the tick it lost on too
     assert sorted(client.player for client in clients) == [0, 1]
     for client in clients:
         sent = server.views[("room", client.player)]
@@ -464,3 +465,16 @@ def test_a_client_the_project_did_not_write_plays_a_game_on_the_local_server():
     assert out["result"] in ("won", "lost") and out["updates"] > 10 and out["playerIndex"] in (0, 1)
     assert results[0][0]["result"] == ("won" if out["result"] == "lost" else "lost")
     assert game["winner"] == (out["playerIndex"] if out["result"] == "won" else 1 - out["playerIndex"])
+
+
+def test_the_player_who_falls_gets_the_board_of_the_tick_it_fell_on_before_game_lost():
+    """The page drew the last board one tick stale (the general still standing after "You lost"):
+    the fallen player's final game_update now comes before its game_lost."""
+    with bot.LocalServer(tick_seconds=0.01, max_ticks=1000) as server:
+        cfgs = [bot.BotConfig(agent, server=server.url, user_id=f"user{i}", game_id="room", max_game_seconds=60)
+                for i, agent in enumerate(("flobot", "idle"))]
+        clients, results = play_clients(cfgs)
+        (game,) = server.results
+    by_seat = {client.player: r[0] for client, r in zip(clients, results)}
+    assert game["winner"] >= 0 and by_seat[game["winner"]]["result"] == "won"   # FloBot takes an idle general
+    assert by_seat[1 - game["winner"]]["turns"] == game["turns"] == by_seat[game["winner"]]["turns"]
