@@ -344,6 +344,8 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
                 bar.update(n)
     except KeyboardInterrupt:
         raise MatchInterrupted(tally.result(), games) from None
+    else:
+        bar.refresh()   # the last shard's games drawn too, even within tqdm's redraw interval
     finally:
         bar.close()
     return tally.result()

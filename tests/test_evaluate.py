@@ -480,3 +480,9 @@ def test_an_evaluation_command_runs_on_one_thread_unless_told(monkeypatch):
     finally:
         torch.set_num_threads(threads)
         numba.set_num_threads(kernel_threads)
+
+
+def test_the_progress_bar_ends_at_every_game(capsys):
+    """A match's bar is drawn at its last game before it goes (a log of stderr kept 100/110)."""
+    evaluate.match("idle", "idle", 5, seed=0, max_ticks=3, batch=2, progress=True, desc="five")
+    assert "5/5" in capsys.readouterr().err
