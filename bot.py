@@ -659,10 +659,13 @@ class LocalServer:
     async def _disconnect(self, sid, *args):
         await self._quit(sid)
         self.queue_1v1 = [(s, n) for s, n in self.queue_1v1 if s != sid]
-        room = self.rooms.get(self.sid_room.get(sid, ""))
+        game_id = self.sid_room.get(sid, "")
+        room = self.rooms.get(game_id)
         if room is not None and not room["running"]:
             room["players"].pop(sid, None)
             room["force"].discard(sid)
+            if not room["players"]:   # nobody is left waiting in it
+                self.rooms.pop(game_id)
 
     def _player(self, sid) -> _Player | None:
         room = self.rooms.get(self.sid_room.get(sid, ""))

@@ -183,13 +183,17 @@ def test_the_watch_tab_never_shows_the_live_game(browser):
         browser.find_element(By.ID, "start").click()
         WebDriverWait(browser, 20).until(lambda d: "no_such_agent" in text(d, "status"))
         assert not browser.find_elements(By.CSS_SELECTOR, "#board .tile")
+        time.sleep(0.5)   # the refused game leaves no room behind with the person waiting in it
+        assert not server.rooms
         agent.clear()
         agent.send_keys("random")
         browser.find_element(By.ID, "start").click()
         WebDriverWait(browser, 30).until(lambda d: int(text(d, "tick")) > 5 if text(d, "tick") != "-" else False)
+        assert text(browser, "status") == "playing as the red player against random (agent)"
         browser.find_element(By.ID, "tab-watch").click()   # no replay open: an empty board, whatever ticks pass
         time.sleep(0.5)
         assert not browser.find_elements(By.CSS_SELECTOR, "#board .tile") and text(browser, "tick") == "-"
+        assert text(browser, "status") == ""   # the play tab's status line stays in the play tab
         browser.find_element(By.ID, "tab-play").click()    # and the game is still there, ticks on
         WebDriverWait(browser, 10).until(lambda d: browser.find_elements(By.CSS_SELECTOR, "#board .tile"))
         assert int(text(browser, "tick")) > 5
