@@ -347,6 +347,12 @@ def test_a_24x24_replay_fits_a_1280x800_window_and_follows_its_size(browser):
         seek(browser, 300)
         big = tile_px(browser)
         assert fits() and big >= 18, big   # fitted, not merely shrunk to nothing
+        numbers = browser.execute_script("""
+            return [...document.querySelectorAll('#board .tile.city, #board .tile.general')].filter((t) => t.querySelector('span').textContent)
+              .map((t) => { const n = t.querySelector('span').getBoundingClientRect(), i = t.querySelector('svg.icon').getBoundingClientRect();
+                            return [parseFloat(getComputedStyle(t).fontSize), (n.top + n.bottom) / 2 - (i.top + i.bottom) / 2, t.getBoundingClientRect().height]; });""")
+        assert numbers and all(font >= 9 for font, _, _ in numbers)   # readable on a 24-wide map
+        assert all(below > 0.15 * tile for _, below, tile in numbers)   # a number sits below its city's or general's icon
         if SHOTS:
             browser.save_screenshot(str(Path(SHOTS) / "page.png"))
         browser.set_window_size(1000, 640)
@@ -403,9 +409,10 @@ def test_the_turn_counter_shows_turns_of_two_ticks_as_generals_io_and_bot_py_do(
         assert browser.find_element(By.ID, "turn-counter").is_displayed()
 
 
-def test_queued_moves_are_arrows_from_tile_centre_to_tile_centre(browser):
-    """Six moves queued from the general towards FloBot's: six arrows, each drawn from the centre
-    of its start tile to the centre of its end tile, inside the board (not clipped), one tile long."""
+def test_queued_moves_are_short_arrows_across_the_edge_clear_of_the_numbers(browser):
+    """Six moves queued from the general towards FloBot's: six arrows, each across the edge between
+    its start and end tiles, from 30% to 70% of the way between their centres (the numbers at the
+    centres stay uncovered), inside the board (not clipped), 0.4 of a tile long."""
     env = first_map(3)
     mine, theirs = (int(g) for g in env.generals[0])
     path = path_to(env, mine, theirs)[:7]
@@ -431,8 +438,10 @@ def test_queued_moves_are_arrows_from_tile_centre_to_tile_centre(browser):
         assert text(browser, "tick") == "0", "a tick passed: the server carried the moves out before the check"
         assert [(a["start"], a["end"]) for a in arrows] == list(zip(path, path[1:]))
         for a in arrows:
-            assert np.allclose(a["from"], a["startCentre"], atol=1) and np.allclose(a["to"], a["endCentre"], atol=1), a
-            assert abs(np.hypot(*np.subtract(a["to"], a["from"])) - a["pitch"]) < 1.5 and a["inside"] and a["shown"], a
+            step = np.subtract(a["endCentre"], a["startCentre"])
+            assert np.allclose(a["from"], a["startCentre"] + 0.3 * step, atol=1), a
+            assert np.allclose(a["to"], a["startCentre"] + 0.7 * step, atol=1), a
+            assert abs(np.hypot(*np.subtract(a["to"], a["from"])) - 0.4 * a["pitch"]) < 1.5 and a["inside"] and a["shown"], a
         if SHOTS:
             browser.save_screenshot(str(Path(SHOTS) / "play.png"))
         body.send_keys("q")   # cleared: no arrows left
