@@ -524,7 +524,7 @@ class LocalServer:
         self.port = self._runner.addresses[0][1]
 
     async def _shutdown(self) -> None:
-        for room in self.rooms.values():
+        for room in list(self.rooms.values()):   # a disconnect may drop an emptied room meanwhile
             for sid in list(room["players"]):
                 await self.sio.disconnect(sid)
         await self._runner.cleanup()

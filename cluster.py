@@ -45,10 +45,10 @@ def connect(address: str) -> None:
     """Start Ray on this machine (``address`` ``local``) or join the cluster at ``address``, once
     per process. Raises RayError naming the problem when Ray is missing or unreachable."""
     ray = import_ray()
+    if address != LOCAL:   # an address given must answer, whatever this process joined before
+        check_reachable(address)
     if ray.is_initialized():
         return
-    if address != LOCAL:
-        check_reachable(address)
     try:
         if address == LOCAL:
             ray.init(include_dashboard=False, log_to_driver=False, logging_level="warning")
