@@ -42,7 +42,9 @@ import evaluate
 import generals_env
 import nets
 import pipeline
+import render
 import replays
+from maps import make_map_spec
 
 DEFAULT_SERVER = "https://botws.generals.io"
 
@@ -779,8 +781,8 @@ def parse_move(text: str, height: int, width: int) -> int:
 
 
 def board_text(env: generals_env.GeneralsEnv, player: int) -> str:
-    """The player's fogged view with column letters and row numbers (generals_env.render_text's cells)."""
-    lines = generals_env.render_text(env._board(0), player_view=player).split("\n")
+    """The player's fogged view with column letters and row numbers (render.render_text's cells)."""
+    lines = env.render(0, player).split("\n")
     header = "    " + "".join(f"  {chr(ord('a') + c)}   " for c in range(env.width))
     scores = "   ".join(f"{'you' if s['i'] == player else 'agent'} ({'AB'[s['i']]}): army {s['total']}, "
                        f"land {s['tiles']}" for s in env.scores(0))
@@ -800,7 +802,7 @@ def play_terminal(agent: str, seat: int = 0, seed: int = 0, max_ticks: int = 200
     opponent = make(1, 1 - seat)
     obs, info = env.reset()
     write(f"you are {'AB'[seat]} (seat {seat}), {agent} is {'BA'[seat]}; {PLAY_HELP}")
-    write(f"the board: {generals_env.TEXT_LEGEND}")
+    write(f"the board: {render.TEXT_LEGEND}")
     typed = carried_out = 0
     while info["active"][0]:
         write(board_text(env, seat))
@@ -895,7 +897,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.max_ticks < 1:
                 raise ValueError(f"--max-ticks must be at least 1, got {args.max_ticks}")
             try:  # an unknown preset fails here, not when the first game starts
-                generals_env.make_map_spec(args.preset, None, None, np.random.default_rng(0))
+                make_map_spec(args.preset, None, None, np.random.default_rng(0))
             except ValueError as e:
                 raise ValueError(f"--preset {args.preset}: {e}") from None
             pipeline.stop_on_sigterm()

@@ -45,9 +45,11 @@ import flobot
 import generals_env
 import nets
 import ppo
+import render
 import rewards
 import rps_env
 import pipeline
+from maps import make_map_spec
 from pipeline import GeneralsConfig, Run, read_json, stop_on_sigterm, writable_folder, write_json
 from replays import ReplayRecorder  # by name: in match, ``replays`` is the folder the games go to
 
@@ -304,7 +306,7 @@ def match(a: str, b: str, games: int, seed: int, max_ticks: int = 400, step_pena
     over the games that had ended (their replays saved)."""
     if games < 1:
         raise ValueError(f"--games must be at least 1, got {games}")
-    generals_env.make_map_spec(preset, None, None, np.random.default_rng(0))  # an unknown preset fails here
+    make_map_spec(preset, None, None, np.random.default_rng(0))  # an unknown preset fails here
     if seed < 0:
         raise ValueError(f"--seed must be at least 0, got {seed}")
     if gif is not None and Path(gif).is_dir():
@@ -470,7 +472,7 @@ def save_replays(recorder: ReplayRecorder, folder, seed: int, first: int, names:
         nets.atomic_write(Path(folder) / f"{replay_id}.gioreplay", lambda f: f.write(text))
 
 
-COLOUR_NAMES = ("red", "blue")  # generals_env.render_rgb's colours of seats 0 and 1
+COLOUR_NAMES = ("red", "blue")  # render.render_rgb's colours of seats 0 and 1
 
 
 class GifRecorder:
@@ -491,7 +493,7 @@ class GifRecorder:
     def frame(self, note: str = "playing") -> np.ndarray:
         env = self.env  # without autoreset an ended game keeps its last board
         board = dict(kind=env.kind[0], owner=env.owner[0], army=env.army[0], tick=int(env.tick[0]))
-        return generals_env.render_rgb(board, caption=f"{self.caption()}\n{note}")  # same height every frame
+        return render.render_rgb(board, caption=f"{self.caption()}\n{note}")  # same height every frame
 
     def __call__(self, env, obs, info, actions, active) -> None:
         if active[0] and env.tick[0] % self.every == 0:
@@ -500,7 +502,7 @@ class GifRecorder:
     def save(self, path, out: dict) -> None:
         winner = int(out["winner"][0])
         note = "a draw at the tick cap" if winner < 0 else f"{self.names[winner]} ({COLOUR_NAMES[winner]}) won"
-        generals_env.save_gif(self.frames + [self.frame(note)] * 12, str(path), fps=12)
+        render.save_gif(self.frames + [self.frame(note)] * 12, str(path), fps=12)
 
 
 IMITATION_OPPONENTS = ("flobot", "random")

@@ -12,7 +12,8 @@ the general tile keeps the attacker's surplus and becomes the captor's city), an
 look like an obstacle; fogged generals look like plain fog; army and land totals are public).
 
 One implementation serves every batch size: the per-tick work runs in numba kernels over the
-batch, map generation is vectorised numpy over many maps at once.
+batch; the maps come from maps.py (vectorised numpy over many maps at once), the pictures of a
+board from render.py.
 
     env = GeneralsEnv(n_envs=1024, seed=0)
     obs, info = env.reset()
@@ -29,28 +30,26 @@ The standard APIs over it live beside it: ``gym_env.GeneralsGymEnv`` (Gymnasium,
 ``gym_env:Generals-v0``) and ``pettingzoo_env.GeneralsParallelEnv`` (PettingZoo's Parallel API).
 
 `python generals_env.py demo` prints a game between two random movers; `python bench/engine_speed.py`
-measures ticks per second; `python replays.py FILE` plays a replay file. Imports no other module of
-the project: everything else builds on it.
+measures ticks per second; `python replays.py FILE` plays a replay file. Imports maps.py and
+render.py alone of the project: everything else builds on it.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 
 import numba
 import numpy as np
 from numba.core import event as numba_event
-from scipy import ndimage
 from tqdm import tqdm
 
-PLAIN, MOUNTAIN, CITY, GENERAL = 0, 1, 2, 3
-NEUTRAL = -1
+import render
+from maps import CITY, GENERAL, MAX_PLAYERS, MOUNTAIN, NEUTRAL, PLAIN, generate_maps, make_map_spec
+
 UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
 DIRECTION_ROW = np.array([-1, 0, 1, 0], dtype=np.int64)
 DIRECTION_COL = np.array([0, 1, 0, -1], dtype=np.int64)
-MAX_PLAYERS = 16  # real custom games have up to 16
 RECRUIT_RATE = 2   # generals and owned cities +1 on ticks t with t % 2 == 0
 FARM_RATE = 50     # every owned tile +1 on ticks t with t % 50 == 0
 
@@ -201,144 +200,6 @@ def decode_action(action: int, height: int, width: int):
         return None
     cell, direction, half = action // 8, (action // 2) % 4, bool(action % 2)
     return cell // width, cell % width, direction, half
-
-
-# ----------------------------------------------------------------------------------------------
-# Maps
-# ----------------------------------------------------------------------------------------------
-
-# Real 1v1 board sides and their counts over 807 real games (rules spec section 11).
-_REAL_1V1_WIDTHS = {18: 248, 19: 184, 20: 126, 21: 114, 22: 91, 23: 43}
-_REAL_1V1_HEIGHTS = {18: 252, 19: 186, 20: 130, 21: 122, 22: 71, 23: 46}
-
-
-@dataclasses.dataclass(frozen=True)
-class MapSpec:
-    """Distribution of random maps. Ranges are inclusive; one draw per map."""
-    height: int = 12
-    width: int = 12
-    mountain_fraction: tuple = (0.18, 0.22)
-    n_cities: tuple = (4, 6)
-    city_army: tuple = (40, 50)
-    min_general_distance: int = 9      # Manhattan
-    ten_city_probability: float = -1.0  # 1v1 preset only: P(10 cities) else 11; <0 = uniform range
-
-
-def _draw_side(counts: dict, rng: np.random.Generator) -> int:
-    sides = np.array(list(counts))
-    weights = np.array(list(counts.values()), dtype=float)
-    return int(rng.choice(sides, p=weights / weights.sum()))
-
-
-def make_map_spec(preset, height, width, rng) -> MapSpec:
-    """The map distribution for a preset.
-
-    preset None: the paper's 12x12 1v1 setting (about 20% mountains, 4-6 cities of 40-50, generals
-    at least 9 apart), scaled to other board sizes. preset "1v1": real generals.io 1v1 statistics;
-    the board size is drawn once from the real size distribution unless height/width are given
-    (one size per environment, since a batch shares its observation shape).
-    """
-    if preset is None:
-        height, width = height or 12, width or 12
-        area = height * width
-        cities = 5 * area / 144
-        return MapSpec(height, width, (0.18, 0.22),
-                       (max(0, round(cities) - 1), max(0, round(cities) + 1)), (40, 50),
-                       max(1, round(0.375 * (height + width))))
-    if preset == "1v1":
-        height = height or _draw_side(_REAL_1V1_HEIGHTS, rng)
-        width = width or _draw_side(_REAL_1V1_WIDTHS, rng)
-        return MapSpec(height, width, (0.17, 0.26), (10, 11), (40, 50), 15, 0.45)
-    raise ValueError(f"unknown map preset {preset!r}; choose None (paper 12x12) or '1v1'")
-
-
-_CROSS_IN_PLANE = np.zeros((3, 3, 3), dtype=bool)
-_CROSS_IN_PLANE[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]   # 4-connectivity, never across maps
-
-
-def generate_maps(spec: MapSpec, count: int, n_players: int, rng: np.random.Generator):
-    """Draw `count` random maps at once.
-
-    Returns (kind, owner, army), each (count, H*W) (int8, int8, int32). Maps whose generals are
-    not joined by a path free of mountains and cities are rejected and redrawn. On boards too
-    small for the spec, a plain board with generals in the corners is used after many failures.
-    """
-    H, W, N = spec.height, spec.width, spec.height * spec.width
-    if n_players > N:
-        raise ValueError(f"{n_players} players do not fit on a {H}x{W} board")
-    rows, cols = np.divmod(np.arange(N), W)
-    kinds, owners, armies = [], [], []
-    have, attempts = 0, 0
-    while have < count:
-        attempts += 1
-        if attempts > 50:
-            kind, owner, army = _fallback_map(H, W, n_players, count - have)
-            kinds.append(kind)
-            owners.append(owner)
-            armies.append(army)
-            break
-        batch = max(2 * (count - have), 16)
-        fraction = rng.uniform(*spec.mountain_fraction, size=batch)
-        n_mountains = np.round(fraction * N).astype(np.int64)
-        rank = np.argsort(rng.random((batch, N)), axis=1).argsort(axis=1)
-        mountain = rank < n_mountains[:, None]
-
-        free = ~mountain
-        ok = np.ones(batch, dtype=bool)
-        generals = np.zeros((batch, n_players), dtype=np.int64)
-        min_dist = np.full((batch, N), N * 4, dtype=np.int64)
-        for p in range(n_players):
-            candidates = free & (min_dist >= (spec.min_general_distance if p else 0))
-            ok &= candidates.any(axis=1)
-            keys = np.where(candidates, rng.random((batch, N)), -1.0)
-            g = keys.argmax(axis=1)
-            generals[:, p] = g
-            free[np.arange(batch), g] = False
-            dist = np.abs(rows[None] - rows[g][:, None]) + np.abs(cols[None] - cols[g][:, None])
-            min_dist = np.minimum(min_dist, dist)
-
-        if spec.ten_city_probability >= 0:
-            n_cities = np.where(rng.random(batch) < spec.ten_city_probability, 10, 11)
-        else:
-            n_cities = rng.integers(spec.n_cities[0], spec.n_cities[1] + 1, size=batch)
-        city_keys = np.where(free, rng.random((batch, N)), -1.0)
-        city_rank = np.argsort(-city_keys, axis=1).argsort(axis=1)
-        city = (city_rank < n_cities[:, None]) & free
-        ok &= city.sum(axis=1) == n_cities
-
-        labels, _ = ndimage.label((~mountain & ~city).reshape(batch, H, W), _CROSS_IN_PLANE)
-        labels = labels.reshape(batch, N)
-        general_labels = np.take_along_axis(labels, generals, axis=1)
-        ok &= (general_labels == general_labels[:, :1]).all(axis=1) & (general_labels[:, 0] > 0)
-
-        kind = np.where(mountain, MOUNTAIN, np.where(city, CITY, PLAIN)).astype(np.int8)
-        owner = np.full((batch, N), NEUTRAL, dtype=np.int8)
-        army = np.where(city, rng.integers(spec.city_army[0], spec.city_army[1] + 1,
-                                           size=(batch, N)), 0).astype(np.int32)
-        # Generals are placed in sequence (the first uniformly, the next far from it), so which
-        # player gets which spawn is shuffled: no seat is favoured by the map distribution.
-        seat_of_spawn = np.argsort(rng.random((batch, n_players)), axis=1)
-        for k in range(n_players):
-            index = (np.arange(batch), generals[:, k])
-            kind[index], owner[index], army[index] = GENERAL, seat_of_spawn[:, k], 1
-        take = np.flatnonzero(ok)[:count - have]
-        kinds.append(kind[take])
-        owners.append(owner[take])
-        armies.append(army[take])
-        have += len(take)
-    return np.concatenate(kinds), np.concatenate(owners), np.concatenate(armies)
-
-
-def _fallback_map(H, W, n_players, count):
-    """A plain board with the generals spread along the perimeter (for tiny boards)."""
-    N = H * W
-    kind = np.zeros((count, N), dtype=np.int8)
-    owner = np.full((count, N), NEUTRAL, dtype=np.int8)
-    army = np.zeros((count, N), dtype=np.int32)
-    corners = [0, N - 1, W - 1, N - W] + [i for i in range(N) if i not in (0, N - 1, W - 1, N - W)]
-    for p in range(n_players):
-        kind[:, corners[p]], owner[:, corners[p]], army[:, corners[p]] = GENERAL, p, 1
-    return kind, owner, army
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1180,7 +1041,10 @@ class GeneralsEnv:
 
         Each tile is 5 characters: owner letter (A, B, ... ; '.' neutral), then the army,
         '#' for mountains, 'C'/'G' suffix for cities and generals, '?' fog, '%' fog obstacle."""
-        return render_text(self._board(env_index), player_view=player)
+        return render.render_text(self._board(env_index), self._view(env_index, player))
+
+    def _view(self, env_index, player):
+        return None if player is None else self.visible(env_index, player)
 
     def _board(self, env_index):
         return dict(kind=self.kind[env_index], owner=self.owner[env_index],
@@ -1188,116 +1052,9 @@ class GeneralsEnv:
 
     def render_rgb(self, env_index: int = 0, player: int | None = None) -> np.ndarray:
         """(height_px, width_px, 3) uint8 image of one game in the look of generals.io."""
-        return render_rgb(self._board(env_index), player_view=player)
+        return render.render_rgb(self._board(env_index), self._view(env_index, player))
 
 
-# ----------------------------------------------------------------------------------------------
-# Rendering
-# ----------------------------------------------------------------------------------------------
-
-_PLAYER_COLOURS = ["#e6311f", "#2770d4", "#008000", "#008080", "#f08c3b", "#800080",
-                   "#7f3c0a", "#b03060", "#4b0082", "#9acd32", "#ff1493", "#00ced1",
-                   "#daa520", "#708090", "#2e8b57", "#ff6347"]
-
-
-TEXT_LEGEND = ("A, B, ...: a player's tile and its army (A is player 0); G: a general, C: a city; "
-               "#: mountain; .: empty neutral land; ?: fog; %: a mountain or city in the fog")
-
-
-def render_text(board: dict, player_view: int | None = None) -> str:
-    """Text picture of one board dict (kind, owner, army (H, W), tick): 6 characters a tile, the
-    owner's letter, the army (up to 999) and G or C, then a space (TEXT_LEGEND says what each means)."""
-    kind, owner, army = board["kind"], board["owner"], board["army"]
-    H, W = kind.shape
-    visible = np.ones((H, W), dtype=bool)
-    if player_view is not None:
-        visible = _visible_one(owner.reshape(-1), player_view, H, W).reshape(H, W)
-    lines = [f"tick {board['tick']}"]
-    for r in range(H):
-        cells = []
-        for c in range(W):
-            k, o, a = kind[r, c], owner[r, c], army[r, c]
-            if not visible[r, c]:
-                cells.append("  %   " if k in (MOUNTAIN, CITY) else "  ?   ")
-            elif k == MOUNTAIN:
-                cells.append("  #   ")
-            else:
-                tag = {CITY: "C", GENERAL: "G"}.get(int(k), " ")
-                who = "." if o < 0 else chr(ord("A") + int(o))
-                cells.append(f"{who}{min(int(a), 999):>3d}{tag} " if (a or o >= 0 or k == CITY)
-                             else "  .   ")
-        lines.append("".join(cells))
-    return "\n".join(lines)
-
-
-def render_rgb(board: dict, player_view: int | None = None, tile_px: int = 36,
-               caption: str | None = None) -> np.ndarray:
-    """Draw one board with matplotlib: player colours, crowns for generals, city and mountain
-    symbols, army numbers, dark fog, and the turn above the board followed by the lines of an
-    optional ``caption`` (e.g. which colour is which agent). Returns an RGB uint8 array."""
-    from matplotlib import colors
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    kind, owner, army = board["kind"], board["owner"], board["army"]
-    H, W = kind.shape
-    visible = np.ones((H, W), dtype=bool)
-    if player_view is not None:
-        visible = _visible_one(owner.reshape(-1), player_view, H, W).reshape(H, W)
-    image = np.empty((H, W, 3))
-    image[:] = colors.to_rgb("#dcdcdc")                      # visible neutral land
-    image[kind == MOUNTAIN] = colors.to_rgb("#bbbbbb")
-    image[(kind == CITY) & (owner < 0)] = colors.to_rgb("#808080")
-    for p in range(MAX_PLAYERS):
-        image[owner == p] = colors.to_rgb(_PLAYER_COLOURS[p])
-    image[~visible] = colors.to_rgb("#393939")
-    lines = [f"turn {board['tick'] // 2}  (tick {board['tick']})"] + ([] if caption is None else caption.splitlines())
-    header = 1 + 0.5 * (len(lines) - 1)  # header height in tiles: one line each, in a smaller font past the first
-    fig = Figure(figsize=(W * tile_px / 100, (H + header) * tile_px / 100), dpi=100)
-    ax = fig.add_axes((0, 0, 1, H / (H + header)))
-    ax.imshow(image, interpolation="nearest")
-    ax.set_xticks(np.arange(-0.5, W), minor=True)
-    ax.set_yticks(np.arange(-0.5, H), minor=True)
-    ax.grid(which="minor", color="black", linewidth=0.5)
-    ax.tick_params(which="both", length=0, labelbottom=False, labelleft=False)
-    font = max(5, tile_px // 4)
-    for r in range(H):
-        for c in range(W):
-            k, v = kind[r, c], visible[r, c]
-            if k == MOUNTAIN or (not v and k == CITY):
-                ax.text(c, r, "\u25b2", ha="center", va="center", fontsize=font * 1.6,
-                        color="#555555" if v else "#666666")
-            elif v and k == CITY:
-                ax.text(c, r - 0.22, "\u2302", ha="center", va="center", fontsize=font, color="w")
-            elif v and k == GENERAL:
-                ax.text(c, r - 0.22, "\u265b", ha="center", va="center", fontsize=font, color="w")
-            if v and k != MOUNTAIN and (army[r, c] or owner[r, c] >= 0):
-                ax.text(c, r + 0.12, str(int(army[r, c])), ha="center", va="center",
-                        fontsize=font, color="w", fontweight="bold")
-    top = fig.add_axes((0, H / (H + header), 1, header / (H + header)))
-    top.axis("off")
-    top.text(0.01, 0.5, "\n".join(lines), va="center", fontsize=font * 1.2 if caption is None else font * 1.05,
-             linespacing=1.3)
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
-
-
-def save_gif(frames, path: str, fps: float = 8.0):
-    """Write RGB frames (a list of (h, w, 3) uint8 arrays) as an animated GIF, atomically."""
-    from PIL import Image
-    if not frames:
-        raise ValueError("save_gif: no frames")
-    images = [Image.fromarray(f) for f in frames]
-    folder, name = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # hidden, like nets.atomic_write's
-    try:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=int(1000 / fps), loop=0)
-        os.replace(tmp, path)
-    finally:   # a failed write leaves nothing beside the target
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ import bot
 import evaluate
 import flobot
 import generals_env
+import render
 import replays
 
 pytest.importorskip("socketio")
@@ -322,18 +323,18 @@ def test_the_terminal_board_says_who_is_who_and_keeps_its_cells_apart():
     assert "you (B): army" in text and "agent (A): army" in text
     env = evaluate.maps(1, 4, 0, 400)
     env.reset()
-    rows = generals_env.render_text(env._board(0)).split("\n")[1:]
+    rows = env.render(0).split("\n")[1:]
     assert all(len(row) == 6 * env.width for row in rows)
     general = [row[c * 6:(c + 1) * 6] for row in rows for c in range(env.width) if "G" in row[c * 6:(c + 1) * 6]]
     assert len(general) == 2 and all(cell.endswith("G ") for cell in general)  # "G" never runs into the next cell
 
 
 def test_the_page_draws_players_in_the_engine_s_colours():
-    """generals.html keeps its own copy of render_rgb's colours (a static page): the same list."""
+    """generals.html keeps its own copy of render.py's colours (a static page): the same list."""
     import re
     page = bot.PAGE.read_text()
     listed = re.search(r"const COLOURS = \[(.*?)\];", page, re.S).group(1)
-    assert re.findall(r'"(#[0-9a-f]{6})"', listed) == generals_env._PLAYER_COLOURS
+    assert re.findall(r'"(#[0-9a-f]{6})"', listed) == render.PLAYER_COLOURS
 
 
 def test_the_server_shows_the_page_and_plays_posted_replays(tmp_path):

@@ -8,6 +8,7 @@ import pytest
 
 import generals_env as ge
 import gym_env
+import render
 import pettingzoo_env
 import replays
 from generals_env import (CITY, DOWN, GENERAL, LEFT, MOUNTAIN, NEUTRAL, PLAIN, RIGHT, UP,
@@ -1048,8 +1049,22 @@ def test_render_smoke(tmp_path):
     image = env.render_rgb(0, player=1)
     assert image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
     path = tmp_path / "game.gif"
-    ge.save_gif([image, env.render_rgb(0)], str(path))
+    render.save_gif([image, env.render_rgb(0)], str(path))
     assert path.stat().st_size > 1000
+
+
+def test_a_fogged_picture_shows_exactly_the_tiles_the_player_sees():
+    """render.py draws fog wherever the view mask is False, one tile for one mask cell, and
+    refuses a mask of another shape than the board."""
+    env = GeneralsEnv(1, seed=4)
+    env.reset()
+    visible = env.visible(0, 1)
+    rows = env.render(0, player=1).split("\n")[1:]
+    fogged = np.array([[row[6 * c:6 * c + 6].strip() in ("?", "%") for c in range(12)] for row in rows])
+    np.testing.assert_array_equal(fogged, ~visible)
+    assert env.render(0, player=1) == render.render_text(env._board(0), visible)
+    with pytest.raises(ValueError, match=r"a view must be a \(12, 12\) bool mask.*got shape \(12, 11\)"):
+        render.render_text(env._board(0), visible[:, :11])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -50,7 +50,8 @@ def test_no_import_circle():
 def test_the_layers_are_as_the_docstrings_say():
     """The environments import nothing of the project but each other's lower layers; nets.py no
     learning code; pipeline.py not the evaluation harness."""
-    assert GRAPH["generals_env"] == set() and GRAPH["options"] == set()
+    assert GRAPH["maps"] == set() and GRAPH["render"] == {"maps"} and GRAPH["options"] == set()
+    assert GRAPH["generals_env"] == {"maps", "render"}
     assert GRAPH["nets"] <= {"generals_env", "rps_env"}
     assert GRAPH["ppo"] <= {"generals_env", "rps_env", "nets", "options"}
     assert "evaluate" not in GRAPH["pipeline"]
