@@ -47,14 +47,18 @@ from pipeline import GeneralsConfig, RPSConfig, Run
 # =========================================================================== iterated RPS
 
 
+def rps_ppo_config(cfg: RPSConfig, seed: int) -> ppo.PPOConfig:
+    """The PPO settings of an RPS policy: the stage's flags (tagged ppo=) with this policy's seed."""
+    return ppo.config_of(cfg, seed=seed)
+
+
 def train_rps_policy(cfg: RPSConfig, seed: int, opponent: nn.Module | None, log_path: Path,
                      desc: str) -> tuple[nn.Module, dict]:
     """A freshly initialised network trained by PPO against the frozen ``opponent`` (None: self-play)."""
     torch.manual_seed(seed)
     net = (nets.SymmetricPolicy(cfg.hidden) if cfg.network == "symmetric"
            else nets.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, cfg.hidden))
-    ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=cfg.iterations, n_steps=cfg.n_steps,
-                            lr=cfg.lr, ent_coef=cfg.ent_coef)
+    ppo_cfg = rps_ppo_config(cfg, seed)
     seats, opponents = ((0, 1), []) if opponent is None else (
         (0,), [nets.PolicyAgent(opponent, cfg.n_envs, 1, cfg.device)])
     started = time.perf_counter()
@@ -275,6 +279,12 @@ def milestone_score(run: Run, net: nn.Module, name: str, against: str) -> float:
     return result["score"]
 
 
+def generals_ppo_config(cfg: GeneralsConfig, seed: int, iterations: int) -> ppo.PPOConfig:
+    """The PPO settings of a generals policy: the stage's flags (tagged ppo=), this policy's seed and
+    budget, compiled with --compile on (the run resolves auto)."""
+    return ppo.config_of(cfg, seed=seed, iterations=iterations, compile=cfg.compile == "on")
+
+
 def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str, opponent=None,
                           style: str | None = None, anneal_style: bool = False, margin_against: str | None = None) -> dict:
     """PPO from the weights of checkpoint ``start``, saved as ``name``: self-play in both seats when
@@ -287,8 +297,7 @@ def train_generals_policy(run: Run, name: str, start: str, seed: int, desc: str,
     cfg = run.cfg
     net = nets.load_checkpoint(run.path(start), expected_class="ConvPolicy")[0]
     iterations, seed = cfg.budget("iterations"), seed + cfg.ppo_seed
-    ppo_cfg = ppo.config_from(cfg, seed=seed, iterations=iterations, target_kl=cfg.target_kl or None,
-                              compile=cfg.compile == "on")
+    ppo_cfg = generals_ppo_config(cfg, seed, iterations)
     env = generals_env.GeneralsEnv(cfg.n_envs, max_ticks=cfg.max_ticks, seed=seed, memory=cfg.observation == "memory")
     seats, opponents = ((0, 1), []) if opponent is None else ((0,), [opponent(cfg.n_envs, 1)])
     reward_fn = rewards.GeneralsReward(cfg.step_penalty, style, cfg.achievement_coef if style else 0.0,

@@ -200,6 +200,14 @@ def new_meta_policy(cfg, n_channels: int, n_options: int, clone: Path) -> nets.M
                           summary=cfg.meta_summary, core=cfg.meta_core)
 
 
+def hasp_ppo_config(cfg, seed: int, iterations: int) -> ppo.PPOConfig:
+    """The high-level policy's PPO settings: the fields of ``cfg`` (a GeneralsConfig or
+    pipeline.HASPBenchConfig) tagged hasp_ppo=, the discount of one pick (gamma ** interval), its
+    seed and budget; every other PPO setting at PPOConfig's default (NOT_HASP_PPO: refused as flags)."""
+    return ppo.config_of(cfg, "hasp", seed=seed, iterations=iterations, gamma=cfg.gamma ** cfg.hasp_interval,
+                         compile=cfg.compile == "on")
+
+
 def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int, log_desc: str,
                   state: dict | None = None, on_iteration=None) -> tuple[torch.nn.Module, ppo.PPOConfig, list[dict]]:
     """A fresh high-level policy trained by PPO over the frozen sub-policies ``subs`` (paths; ``clone``:
@@ -222,11 +230,7 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
         opponent, latest = opponent_pool(bank, meta, cfg.n_envs, cfg.hasp_interval, seed, cfg.device,
                                          hardest_first=cfg.hasp_opponent == "hardest")
     env = HASPEnv(engine, bank, cfg.hasp_interval, opponent, rewards.GeneralsReward(cfg.step_penalty), cfg.gamma)
-    ppo_cfg = ppo.PPOConfig(seed=seed, device=cfg.device, iterations=iterations, n_steps=cfg.n_steps,
-                            update_epochs=cfg.hasp_update_epochs, lr=cfg.hasp_lr, ent_coef=cfg.hasp_ent_coef,
-                            anneal_ent=cfg.hasp_ent_anneal,
-                            gamma=cfg.gamma ** cfg.hasp_interval, precision=cfg.precision,
-                            compile=cfg.compile == "on")
+    ppo_cfg = hasp_ppo_config(cfg, seed, iterations)
 
     def after_iteration(row, net, optimizer) -> bool:
         history.append(row)
@@ -643,12 +647,12 @@ def bench_summary(cfg: pipeline.HASPBenchConfig) -> str:
                                                       for o, r in final["against"].items()))
 
 
-# The sub-policies' PPO flags (csp.py's) that the high-level policy's PPO does not read: it has its
-# own (--hasp-iterations, --hasp-update-epochs, --hasp-lr, --hasp-ent-coef) and PPOConfig's defaults
-# for the rest. hasp.py refuses them, so that none is given to it in the belief that it applies.
-NOT_HASP_PPO = sorted(({f.name for f in dataclasses.fields(ppo.PPOConfig)}
-                       & {f.name for f in dataclasses.fields(pipeline.GeneralsConfig)
-                          if f.metadata.get("group") == "training"}) - {"n_steps"})
+# The sub-policies' PPO flags (csp.py's, tagged ppo=) that the high-level policy's PPO does not read
+# (not tagged hasp_ppo=): it has its own (--hasp-iterations, --hasp-update-epochs, --hasp-lr,
+# --hasp-ent-coef) and PPOConfig's defaults for the rest; --gamma it reads as the discount of a pick.
+# hasp.py refuses them, so that none is given to it in the belief that it applies.
+NOT_HASP_PPO = sorted({f.name for f in dataclasses.fields(pipeline.GeneralsConfig)
+                       if "ppo" in f.metadata and "hasp_ppo" not in f.metadata} - {"gamma"})
 
 
 def refused_flags(argv: list[str]) -> list[str]:

@@ -38,10 +38,10 @@ class LearnerConfig:
                                                      "logs/train.csv", "run", runtime=True)
     start: str = option("runs/generals_1m/bc.pt", "the ConvPolicy checkpoint PPO starts from (the FloBot clone "
                                                 "of the 1M run, where the benchmark's arms start)", "run")
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True)
+    device: str = option("cpu", "cpu or cuda", "run", runtime=True, ppo="device")
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
-                            choices=["auto", *nets.PRECISIONS], runtime=True)
+                            choices=["auto", *nets.PRECISIONS], runtime=True, ppo="precision")
     compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
                                   "compiler is at hand); 1.5x the samples per CPU second in bf16 with AMX, its "
                                   "half minute of compiling counted", "run",
@@ -78,29 +78,31 @@ class LearnerConfig:
                                                     "(rewards.POTENTIAL_TERMS, each at its own weight)", "game",
                                 before="army,land,cities")
     n_envs: int = option(32, "games per rollout step", "ppo", minimum=1)
-    n_steps: int = option(64, "rollout steps per game", "ppo", minimum=1)
-    update_epochs: int = option(2, "passes over each rollout", "ppo", minimum=1)
-    n_minibatches: int = option(4, "minibatches per pass", "ppo", minimum=1)
-    lr: float = option(3e-4, "Adam learning rate", "ppo", above=0)
-    anneal_lr: bool = option(True, "anneal the learning rate linearly to 0 at --samples", "ppo")
-    lr_warmup: int = option(0, "iterations of linear learning-rate warm-up", "ppo", minimum=0)
-    clip_coef: float = option(0.2, "surrogate (and value) clipping", "ppo", above=0)
-    clip_vloss: bool = option(True, "clip the value loss like the policy", "ppo")
+    n_steps: int = option(64, "rollout steps per game", "ppo", minimum=1, ppo="n_steps")
+    update_epochs: int = option(2, "passes over each rollout", "ppo", minimum=1, ppo="update_epochs")
+    n_minibatches: int = option(4, "minibatches per pass", "ppo", minimum=1, ppo="n_minibatches")
+    lr: float = option(3e-4, "Adam learning rate", "ppo", above=0, ppo="lr")
+    anneal_lr: bool = option(True, "anneal the learning rate linearly to 0 at --samples", "ppo", ppo="anneal_lr")
+    lr_warmup: int = option(0, "iterations of linear learning-rate warm-up", "ppo", minimum=0, ppo="lr_warmup")
+    clip_coef: float = option(0.2, "surrogate (and value) clipping", "ppo", above=0, ppo="clip_coef")
+    clip_vloss: bool = option(True, "clip the value loss like the policy", "ppo", ppo="clip_vloss")
     target_kl: float = option(0.0, "stop an update's epochs early above this approximate KL (0: never)", "ppo",
-                              minimum=0)
-    ent_coef: float = option(0.003, "entropy bonus", "ppo")
-    vf_coef: float = option(0.5, "value loss weight", "ppo", minimum=0)
-    gamma: float = option(0.995, "discount", "ppo", above=0, maximum=1)
-    gae_lambda: float = option(0.95, "GAE lambda", "ppo", minimum=0, maximum=1)
-    max_grad_norm: float = option(0.5, "gradient norm clip", "ppo", above=0)
-    critic_warmup: int = option(0, "first iterations that fit only the critic's own layers", "ppo", minimum=0)
-    kl_coef: float = option(0.0, "weight of KL(policy || the start checkpoint) (0: off)", "ppo", minimum=0)
+                              minimum=0, ppo="target_kl")
+    ent_coef: float = option(0.003, "entropy bonus", "ppo", ppo="ent_coef")
+    vf_coef: float = option(0.5, "value loss weight", "ppo", minimum=0, ppo="vf_coef")
+    gamma: float = option(0.995, "discount", "ppo", above=0, maximum=1, ppo="gamma")
+    gae_lambda: float = option(0.95, "GAE lambda", "ppo", minimum=0, maximum=1, ppo="gae_lambda")
+    max_grad_norm: float = option(0.5, "gradient norm clip", "ppo", above=0, ppo="max_grad_norm")
+    critic_warmup: int = option(0, "first iterations that fit only the critic's own layers", "ppo", minimum=0,
+                                ppo="critic_warmup")
+    kl_coef: float = option(0.0, "weight of KL(policy || the start checkpoint) (0: off)", "ppo", minimum=0,
+                            ppo="kl_coef")
     adv_keep: float = option(1.0, "share of each minibatch, by largest |advantage|, in the policy loss", "ppo",
-                             above=0, maximum=1)
+                             above=0, maximum=1, ppo="adv_keep")
     ema_decay: float = option(0.0, "the saved and scored policy is an EMA of the weights, this decay per step "
-                                   "(0: the weights themselves)", "ppo", minimum=0, maximum=0.9999)
+                                   "(0: the weights themselves)", "ppo", minimum=0, maximum=0.9999, ppo="ema_decay")
     value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr", "ppo",
-                                   above=0, before=1.0)
+                                   above=0, before=1.0, ppo="value_lr_scale")
     norm_returns: bool = option(False, "divide the training reward by a running std of the discounted return "
                                        "(return normalisation, ppo.ReturnScale)", "ppo", before=False)
 
@@ -132,8 +134,8 @@ def learner_batch(cfg: LearnerConfig) -> int:
 
 def learner_ppo_config(cfg: LearnerConfig, precision: str, compiled: bool) -> ppo.PPOConfig:
     batch = learner_batch(cfg)
-    return ppo.config_from(cfg, seed=1000 + cfg.ppo_seed, iterations=-(-cfg.samples // batch),
-                           target_kl=cfg.target_kl or None, precision=precision, compile=compiled)
+    return ppo.config_of(cfg, seed=1000 + cfg.ppo_seed, iterations=-(-cfg.samples // batch), precision=precision,
+                         compile=compiled)
 
 
 class LearnerRun:

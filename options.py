@@ -13,12 +13,14 @@ from dataclasses import field
 from typing import Sequence
 
 # --------------------------------------------------------------------------- configs
-# Every config of the project (PPOConfig below; the stage configs of evaluate.py; the learner and
+# Every config of the project (ppo.PPOConfig; the stage configs of pipeline.py; the learner and
 # HASP benchmarks) is a dataclass of option() fields, and every command line is built from them
-# (evaluate.build_parser). A field's tags say what it is to a run, so that no list of names is kept
+# (config_parser). A field's tags say what it is to a run, so that no list of names is kept
 # by hand: ``keys``, the stages whose key (what their result depends on) holds it; ``runtime``, a
 # field that says how a command runs or how much it evaluates, never compared with what a run
-# recorded; ``before``, for a field added after runs were made, the value those runs had.
+# recorded; ``before``, for a field added after runs were made, the value those runs had; ``ppo``
+# (``hasp_ppo``), the ppo.PPOConfig setting the field feeds in the policies a stage trains (in HASP's
+# high-level policy): ppo.config_of builds a stage's PPOConfig from these tags alone.
 
 
 def option(default, help: str, group: str | None = None, *, keys: tuple[str, ...] = (), runtime: bool = False,

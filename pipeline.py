@@ -55,7 +55,7 @@ class StageFlags:
                          runtime=True)
     force: bool = option(False, "accept flags that differ from the run's manifest and retrain what they change", "run",
                          runtime=True)
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True)
+    device: str = option("cpu", "cpu or cuda", "run", runtime=True, ppo="device", hasp_ppo="device")
     progress: bool = option(True, "show progress bars", "run", runtime=True)
 
 
@@ -70,11 +70,12 @@ class RPSConfig(StageFlags):
     n_subpolicies: int = option(10, "sub-policies, counting the scripted repeat as 0", "training", minimum=2)
     selfplay_seeds: int = option(3, "self-play baseline runs", "training", minimum=0)
     iterations: int = option(150, "PPO iterations per policy (the same for every policy)", "training",
-                             minimum=1, keys=("policy",))
+                             minimum=1, keys=("policy",), ppo="iterations")
     n_envs: int = option(128, "games per rollout step", "training", minimum=1, keys=("policy",))
-    n_steps: int = option(2, "rollout steps per env (one game = 2 steps)", "training", minimum=1, keys=("policy",))
-    lr: float = option(5e-3, "Adam learning rate, annealed linearly", "training", above=0, keys=("policy",))
-    ent_coef: float = option(0.01, "entropy bonus", "training", keys=("policy",))
+    n_steps: int = option(2, "rollout steps per env (one game = 2 steps)", "training", minimum=1, keys=("policy",),
+                          ppo="n_steps")
+    lr: float = option(5e-3, "Adam learning rate, annealed linearly", "training", above=0, keys=("policy",), ppo="lr")
+    ent_coef: float = option(0.01, "entropy bonus", "training", keys=("policy",), ppo="ent_coef")
     network: str = option("symmetric", "symmetric: nets.SymmetricPolicy; mlp: plain nets.MLPPolicy", "training",
                           choices=["symmetric", "mlp"], keys=("policy",))
     hidden: int = option(64, "hidden width of the policy MLP", "training", minimum=1, keys=("policy",))
@@ -147,7 +148,7 @@ class GeneralsConfig(StageFlags):
     step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game",
                                  keys=(*BC_KEY, "hasp"))
     gamma: float = option(0.995, "discount (PPO, and the value targets of the BC warm start)", "game",
-                          above=0, maximum=1, keys=(*BC_KEY, "hasp"))
+                          above=0, maximum=1, keys=(*BC_KEY, "hasp"), ppo="gamma")
     scale: float = option(1.0, "multiplies the sub-policies' training budgets (iterations, demonstration games)",
                           "training", above=0, keys=BC_KEY)
     channels: int = option(32, "ConvPolicy width", "training", minimum=1, keys=BC_KEY)
@@ -188,46 +189,52 @@ class GeneralsConfig(StageFlags):
     precision: str = option("auto", "bf16 autocast for every network pass (about 2x faster on CPUs with AMX / "
                                     "AVX-512 bf16; falls back to fp32 elsewhere), or fp32; auto: bf16 where native. "
                                     "How a command runs, like --device: each stage records what it used", "run",
-                            choices=["auto", *nets.PRECISIONS], runtime=True)
+                            choices=["auto", *nets.PRECISIONS], runtime=True, ppo="precision", hasp_ppo="precision")
     compile: str = option("auto", "torch.compile the networks' passes in PPO training: on, off, or auto (on where "
                                   "a compiler is at hand, off with --quick); 1.5-2.3x the samples per second in "
                                   "bf16 on a CPU with AMX, 1.3x in fp32, about half a minute of compiling per "
                                   "policy. How a command runs, like --precision: not part of a stage's key", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
-    n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
+    n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"),
+                          ppo="n_steps", hasp_ppo="n_steps")
     iterations: int = option(1464, "PPO iterations per policy (every policy gets the same; 1464 x 32 games x 64 "
                                    "steps: 3M samples, the default run's budget per generation)",
-                             "training", minimum=1, keys=PPO_KEY)
+                             "training", minimum=1, keys=PPO_KEY, ppo="iterations")
     update_epochs: int = option(1, "PPO passes over each rollout (the learner benchmark: 1 pass in 8 minibatches "
                                    "learns as much per sample as 2 in 4, at 1.5x the samples per CPU second)",
-                                "training", minimum=1, keys=PPO_KEY)
+                                "training", minimum=1, keys=PPO_KEY, ppo="update_epochs")
     n_minibatches: int = option(8, "PPO minibatches per pass over a rollout", "training",
-                                minimum=1, keys=PPO_KEY, before=4)
-    lr: float = option(3e-4, "PPO Adam learning rate", "training", above=0, keys=(*PPO_KEY, "hasp"))
+                                minimum=1, keys=PPO_KEY, before=4, ppo="n_minibatches")
+    lr: float = option(3e-4, "PPO Adam learning rate", "training", above=0, keys=(*PPO_KEY, "hasp"), ppo="lr")
     anneal_lr: bool = option(True, "anneal PPO's learning rate linearly to 0 over each policy's iterations "
-                                   "(--no-anneal-lr: constant)", "training", keys=PPO_KEY)
-    ent_coef: float = option(0.003, "PPO entropy bonus", "training", keys=PPO_KEY)
-    gae_lambda: float = option(0.95, "PPO's GAE lambda", "training", minimum=0, maximum=1, keys=PPO_KEY)
+                                   "(--no-anneal-lr: constant)", "training", keys=PPO_KEY, ppo="anneal_lr")
+    ent_coef: float = option(0.003, "PPO entropy bonus", "training", keys=PPO_KEY, ppo="ent_coef")
+    gae_lambda: float = option(0.95, "PPO's GAE lambda", "training", minimum=0, maximum=1, keys=PPO_KEY,
+                               ppo="gae_lambda")
     critic_warmup: int = option(0, "first PPO iterations of each policy that fit only the critic's own layers "
-                                   "(the cloned policy untouched)", "training", minimum=0, keys=PPO_KEY)
+                                   "(the cloned policy untouched)", "training", minimum=0, keys=PPO_KEY,
+                                ppo="critic_warmup")
     clip_coef: float = option(0.2, "PPO's surrogate (and value) clipping", "training",
-                              above=0, keys=PPO_KEY, before=0.2)
+                              above=0, keys=PPO_KEY, before=0.2, ppo="clip_coef")
     clip_vloss: bool = option(True, "clip PPO's value loss like the policy (--no-clip-vloss: unclipped)", "training",
-                              keys=PPO_KEY, before=True)
-    vf_coef: float = option(0.5, "PPO's value loss weight", "training", minimum=0, keys=PPO_KEY, before=0.5)
-    max_grad_norm: float = option(0.5, "PPO's gradient norm clip", "training", above=0, keys=PPO_KEY, before=0.5)
+                              keys=PPO_KEY, before=True, ppo="clip_vloss")
+    vf_coef: float = option(0.5, "PPO's value loss weight", "training", minimum=0, keys=PPO_KEY, before=0.5,
+                            ppo="vf_coef")
+    max_grad_norm: float = option(0.5, "PPO's gradient norm clip", "training", above=0, keys=PPO_KEY, before=0.5,
+                                  ppo="max_grad_norm")
     target_kl: float = option(0.0, "stop a PPO update's epochs early above this approximate KL (0: never)",
-                              "training", minimum=0, keys=PPO_KEY, before=0.0)
+                              "training", minimum=0, keys=PPO_KEY, before=0.0, ppo="target_kl")
     lr_warmup: int = option(0, "PPO iterations of linear learning-rate warm-up (0: none)", "training",
-                            minimum=0, keys=PPO_KEY, before=0)
+                            minimum=0, keys=PPO_KEY, before=0, ppo="lr_warmup")
     adv_keep: float = option(1.0, "share of each PPO minibatch, by largest |advantage|, in the policy loss",
-                             "training", above=0, maximum=1, keys=PPO_KEY, before=1.0)
+                             "training", above=0, maximum=1, keys=PPO_KEY, before=1.0, ppo="adv_keep")
     value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr (the "
                                         "learner benchmark: 3x learnt no more)", "training",
-                                   above=0, keys=PPO_KEY, before=1.0)
+                                   above=0, keys=PPO_KEY, before=1.0, ppo="value_lr_scale")
     kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
-                                 "that keeps the clone's skills (0: off)", "training", minimum=0, keys=PPO_KEY)
+                                 "that keeps the clone's skills (0: off)", "training", minimum=0, keys=PPO_KEY,
+                            ppo="kl_coef")
     shaping: float = option(1.0, "weight of potential-based shaping gamma*Phi(s')-Phi(s) on army, land and "
                                  "city balance (GeneralsReward; the optimal policy is unchanged; 0: off)",
                             "training", minimum=0, keys=PPO_KEY)
@@ -271,13 +278,15 @@ class GeneralsConfig(StageFlags):
     hasp_seeds: int = option(3, "HASP training runs", "hasp", minimum=1)
     hasp_iterations: int = option(64, "PPO iterations per HASP run (64 x 32 games x 64 picks of 16 ticks: 2M ticks)",
                                   "hasp", minimum=1, keys=("hasp",))
-    hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1, keys=("hasp",))
-    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp", keys=("hasp",))
+    hasp_update_epochs: int = option(4, "PPO passes over each HASP rollout", "hasp", minimum=1, keys=("hasp",),
+                                     hasp_ppo="update_epochs")
+    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp", keys=("hasp",),
+                                  hasp_ppo="ent_coef")
     hasp_lr: float = option(1e-2, "Adam learning rate of the high-level policy, annealed linearly to 0 (the HASP "
                                   "benchmark's best: 1e-2 with a pick every 16 ticks)", "hasp", above=0,
-                            keys=("hasp",), before=3e-4)
+                            keys=("hasp",), before=3e-4, hasp_ppo="lr")
     hasp_ent_anneal: bool = option(False, "anneal HASP's entropy bonus linearly to 0 over its iterations", "hasp",
-                                   keys=("hasp",), before=False)
+                                   keys=("hasp",), before=False, hasp_ppo="anneal_ent")
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1, keys=("hasp",))
     meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
                               minimum=1, keys=("hasp",), before=2)
@@ -396,10 +405,10 @@ class HASPBenchConfig:
                                                       "unfinished), hasp.pt, logs/train.csv", "run", runtime=True)
     sub_run: str = option("runs/generals_1m_value", "the finished run whose sub-policies HASP picks from and "
                                                     "whose held-out agents and FloBot score it", "run")
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True)
+    device: str = option("cpu", "cpu or cuda", "run", runtime=True, hasp_ppo="device")
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
-                            choices=["auto", *nets.PRECISIONS], runtime=True)
+                            choices=["auto", *nets.PRECISIONS], runtime=True, hasp_ppo="precision")
     compile: str = option("off", "torch.compile the high-level network in training (on, off, auto)", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
     progress: bool = option(True, "show a progress bar", "run", runtime=True)
@@ -423,10 +432,10 @@ class HASPBenchConfig:
                                         "pool, each game's member drawn by how little HASP scores against it)",
                                 "hasp", choices=["self", "pool", "hardest"])
     hasp_interval: int = option(1, "ticks each pick lasts (the paper: 1)", "hasp", minimum=1)
-    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice", "hasp")
+    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice", "hasp", hasp_ppo="ent_coef")
     hasp_ent_anneal: bool = option(False, "anneal the entropy bonus linearly to 0 over the budget", "hasp",
-                                   before=False)
-    hasp_update_epochs: int = option(4, "PPO passes over each rollout", "hasp", minimum=1)
+                                   before=False, hasp_ppo="anneal_ent")
+    hasp_update_epochs: int = option(4, "PPO passes over each rollout", "hasp", minimum=1, hasp_ppo="update_epochs")
     meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
     meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
                               minimum=1)
@@ -438,13 +447,8 @@ class HASPBenchConfig:
     meta_core: str = option("none", "none, or gru: the high-level network's heads also read a GRU memory of the "
                                     "game, stepped at each pick", "hasp", choices=list(nets.CORES), before="none")
     n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
-    n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1)
-    lr: float = option(3e-4, "Adam learning rate", "hasp", above=0)
-
-    @property
-    def hasp_lr(self) -> float:
-        """The benchmark's --lr under the name a run's config gives it (hasp_training reads both)."""
-        return self.lr
+    n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1, hasp_ppo="n_steps")
+    lr: float = option(3e-4, "Adam learning rate", "hasp", above=0, hasp_ppo="lr")
 
 
 # =========================================================================== the run directory

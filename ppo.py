@@ -1,7 +1,7 @@
 """PPO on batched multi-player environments, shared by iterated RPS and generals.
 
 Read top to bottom, this file is the whole algorithm, in the order CleanRL's ``ppo.py`` tells
-it: PPOConfig, the rollout (the learner's seats, the frozen opponents in the others), GAE, the
+it: PPOConfig (and ``config_of``, the one place a stage's flags become one), the rollout (the learner's seats, the frozen opponents in the others), GAE, the
 clipped-surrogate loss and the update, then ``train``, the loop that runs them; then behavioural
 cloning (``imitate``), the warm start every generals policy starts from. The networks, the
 masked categorical they sample from, the agents and checkpoints are nets.py's; nothing runs at
@@ -82,11 +82,24 @@ class PPOConfig:
                                   "update passes)")
 
 
-def config_from(cfg, **given) -> PPOConfig:
-    """The PPOConfig of a stage: every PPOConfig field that the stage's config ``cfg`` has under the
-    same name (its flags), then ``given`` (what the stage derives: seeds, budgets, precision)."""
-    names = {f.name for f in dataclasses.fields(PPOConfig)}
-    return PPOConfig(**{**{k: v for k, v in dataclasses.asdict(cfg).items() if k in names}, **given})
+PPO_ROLES = {"ppo": "ppo", "hasp": "hasp_ppo"}  # whose PPO -> the option() tag a stage's field names its setting by
+
+
+def config_of(cfg, role: str = "ppo", **derived) -> PPOConfig:
+    """The one place a stage's PPOConfig is built. Each field of the stage's config ``cfg`` declares
+    the PPO setting it feeds with a tag of its option(): ``ppo="lr"`` for the policies a stage trains,
+    ``hasp_ppo="lr"`` for HASP's high-level policy (``role="hasp"``); the other settings keep
+    PPOConfig's defaults. ``derived``: what the stage computes (the seed, the budget after --scale,
+    whether it compiles), over the tagged values. A ``target_kl`` of 0 is no early stop (None)."""
+    tag = PPO_ROLES[role]
+    given = {f.metadata[tag]: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if tag in f.metadata}
+    given.update(derived)
+    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(PPOConfig)})
+    if unknown:
+        raise TypeError(f"{type(cfg).__name__} names PPO settings PPOConfig does not have: {', '.join(unknown)}")
+    if given.get("target_kl") == 0:
+        given["target_kl"] = None
+    return PPOConfig(**given)
 
 
 def value_parameters(net: nn.Module) -> list[nn.Parameter]:

@@ -433,13 +433,37 @@ def test_heldout_from_takes_another_runs_test_agents_as_they_are(quick_generals_
 
 def test_every_ppo_lever_reaches_the_pipeline_and_keys_stay_as_they_were_at_its_default():
     cfg = pipeline.GeneralsConfig(clip_coef=0.1, value_lr_scale=3.0, lr_warmup=5, adv_keep=0.5, target_kl=0.02)
-    ppo_cfg = ppo.config_from(cfg, seed=7, iterations=3)
+    ppo_cfg = csp.generals_ppo_config(cfg, seed=7, iterations=3)
     assert (ppo_cfg.clip_coef, ppo_cfg.value_lr_scale, ppo_cfg.lr_warmup, ppo_cfg.adv_keep) == (0.1, 3.0, 5, 0.5)
     assert ppo_cfg.seed == 7 and ppo_cfg.iterations == 3 and ppo_cfg.n_minibatches == cfg.n_minibatches
     key = pipeline.stage_key(cfg, "ppo")
     assert key["clip_coef"] == 0.1 and key["value_lr_scale"] == 3.0
     default = pipeline.stage_key(pipeline.GeneralsConfig(), "ppo")
     assert not {"clip_coef", "value_lr_scale", "lr_warmup", "adv_keep", "target_kl", "vf_coef"} & set(default)
+
+
+def test_a_stage_flag_named_like_a_ppo_setting_declares_the_setting_it_feeds():
+    """ppo.config_of reads only tagged fields: a flag named like a PPOConfig setting but untagged
+    would be silently ignored. Only the seed and --compile are the stages' own, derived at the call
+    (and the HASP benchmark's --gamma, a tick's discount: its PPO's is gamma ** interval)."""
+    import learner
+    settings = {f.name for f in dataclasses.fields(ppo.PPOConfig)}
+    for config_cls, derived in ((pipeline.RPSConfig, set()), (pipeline.GeneralsConfig, set()),
+                                (pipeline.HASPBenchConfig, {"gamma"}), (learner.LearnerConfig, set())):
+        untagged = {f.name for f in dataclasses.fields(config_cls) if f.name in settings
+                    and not set(ppo.PPO_ROLES.values()) & set(f.metadata)}
+        assert untagged <= {"seed", "compile", *derived}, config_cls.__name__
+        tagged = {f.metadata[tag] for f in dataclasses.fields(config_cls) for tag in ppo.PPO_ROLES.values()
+                  if tag in f.metadata}
+        assert tagged <= settings, config_cls.__name__
+
+    @dataclasses.dataclass
+    class Misnamed:
+        rate: float = options.option(1.0, "a rate", ppo="learning_rate")
+    with pytest.raises(TypeError, match="Misnamed names PPO settings PPOConfig does not have: learning_rate"):
+        ppo.config_of(Misnamed())
+    rps = csp.rps_ppo_config(pipeline.RPSConfig(lr=0.1, n_steps=3, iterations=9, ent_coef=0.5), seed=4)
+    assert (rps.lr, rps.n_steps, rps.iterations, rps.ent_coef, rps.seed) == (0.1, 3, 9, 0.5, 4)
 
 
 def test_one_table_of_sections_names_what_csp_builds_and_what_until_takes():

@@ -16,6 +16,7 @@ import plots
 import nets
 import options
 import pipeline
+import ppo
 
 
 class FixedLogits(nn.Module):
@@ -225,6 +226,22 @@ def test_the_sub_policies_ppo_flags_are_refused_by_hasp_not_silently_ignored(cap
     with pytest.raises(SystemExit) as help_exit:   # the benchmark's own --lr (its learning rate) is not refused
         hasp.main(["bench", "--lr", "0.01", "--help"])
     assert help_exit.value.code == 0 and "--lr" in capsys.readouterr().out
+
+
+def test_every_ppo_flag_of_hasp_reaches_the_high_level_policys_ppo():
+    """hasp_ppo_config builds the high-level policy's PPOConfig from the flags tagged hasp_ppo=: each
+    one shown for it arrives, from a run's config and from the benchmark's (whose --lr it is)."""
+    given = dict(hasp_lr=0.05, hasp_update_epochs=3, hasp_ent_coef=0.2, hasp_ent_anneal=True, n_steps=5,
+                 gamma=0.9, hasp_interval=2, precision="bf16", compile="on")
+    bench = {("lr" if k == "hasp_lr" else k): v for k, v in given.items()}
+    for cfg in (pipeline.GeneralsConfig(**given), pipeline.HASPBenchConfig(**bench)):
+        ppo_cfg = hasp.hasp_ppo_config(cfg, seed=11, iterations=7)
+        assert (ppo_cfg.lr, ppo_cfg.update_epochs, ppo_cfg.ent_coef, ppo_cfg.anneal_ent, ppo_cfg.n_steps) == (
+            0.05, 3, 0.2, True, 5)
+        assert ppo_cfg.gamma == pytest.approx(0.81) and (ppo_cfg.seed, ppo_cfg.iterations) == (11, 7)
+        assert ppo_cfg.precision == "bf16" and ppo_cfg.compile is True
+        # the sub-policies' settings do not leak in: PPOConfig's defaults, which NOT_HASP_PPO refuses as flags
+        assert ppo_cfg.n_minibatches == ppo.PPOConfig().n_minibatches
 
 
 def test_the_papers_hasp_preset_keeps_the_key_its_runs_were_made_with():
