@@ -526,7 +526,7 @@ def sub_run_files(sub_run: Path) -> tuple[list[Path], Path, dict[str, Path]]:
 
 def bench_inputs(cfg: pipeline.HASPBenchConfig) -> list[Path]:
     """Every file an arm of the benchmark reads: its sub-run's manifest, sub-policies, clone and held-out agents."""
-    sub_run = Path(cfg.sub_run)
+    sub_run = Path(pipeline.from_record(cfg).sub_run)
     if not (sub_run / "manifest.json").is_file():
         raise FileNotFoundError(f"--sub-run {sub_run}: no such run directory (no manifest.json)")
     subs, clone, heldout = sub_run_files(sub_run)
@@ -540,6 +540,7 @@ class HASPBench:
     playable by evaluate.py) and logs/train.csv."""
 
     def __init__(self, cfg: pipeline.HASPBenchConfig):
+        cfg = pipeline.from_record(cfg)
         self.cfg, self.dir = cfg, Path(cfg.run_dir)
         sub_run = Path(cfg.sub_run)
         if not (sub_run / "manifest.json").is_file():

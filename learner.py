@@ -36,8 +36,10 @@ class LearnerConfig:
     """Every flag of ``python learner.py``."""
     run_dir: str = option("runs/learner/default_s0", "run directory: learner.json, state.pt, policy_<samples>.pt, "
                                                      "logs/train.csv", "run", runtime=True)
-    start: str = option("runs/generals_1m/bc.pt", "the ConvPolicy checkpoint PPO starts from (the FloBot clone "
-                                                "of the 1M run, where the benchmark's arms start)", "run")
+    start: str = option("", "the ConvPolicy checkpoint PPO starts from, e.g. runs/generals_1m/bc.pt (the 1M run's "
+                            "FloBot clone, where the benchmark's arms start) (default: '', the one the run "
+                            "directory's learner.json names; a new run must give it)", "run",
+                        from_record="learner.json")
     device: str = option("cpu", "cpu or cuda", "run", runtime=True, ppo="device")
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
@@ -145,6 +147,7 @@ class LearnerRun:
     policy_<samples>.pt at each milestone and logs/train.csv."""
 
     def __init__(self, cfg: LearnerConfig):
+        cfg = pipeline.from_record(cfg)
         self.cfg, self.dir = cfg, Path(cfg.run_dir)
         (self.dir / "logs").mkdir(parents=True, exist_ok=True)
         nets.remove_stale_temp_files(self.dir)
@@ -282,7 +285,7 @@ def summary(cfg: LearnerConfig) -> str:
 
 def sweep_inputs(cfg: LearnerConfig) -> list[Path]:
     """Every file an arm reads: the start checkpoint and those of its opponents' specs."""
-    specs = {cfg.opponent, cfg.eval_opponent} - set(SELF_PLAY_SEATS)
+    specs, cfg = {cfg.opponent, cfg.eval_opponent} - set(SELF_PLAY_SEATS), pipeline.from_record(cfg)
     return [Path(cfg.start), *(f for spec in sorted(specs) for f in evaluate.spec_shipment(spec)[2].values())]
 
 

@@ -368,6 +368,24 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def from_record(cfg):
+    """``cfg`` with each field tagged ``from_record=FILE`` (an input a benchmark arm is made from,
+    such as the checkpoint it starts from) that is given as '' filled in from the key its run
+    directory's FILE recorded: a rerun of an arm needs no more than its folder. A new run must give
+    it: a ValueError names the flag."""
+    for f in dataclasses.fields(cfg):
+        record_file = f.metadata.get("from_record")
+        if record_file is None or getattr(cfg, f.name):
+            continue
+        record = Path(cfg.run_dir) / record_file
+        recorded = read_json(record, "benchmark record").get("key", {}).get(f.name) if record.is_file() else None
+        if not recorded:
+            raise ValueError(f"{flag(f.name)} is needed: {cfg.run_dir} has no {record_file} that names one "
+                             f"(a new run); give it, e.g. {flag(f.name)} PATH")
+        cfg = dataclasses.replace(cfg, **{f.name: recorded})
+    return cfg
+
+
 def validate(cfg) -> None:
     """Raise ValueError naming the first flag whose value is out of the range its field declares
     (``minimum``, ``above``, ``maximum`` in the field's metadata)."""
@@ -403,8 +421,9 @@ class HASPBenchConfig:
     """Every flag of ``python hasp.py bench``."""
     run_dir: str = option("runs/hasp_bench/paper_s0", "this arm and seed's folder: bench.json, resume.pt (while "
                                                       "unfinished), hasp.pt, logs/train.csv", "run", runtime=True)
-    sub_run: str = option("runs/generals_1m_value", "the finished run whose sub-policies HASP picks from and "
-                                                    "whose held-out agents and FloBot score it", "run")
+    sub_run: str = option("", "the finished run whose sub-policies HASP picks from and whose held-out agents and "
+                              "FloBot score it, e.g. runs/generals_1m_value (default: '', the one the arm's "
+                              "bench.json names; a new arm must give it)", "run", from_record="bench.json")
     device: str = option("cpu", "cpu or cuda", "run", runtime=True, hasp_ppo="device")
     threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",

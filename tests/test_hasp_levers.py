@@ -345,6 +345,9 @@ def test_hasp_bench_scores_milestones_resumes_and_refuses_other_settings(quick_g
     assert evaluate.agent_factory(str(arm / "hasp.pt"))(2, np.array([[0], [1]])).interval == 4
     assert hasp.main(flags + ["--hasp-interval", "2"]) == 1   # not the same arm
     assert "hasp_interval" in capsys.readouterr().err
+    assert hasp.main([f for f in flags if f not in ("--sub-run", str(quick_generals_run))]) == 0   # its record's
+    assert hasp.main(["bench", "--run-dir", str(tmp_path / "new_s0")]) == 1
+    assert "--sub-run is needed" in capsys.readouterr().err
     assert hasp.main(["bench", "--sub-run", str(tmp_path / "nowhere"), "--run-dir", str(arm)]) == 1
     assert "no such run directory" in capsys.readouterr().err
     import plots  # the arms tabulated beside the sub-run's reference rows (here none yet), and their curves

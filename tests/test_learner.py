@@ -222,6 +222,12 @@ def test_learner_bench_scores_milestones_resumes_and_refuses_other_settings(tmp_
     assert "resuming" in capsys.readouterr().out
     assert learner.main(flags + ["--samples", "160", "--lr", "1e-3"]) == 1  # not the same run any more
     assert "--lr" in capsys.readouterr().err
+    without_start = [f for f in flags if f not in ("--start", str(start))]   # a rerun: its record names the start
+    assert learner.main(without_start + ["--samples", "160"]) == 0
+    assert json.loads((run / "learner.json").read_text())["key"]["start"] == str(start)
+    new_run = [flags[0], str(tmp_path / "new_s0"), *without_start[2:]]    # a new run names no default's
+    assert learner.main(new_run + ["--samples", "96"]) == 1
+    assert "--start is needed" in capsys.readouterr().err and not (tmp_path / "new_s0").exists()
     normalised = tmp_path / "norm_s0"    # return normalisation: its statistics resume with the run
     norm_flags = [flags[0], str(normalised), *flags[2:], "--norm-returns"]
     assert learner.main(norm_flags + ["--samples", "64"]) == 0
