@@ -39,6 +39,9 @@ class GeneralsGymEnv(gym.Env):
         self.env_kwargs = dict(height=height, width=width, preset=preset, max_ticks=max_ticks,
                                memory=memory)
         self.env = GeneralsEnv(1, autoreset=False, **self.env_kwargs)
+        # the board size fixes the spaces: a preset's random size is drawn once, here, and kept
+        self.env_kwargs.update(height=self.env.height, width=self.env.width)
+        self.maps_drawn = False   # the first reset draws the maps' seed from np_random
         self.opponent, self.opponent_agent = opponent, None
         if isinstance(opponent, str):   # an agent spec: built here, playing seat 1 from the whole env
             import evaluate   # (torch and the rest only for an opponent that needs them)
@@ -53,9 +56,12 @@ class GeneralsGymEnv(gym.Env):
         self.action_space = spaces.Discrete(self.env.n_actions)
 
     def reset(self, *, seed=None, options=None):
+        """Gymnasium's convention: the maps come from ``self.np_random``, seeded by ``seed`` (else,
+        at the first reset, from fresh entropy); a later reset without a seed plays on the next map."""
         super().reset(seed=seed)
-        if seed is not None:
-            self.env = GeneralsEnv(1, autoreset=False, seed=seed, **self.env_kwargs)
+        if seed is not None or not self.maps_drawn:
+            self.env = GeneralsEnv(1, autoreset=False, seed=int(self.np_random.integers(2 ** 31)), **self.env_kwargs)
+            self.maps_drawn = True
         obs, info = self.env.reset(seed=None)
         if self.opponent_agent is not None:
             self.opponent_agent.reset()

@@ -1416,6 +1416,22 @@ def test_gymnasium_takes_an_agent_spec_as_opponent_and_follows_its_render_conven
         gym_env.GeneralsGymEnv(opponent="nobody")
 
 
+def test_gymnasium_maps_come_from_np_random_as_its_convention_says():
+    """reset(seed) seeds np_random and the maps with it (the same seed, the same game); unseeded
+    envs draw from fresh entropy (two differ); a reset without a seed goes on to the next map; a
+    preset's board size, drawn once, stays that of the observation space."""
+    first = [gym_env.GeneralsGymEnv().reset(seed=9)[0] for _ in range(2)]
+    np.testing.assert_array_equal(*first)
+    assert not np.array_equal(gym_env.GeneralsGymEnv().reset()[0], gym_env.GeneralsGymEnv().reset()[0])
+    env = gym_env.GeneralsGymEnv()
+    again = [env.reset(seed=9)[0], env.reset()[0], env.reset(seed=9)[0]]
+    np.testing.assert_array_equal(again[0], first[0])
+    np.testing.assert_array_equal(again[2], first[0])
+    assert not np.array_equal(again[1], first[0])
+    real = gym_env.GeneralsGymEnv(preset="1v1")
+    assert all(real.reset(seed=s)[0].shape == real.observation_space.shape for s in range(6))
+
+
 def test_pettingzoo_state_lies_in_its_state_space():
     env = pettingzoo_env.GeneralsParallelEnv(height=7, width=9)
     env.reset(seed=2)
