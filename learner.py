@@ -45,8 +45,7 @@ class LearnerConfig:
     precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
                             choices=["auto", *nets.PRECISIONS], runtime=True, ppo="precision")
     compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
-                                  "compiler is at hand); 1.5x the samples per CPU second in bf16 with AMX, its "
-                                  "half minute of compiling counted", "run",
+                                  "compiler is at hand); its compiling is counted in the CPU minutes", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
     progress: bool = option(True, "show a progress bar", "run", runtime=True)
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",

@@ -186,14 +186,15 @@ class GeneralsConfig(StageFlags):
     observation: str = option("memory", "the networks' input: classic (the 18 planes of one tick) or memory (plus "
                                          "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
                               choices=["classic", "memory"], keys=(*BC_KEY, "hasp"))
-    precision: str = option("auto", "bf16 autocast for every network pass (about 2x faster on CPUs with AMX / "
-                                    "AVX-512 bf16; falls back to fp32 elsewhere), or fp32; auto: bf16 where native. "
+    precision: str = option("auto", "bf16 autocast for every network pass (faster on CPUs with AMX / AVX-512 bf16; "
+                                    "falls back to fp32 elsewhere; docs/reference.md: its speed), or fp32; auto: bf16 where "
+                                    "native. "
                                     "How a command runs, like --device: each stage records what it used", "run",
                             choices=["auto", *nets.PRECISIONS], runtime=True, ppo="precision", hasp_ppo="precision")
     compile: str = option("auto", "torch.compile the networks' passes in PPO training: on, off, or auto (on where "
-                                  "a compiler is at hand, off with --quick); 1.5-2.3x the samples per second in "
-                                  "bf16 on a CPU with AMX, 1.3x in fp32, about half a minute of compiling per "
-                                  "policy. How a command runs, like --precision: not part of a stage's key", "run",
+                                  "a compiler is at hand, off with --quick); more samples per second at a start-up "
+                                  "cost of compiling each policy (docs/reference.md: how much). How a command runs, like "
+                                  "--precision: not part of a stage's key", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"),
@@ -201,8 +202,8 @@ class GeneralsConfig(StageFlags):
     iterations: int = option(1464, "PPO iterations per policy (every policy gets the same; 1464 x 32 games x 64 "
                                    "steps: 3M samples, the default run's budget per generation)",
                              "training", minimum=1, keys=PPO_KEY, ppo="iterations")
-    update_epochs: int = option(1, "PPO passes over each rollout (the learner benchmark: 1 pass in 8 minibatches "
-                                   "learns as much per sample as 2 in 4, at 1.5x the samples per CPU second)",
+    update_epochs: int = option(1, "PPO passes over each rollout (the default, 1 pass in 8 minibatches, is the "
+                                   "learner benchmark's choice: docs/learner.md)",
                                 "training", minimum=1, keys=PPO_KEY, ppo="update_epochs")
     n_minibatches: int = option(8, "PPO minibatches per pass over a rollout", "training",
                                 minimum=1, keys=PPO_KEY, before=4, ppo="n_minibatches")
@@ -229,8 +230,7 @@ class GeneralsConfig(StageFlags):
                             minimum=0, keys=PPO_KEY, before=0, ppo="lr_warmup")
     adv_keep: float = option(1.0, "share of each PPO minibatch, by largest |advantage|, in the policy loss",
                              "training", above=0, maximum=1, keys=PPO_KEY, before=1.0, ppo="adv_keep")
-    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr (the "
-                                        "learner benchmark: 3x learnt no more)", "training",
+    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr", "training",
                                    above=0, keys=PPO_KEY, before=1.0, ppo="value_lr_scale")
     kl_coef: float = option(0.0, "weight of KL(policy || the FloBot imitator) in every PPO loss: fine-tuning "
                                  "that keeps the clone's skills (0: off)", "training", minimum=0, keys=PPO_KEY,
@@ -282,8 +282,8 @@ class GeneralsConfig(StageFlags):
                                      hasp_ppo="update_epochs")
     hasp_ent_coef: float = option(0.01, "entropy bonus on the choice of sub-policy", "hasp", keys=("hasp",),
                                   hasp_ppo="ent_coef")
-    hasp_lr: float = option(1e-2, "Adam learning rate of the high-level policy, annealed linearly to 0 (the HASP "
-                                  "benchmark's best: 1e-2 with a pick every 16 ticks)", "hasp", above=0,
+    hasp_lr: float = option(1e-2, "Adam learning rate of the high-level policy, annealed linearly to 0 (the "
+                                  "default is the HASP benchmark's choice: docs/hasp.md)", "hasp", above=0,
                             keys=("hasp",), before=3e-4, hasp_ppo="lr")
     hasp_ent_anneal: bool = option(False, "anneal HASP's entropy bonus linearly to 0 over its iterations", "hasp",
                                    keys=("hasp",), before=False, hasp_ppo="anneal_ent")
