@@ -187,14 +187,14 @@ class GeneralsConfig(StageFlags):
                                          "generals_env.MEMORY_PLANES: timing, own moves, what was seen)", "training",
                               choices=["classic", "memory"], keys=(*BC_KEY, "hasp"))
     precision: str = option("auto", "bf16 autocast for every network pass (faster on CPUs with AMX / AVX-512 bf16; "
-                                    "falls back to fp32 elsewhere; docs/reference.md: its speed), or fp32; auto: bf16 where "
-                                    "native. "
-                                    "How a command runs, like --device: each stage records what it used", "run",
+                                    "falls back to fp32 elsewhere; docs/reference.md: its speed), or fp32; auto: "
+                                    "bf16 where native. How a command runs, like --device: each stage records what "
+                                    "it used", "run",
                             choices=["auto", *nets.PRECISIONS], runtime=True, ppo="precision", hasp_ppo="precision")
     compile: str = option("auto", "torch.compile the networks' passes in PPO training: on, off, or auto (on where "
                                   "a compiler is at hand, off with --quick); more samples per second at a start-up "
-                                  "cost of compiling each policy (docs/reference.md: how much). How a command runs, like "
-                                  "--precision: not part of a stage's key", "run",
+                                  "cost of compiling each policy (docs/reference.md: how much). How a command runs, "
+                                  "like --precision: not part of a stage's key", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
     n_envs: int = option(32, "games per PPO rollout step", "training", minimum=1, keys=(*PPO_KEY, "hasp"))
     n_steps: int = option(64, "PPO rollout steps per game", "training", minimum=1, keys=(*PPO_KEY, "hasp"),
