@@ -89,7 +89,8 @@ def test_the_default_generals_run_is_what_the_defaults_make(monkeypatch):
 def test_no_stage_config_default_points_into_a_run():
     """A new run directory trains everything from scratch: no default of a stage's config names a
     file or folder under runs/ (but --run-dir, where the run goes)."""
-    for cls in (pipeline.GeneralsConfig, pipeline.RPSConfig):
+    import learner
+    for cls in (pipeline.GeneralsConfig, pipeline.RPSConfig, pipeline.HASPBenchConfig, learner.LearnerConfig):
         pointing = {f.name: f.default for f in dataclasses.fields(cls)
                     if isinstance(f.default, str) and "runs/" in f.default and f.name != "run_dir"}
         assert pointing == {}, cls.__name__
