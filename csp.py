@@ -206,11 +206,6 @@ def value_targets(data: dict, cfg: GeneralsConfig) -> torch.Tensor:
     return data["returns"] - cfg.shaping * data["potential"]
 
 
-def bc_key(cfg: GeneralsConfig) -> dict:
-    """The warm start's stage key; the value targets depend on --shaping only when the value head is fitted."""
-    return pipeline.stage_key(cfg, "bc", **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
-
-
 def build_bc(run: Run) -> dict:
     """The imitation warm start: behavioural cloning of FloBot into a fresh ConvPolicy (with
     --bc-patience, early stopping on held-out games), then --dagger-rounds rounds of DAgger, each
@@ -357,7 +352,7 @@ def warm_start(run: Run) -> dict:
         record = run.stage("bc", dict(bc_from=nets.file_digest(source / "bc.pt")), [], lambda: dict(
             copy_file(str(source / "bc.pt"), run.path("bc.pt")), **borrowed_bc_facts(source)))
     else:
-        record = run.stage("bc", bc_key(cfg), [], lambda: build_bc(run), remote=True)
+        record = run.stage("bc", pipeline.generals_stage_key(cfg, "bc"), [], lambda: build_bc(run), remote=True)
     against = {name: evaluate.cached(run, f"bc vs {label}", "bc.pt", name, cfg.eval_games, cfg.eval_maps)
                for name, label in (("flobot", "FloBot"), ("random", "random mover"))}
     # how well it imitates on FloBot-vs-FloBot games of maps it never trained on (seed + 1000)
@@ -392,7 +387,7 @@ def borrowed_bc(run: Run) -> Path:
     if not (source / "bc.pt").is_file() or not manifest.is_file():
         raise FileNotFoundError(f"--bc-from {source}: not a generals run directory with a bc.pt")
     record = pipeline.read_json(manifest, "run manifest")["stages"].get("bc", {})
-    if record.get("key") != bc_key(run.cfg):
+    if record.get("key") != pipeline.generals_stage_key(run.cfg, "bc"):
         raise ValueError(f"--bc-from {source}: its bc.pt was made with other warm-start flags than this run's")
     return source
 
@@ -407,23 +402,24 @@ def borrowed_bc_facts(source: Path) -> dict:
 def counter_self_play(run: Run) -> list[dict]:
     """Algorithm 1, lines 1-9: the achievement-seeded sub-policy csp_0, then each generation from
     the BC weights (re-initialised), trained only against the frozen previous generation."""
-    cfg, key = run.cfg, pipeline.stage_key(run.cfg, "ppo")
+    cfg = run.cfg
     if cfg.seed_policy:
         run.stage("csp_0", dict(seed_policy=nets.file_digest(checked_seed_policy(run))), ["bc.pt"],
                   lambda: copy_file(cfg.seed_policy, run.path("csp_0.pt")))
     else:
-        run.stage("csp_0", key, ["bc.pt"], lambda: train_generals_policy(
+        run.stage("csp_0", pipeline.generals_stage_key(cfg, "csp_0"), ["bc.pt"], lambda: train_generals_policy(
             run, "csp_0.pt", "bc.pt", cfg.seed, "csp_0: self-play + top-half achievement", style="top"), remote=True)
     chain, last = [], 1 if cfg.until == "csp_1" else cfg.n_subpolicies
     styles = cfg.csp_styles.split(",") if cfg.csp_styles else []
     for i in range(1, last + 1):
         against = f"csp_{i - 1}.pt" if cfg.csp_opponent == "previous" else "csp_0.pt"
         style = styles[(i - 1) % len(styles)] if styles else None
-        run.stage(f"csp_{i}", key, ["bc.pt", against], lambda: train_generals_policy(
-            run, f"csp_{i}.pt", "bc.pt", cfg.seed + i,
-            f"csp_{i} vs {Path(against).stem}" + (f" + {style} style" if style else ""),
-            opponent=frozen(load(run, against), cfg), style=style, anneal_style=style is not None,
-            margin_against=against if cfg.csp_margin else None), remote=True)
+        run.stage(f"csp_{i}", pipeline.generals_stage_key(cfg, f"csp_{i}"), ["bc.pt", against],
+                  lambda: train_generals_policy(
+                      run, f"csp_{i}.pt", "bc.pt", cfg.seed + i,
+                      f"csp_{i} vs {Path(against).stem}" + (f" + {style} style" if style else ""),
+                      opponent=frozen(load(run, against), cfg), style=style, anneal_style=style is not None,
+                      margin_against=against if cfg.csp_margin else None), remote=True)
         # where the generation started (the BC weights) against the same opponent on the same maps,
         # so the chain table shows what training gained beside what the restart gave away; and
         # against FloBot, which no generation trains against
@@ -474,9 +470,10 @@ def held_out_agents(run: Run) -> dict:
             run.stage(f"heldout_{name}", dict(heldout_from=nets.file_digest(source)), [],
                       lambda: copy_file(str(source), run.path(file)))
             return
-        run.stage(f"heldout_{name}", pipeline.stage_key(cfg, "ppo"), ["bc.pt"], lambda: train_generals_policy(
-            run, file, "bc.pt", cfg.seed + pipeline.HELDOUT_SEEDS + rewards.REGIONS.index(region),
-            f"{name}: self-play + achievement", style=region), remote=True)
+        run.stage(f"heldout_{name}", pipeline.generals_stage_key(cfg, f"heldout_{name}"), ["bc.pt"],
+                  lambda: train_generals_policy(
+                      run, file, "bc.pt", cfg.seed + pipeline.HELDOUT_SEEDS + rewards.REGIONS.index(region),
+                      f"{name}: self-play + achievement", style=region), remote=True)
 
     def land_shares(name: str) -> dict:
         file = "bc.pt" if name == "bc" else f"heldout_{name}.pt"
@@ -498,9 +495,11 @@ def table3(run: Run) -> dict:
     """Table 3: one agent trained against sub-policies 1-3 together, against each of them, beside
     the best sub-policy against each (its best response in the pool)."""
     cfg, against = run.cfg, ["csp_1.pt", "csp_2.pt", "csp_3.pt"]
-    run.stage("vs_csp123", pipeline.stage_key(cfg, "ppo"), ["bc.pt", *against], lambda: train_generals_policy(
-        run, "vs_csp123.pt", "bc.pt", cfg.seed + pipeline.TABLE3_SEED, "trained vs sub-policies 1-3",
-        opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + pipeline.TABLE3_SEED)), remote=True)
+    run.stage("vs_csp123", pipeline.generals_stage_key(cfg, "vs_csp123"), ["bc.pt", *against],
+              lambda: train_generals_policy(
+                  run, "vs_csp123.pt", "bc.pt", cfg.seed + pipeline.TABLE3_SEED, "trained vs sub-policies 1-3",
+                  opponent=pool([load(run, f) for f in against], [1 / 3] * 3, cfg, cfg.seed + pipeline.TABLE3_SEED)),
+              remote=True)
     table = {}
     for j in (1, 2, 3):
         trained = evaluate.cached(run, f"vs_csp123 vs csp_{j}", "vs_csp123.pt", f"csp_{j}.pt", cfg.eval_games,
@@ -519,7 +518,8 @@ def self_play_round(run: Run, k: int, r: int, rounds: int) -> None:
     its own checkpoint: a killed run loses one round, and the rounds give the budget curve."""
     cfg, seed = run.cfg, run.cfg.seed + pipeline.SELFPLAY_SEEDS + k
     latest = "bc.pt" if r == 0 else f"selfplay_{k}_round{r - 1}.pt"
-    run.stage(f"selfplay_{k}_round{r}", pipeline.stage_key(cfg, "selfplay", round=r), ["bc.pt", latest],
+    run.stage(f"selfplay_{k}_round{r}", pipeline.generals_stage_key(cfg, f"selfplay_{k}_round{r}"),
+              ["bc.pt", latest],
               lambda: train_generals_policy(
                   run, f"selfplay_{k}_round{r}.pt", latest, seed + 1000 * r, f"selfplay_{k} round {r + 1}/{rounds}",
                   opponent=pool([load(run, latest), load(run, "bc.pt")],
@@ -543,7 +543,7 @@ def self_play_baseline(run: Run) -> None:
             net, metadata = nets.load_checkpoint(run.path(last), expected_class="ConvPolicy")
             return save_stage(run, f"selfplay_{k}.pt", net, dict(metadata, rounds=rounds, samples=samples,
                                                                  seconds=seconds))
-        run.stage(f"selfplay_{k}", pipeline.stage_key(cfg, "selfplay"), [last], baseline)
+        run.stage(f"selfplay_{k}", pipeline.generals_stage_key(cfg, f"selfplay_{k}"), [last], baseline)
     run.side_by_side(*[lambda k=k: one_seed(k) for k in range(cfg.selfplay_seeds)])
     samples = [str(run.manifest["stages"][f"selfplay_{k}"]["samples"]) for k in range(cfg.selfplay_seeds)]
     run.say(f"  self-play seeds: {rounds} rounds each, samples {' '.join(samples)}")

@@ -243,17 +243,6 @@ def hasp_training(cfg, subs: list[Path], clone: Path, seed: int, iterations: int
     return meta.cpu(), ppo_cfg, history
 
 
-# The paper's HASP (Algorithm 1, section 3.3): a pick every tick, trained in self-play, a small
-# network over the board alone, Adam at PPO's usual 3e-4, a constant entropy bonus
-PAPER_HASP_SETTINGS = dict(hasp_interval=1, hasp_opponent="self", hasp_lr=3e-4, hasp_ent_anneal=False,
-                           meta_layers=2, meta_trunk="none", meta_summary=False, meta_core="none")
-
-
-def paper_config(cfg: pipeline.GeneralsConfig) -> pipeline.GeneralsConfig:
-    """The paper's HASP on this run: PAPER_HASP_SETTINGS, for --paper-hasp-iterations iterations."""
-    return dataclasses.replace(cfg, **PAPER_HASP_SETTINGS, hasp_iterations=cfg.paper_hasp_iterations)
-
-
 def train_hasp(run: Run, cfg: pipeline.GeneralsConfig, name: str, seed: int, subs: list[str]) -> dict:
     """Algorithm 1, lines 11-14: a fresh high-level policy over the run's frozen sub-policies with
     the settings of ``cfg``, saved as <name>.pt, resumable part-way as the PPO stages of csp.py are."""
@@ -277,7 +266,7 @@ def train_hasp(run: Run, cfg: pipeline.GeneralsConfig, name: str, seed: int, sub
 def hasp_policies(run: Run, subs: list[str]) -> tuple[list[str], list[str]]:
     """Ours (hasp_<k>.pt, the run's settings) and the paper's (hasp_paper_<k>.pt, paper_config),
     trained unless --eval-only -> (ours, the paper's)."""
-    cfg, paper = run.cfg, paper_config(run.cfg)
+    cfg, paper = run.cfg, pipeline.paper_config(run.cfg)
     runs = [(cfg, f"hasp_{k}", cfg.seed + k) for k in range(cfg.hasp_seeds)]
     runs += [(paper, f"hasp_paper_{k}", cfg.seed + k) for k in range(cfg.paper_hasp_seeds)]
     if cfg.eval_only:
@@ -289,7 +278,7 @@ def hasp_policies(run: Run, subs: list[str]) -> tuple[list[str], list[str]]:
 
         def stage(settings, name: str, seed: int):
             inputs = [*subs, *(["bc.pt"] if settings.meta_trunk == "clone" else [])]  # the clone's layers, if used
-            run.stage(name, pipeline.stage_key(settings, "hasp"), inputs,
+            run.stage(name, pipeline.generals_stage_key(cfg, name), inputs,
                       lambda: train_hasp(run, settings, name, seed, subs), remote=True)
         run.side_by_side(*[lambda r=r: stage(*r) for r in runs])
     ours = [f"{name}.pt" for _, name, _ in runs[:cfg.hasp_seeds]]

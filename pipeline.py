@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import sys
 import tempfile
@@ -414,6 +415,41 @@ def validate(cfg) -> None:
 
 
 PAPER_HASP = "HASP (paper's settings)"  # Table 4's method of the hasp_paper_<k> seeds
+
+# The paper's HASP (Algorithm 1, section 3.3): a pick every tick, trained in self-play, a small
+# network over the board alone, Adam at PPO's usual 3e-4, a constant entropy bonus
+PAPER_HASP_SETTINGS = dict(hasp_interval=1, hasp_opponent="self", hasp_lr=3e-4, hasp_ent_anneal=False,
+                           meta_layers=2, meta_trunk="none", meta_summary=False, meta_core="none")
+
+
+def paper_config(cfg: GeneralsConfig) -> GeneralsConfig:
+    """The paper's HASP on this run: PAPER_HASP_SETTINGS, for --paper-hasp-iterations iterations."""
+    return dataclasses.replace(cfg, **PAPER_HASP_SETTINGS, hasp_iterations=cfg.paper_hasp_iterations)
+
+
+def bc_key(cfg: GeneralsConfig) -> dict:
+    """The warm start's stage key; the value targets depend on --shaping only when the value head is fitted."""
+    return stage_key(cfg, "bc", **({"value_shaping": cfg.shaping} if cfg.bc_value_coef else {}))
+
+
+# The trained stages of a generals run, by name, and the key each one's result depends on: csp.py
+# and hasp.py key their stages by this table, and the tests check every committed manifest against it.
+GENERALS_STAGES = (
+    (r"bc", lambda cfg, name: bc_key(cfg)),
+    (r"csp_\d+|heldout_\w+|vs_csp123", lambda cfg, name: stage_key(cfg, "ppo")),
+    (r"selfplay_\d+_round(\d+)", lambda cfg, name: stage_key(cfg, "selfplay", round=int(name.group(1)))),
+    (r"selfplay_\d+", lambda cfg, name: stage_key(cfg, "selfplay")),
+    (r"hasp_\d+", lambda cfg, name: stage_key(cfg, "hasp")),
+    (r"hasp_paper_\d+", lambda cfg, name: stage_key(paper_config(cfg), "hasp")),
+)
+
+
+def generals_stage_key(cfg: GeneralsConfig, stage: str) -> dict | None:
+    """The key of the generals stage named ``stage`` (GENERALS_STAGES; None: not a trained stage)."""
+    for pattern, key in GENERALS_STAGES:
+        if name := re.fullmatch(pattern, stage):
+            return key(cfg, name)
+    return None
 
 
 @dataclass

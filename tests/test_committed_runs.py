@@ -1,17 +1,14 @@
 """Every committed run's tables are what plots.py makes from its committed results: regenerated
 from a copy (checkpoints left out: plots.py reads only results, manifests and logs), byte for byte.
-And every committed generals run's stage keys are what its config's tagged fields give today, so
-that no run goes stale when the config changes."""
+And every committed generals run's stage keys are what pipeline.GENERALS_STAGES gives its config
+today, so that no run goes stale when the config changes."""
 import dataclasses
 import json
-import re
 import shutil
 from pathlib import Path
 
 import pytest
 
-import csp
-import hasp
 import pipeline
 import plots
 import options
@@ -39,23 +36,6 @@ def test_committed_tables_are_what_plots_makes_of_the_committed_results(run_dir,
     assert (copy / "tables.md").read_text() == (run_dir / "tables.md").read_text()
 
 
-def expected_key(cfg: pipeline.GeneralsConfig, stage: str) -> dict | None:
-    """The key csp.py and hasp.py give the stage named ``stage`` today (None: a stage without a config key)."""
-    if stage == "bc":
-        return csp.bc_key(cfg)
-    if re.fullmatch(r"csp_\d+|heldout_\w+|vs_csp123", stage):
-        return pipeline.stage_key(cfg, "ppo")
-    if round_ := re.fullmatch(r"selfplay_\d+_round(\d+)", stage):
-        return pipeline.stage_key(cfg, "selfplay", round=int(round_.group(1)))
-    if re.fullmatch(r"selfplay_\d+", stage):
-        return pipeline.stage_key(cfg, "selfplay")
-    if re.fullmatch(r"hasp_\d+", stage):
-        return pipeline.stage_key(cfg, "hasp")
-    if re.fullmatch(r"hasp_paper_\d+", stage):
-        return pipeline.stage_key(hasp.paper_config(cfg), "hasp")
-    return None
-
-
 @pytest.mark.parametrize("run_dir", GENERALS_RUNS, ids=[str(p.relative_to(ROOT)) for p in GENERALS_RUNS])
 def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
     monkeypatch.chdir(ROOT)
@@ -63,7 +43,7 @@ def test_committed_generals_runs_keep_their_stage_keys(run_dir, monkeypatch):
                             existing=True)
     checked, borrowed = 0, 0
     for stage, record in run.manifest["stages"].items():
-        expected = expected_key(run.cfg, stage)
+        expected = pipeline.generals_stage_key(run.cfg, stage)   # the key csp.py and hasp.py give it today
         copied = {"seed_policy", "heldout_from", "bc_from"} & set(record["key"])  # csp_0, the held-out agents, bc: another run's
         borrowed += bool(copied)
         if expected is not None and not copied:

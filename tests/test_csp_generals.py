@@ -210,9 +210,9 @@ def test_shaped_value_targets_are_the_discounted_sum_of_the_reward_ppo_trains_on
 
 def test_the_warm_starts_key_depends_on_shaping_only_when_its_value_head_is_fitted():
     base = GeneralsConfig(progress=False, bc_value_coef=0.0)
-    assert csp.bc_key(base) == csp.bc_key(csp.dataclasses.replace(base, shaping=0.3))
+    assert pipeline.bc_key(base) == pipeline.bc_key(csp.dataclasses.replace(base, shaping=0.3))
     fitted = csp.dataclasses.replace(base, bc_value_coef=0.5)
-    assert csp.bc_key(fitted) != csp.bc_key(csp.dataclasses.replace(fitted, shaping=0.3))
+    assert pipeline.bc_key(fitted) != pipeline.bc_key(csp.dataclasses.replace(fitted, shaping=0.3))
 
 
 @pytest.mark.parametrize("observation", ["classic", "memory"])

@@ -249,6 +249,6 @@ def test_the_papers_hasp_preset_keeps_the_key_its_runs_were_made_with():
     settings had before each lever was added, so the committed hasp_paper_<k> stages stay current."""
     hasp_fields = options.key_fields(pipeline.GeneralsConfig, "hasp")
     before = {k: v for k, v in options.later_values(pipeline.GeneralsConfig).items() if k in hasp_fields}
-    assert hasp.PAPER_HASP_SETTINGS == before
-    cfg = hasp.paper_config(pipeline.GeneralsConfig(hasp_interval=16, hasp_opponent="pool", hasp_lr=1e-2))
+    assert pipeline.PAPER_HASP_SETTINGS == before
+    cfg = pipeline.paper_config(pipeline.GeneralsConfig(hasp_interval=16, hasp_opponent="pool", hasp_lr=1e-2))
     assert (cfg.hasp_interval, cfg.hasp_opponent, cfg.hasp_lr) == (1, "self", 3e-4)

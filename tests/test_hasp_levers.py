@@ -309,7 +309,7 @@ def test_hasp_trained_against_the_pool_with_a_pick_every_4_ticks(quick_generals_
     assert manifest["stages"]["hasp_0"]["key"]["hasp_lr"] == 0.01
     # the paper's settings keep the key they had before the levers existed, so older runs stay up to date:
     # a run's paper row (hasp_paper_<k>) has the key the 1M run gave its HASP seeds, made before the levers
-    paper = pipeline.stage_key(hasp.paper_config(pipeline.GeneralsConfig()), "hasp")
+    paper = pipeline.stage_key(pipeline.paper_config(pipeline.GeneralsConfig()), "hasp")
     assert not {"hasp_interval", "hasp_opponent", "meta_layers", "hasp_lr"} & set(paper) and "hasp_ent_coef" in paper
     older = json.loads((Path(__file__).parents[1] / "runs/generals_1m_value/manifest.json").read_text())
     assert paper == older["stages"]["hasp_0"]["key"]
