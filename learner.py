@@ -26,7 +26,7 @@ import options
 import pipeline
 import ppo
 import rewards
-from options import option
+from options import option, reused
 
 # the self-play opponents of the learner -> its seats (samples per game tick: one per learner seat);
 # any other --opponent is an agent spec of evaluate.py (flobot, a checkpoint, ...) in seat 1
@@ -40,14 +40,13 @@ class LearnerConfig:
                             "FloBot clone, where the benchmark's arms start) (default: '', the one the run "
                             "directory's learner.json names; a new run must give it)", "run",
                         from_record="learner.json")
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True, ppo="device")
-    threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
-    precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
-                            choices=["auto", *nets.PRECISIONS], runtime=True, ppo="precision")
+    device: str = reused(pipeline.GeneralsConfig, "device", hasp_ppo=None)
+    threads: int = reused(pipeline.GeneralsConfig, "threads", 1)
+    precision: str = reused(pipeline.GeneralsConfig, "precision", hasp_ppo=None)
     compile: str = option("auto", "torch.compile the network's passes in training: on, off, or auto (on where a "
                                   "compiler is at hand); its compiling is counted in the CPU minutes", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
-    progress: bool = option(True, "show a progress bar", "run", runtime=True)
+    progress: bool = reused(pipeline.GeneralsConfig, "progress")
     ppo_seed: int = option(0, "seeds torch and the training maps (streams 1000 + ppo_seed, never the evaluation's)",
                            "run", minimum=0)
     opponent: str = option("flobot", "whom PPO trains against: an agent spec of evaluate.py in seat 1 (flobot, a "
@@ -71,39 +70,34 @@ class LearnerConfig:
                              minimum=2, runtime=True)
     eval_seed: int = option(7, "seed of the evaluation maps", "budget", minimum=0)
     save_every: int = option(20, "iterations between saves of the resumable state", "budget", minimum=1, runtime=True)
-    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
-    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
-    shaping: float = option(1.0, "weight of the potential-based shaping (rewards.GeneralsReward; 0: off)", "game",
-                            minimum=0)
+    max_ticks: int = reused(pipeline.GeneralsConfig, "max_ticks")
+    step_penalty: float = reused(pipeline.GeneralsConfig, "step_penalty")
+    shaping: float = reused(pipeline.GeneralsConfig, "shaping", group="game")
     shaping_terms: str = option("army,land,cities", "the potential's terms the shaping uses, comma-separated "
                                                     "(rewards.POTENTIAL_TERMS, each at its own weight)", "game",
                                 before="army,land,cities")
-    n_envs: int = option(32, "games per rollout step", "ppo", minimum=1)
-    n_steps: int = option(64, "rollout steps per game", "ppo", minimum=1, ppo="n_steps")
-    update_epochs: int = option(2, "passes over each rollout", "ppo", minimum=1, ppo="update_epochs")
-    n_minibatches: int = option(4, "minibatches per pass", "ppo", minimum=1, ppo="n_minibatches")
-    lr: float = option(3e-4, "Adam learning rate", "ppo", above=0, ppo="lr")
+    n_envs: int = reused(pipeline.GeneralsConfig, "n_envs", group="ppo")
+    n_steps: int = reused(pipeline.GeneralsConfig, "n_steps", group="ppo", hasp_ppo=None)
+    update_epochs: int = reused(pipeline.GeneralsConfig, "update_epochs", 2, group="ppo")
+    n_minibatches: int = reused(pipeline.GeneralsConfig, "n_minibatches", 4, group="ppo")
+    lr: float = reused(pipeline.GeneralsConfig, "lr", group="ppo")
     anneal_lr: bool = option(True, "anneal the learning rate linearly to 0 at --samples", "ppo", ppo="anneal_lr")
-    lr_warmup: int = option(0, "iterations of linear learning-rate warm-up", "ppo", minimum=0, ppo="lr_warmup")
-    clip_coef: float = option(0.2, "surrogate (and value) clipping", "ppo", above=0, ppo="clip_coef")
-    clip_vloss: bool = option(True, "clip the value loss like the policy", "ppo", ppo="clip_vloss")
-    target_kl: float = option(0.0, "stop an update's epochs early above this approximate KL (0: never)", "ppo",
-                              minimum=0, ppo="target_kl")
-    ent_coef: float = option(0.003, "entropy bonus", "ppo", ppo="ent_coef")
-    vf_coef: float = option(0.5, "value loss weight", "ppo", minimum=0, ppo="vf_coef")
+    lr_warmup: int = reused(pipeline.GeneralsConfig, "lr_warmup", group="ppo")
+    clip_coef: float = reused(pipeline.GeneralsConfig, "clip_coef", group="ppo")
+    clip_vloss: bool = reused(pipeline.GeneralsConfig, "clip_vloss", group="ppo")
+    target_kl: float = reused(pipeline.GeneralsConfig, "target_kl", group="ppo")
+    ent_coef: float = reused(pipeline.GeneralsConfig, "ent_coef", group="ppo")
+    vf_coef: float = reused(pipeline.GeneralsConfig, "vf_coef", group="ppo")
     gamma: float = option(0.995, "discount", "ppo", above=0, maximum=1, ppo="gamma")
-    gae_lambda: float = option(0.95, "GAE lambda", "ppo", minimum=0, maximum=1, ppo="gae_lambda")
-    max_grad_norm: float = option(0.5, "gradient norm clip", "ppo", above=0, ppo="max_grad_norm")
-    critic_warmup: int = option(0, "first iterations that fit only the critic's own layers", "ppo", minimum=0,
-                                ppo="critic_warmup")
+    gae_lambda: float = reused(pipeline.GeneralsConfig, "gae_lambda", group="ppo")
+    max_grad_norm: float = reused(pipeline.GeneralsConfig, "max_grad_norm", group="ppo")
+    critic_warmup: int = reused(pipeline.GeneralsConfig, "critic_warmup", group="ppo")
     kl_coef: float = option(0.0, "weight of KL(policy || the start checkpoint) (0: off)", "ppo", minimum=0,
                             ppo="kl_coef")
-    adv_keep: float = option(1.0, "share of each minibatch, by largest |advantage|, in the policy loss", "ppo",
-                             above=0, maximum=1, ppo="adv_keep")
+    adv_keep: float = reused(pipeline.GeneralsConfig, "adv_keep", group="ppo")
     ema_decay: float = option(0.0, "the saved and scored policy is an EMA of the weights, this decay per step "
                                    "(0: the weights themselves)", "ppo", minimum=0, maximum=0.9999, ppo="ema_decay")
-    value_lr_scale: float = option(1.0, "learning rate of the critic's own layers as a multiple of --lr", "ppo",
-                                   above=0, before=1.0, ppo="value_lr_scale")
+    value_lr_scale: float = reused(pipeline.GeneralsConfig, "value_lr_scale", group="ppo", before=1.0)
     norm_returns: bool = option(False, "divide the training reward by a running std of the discounted return "
                                        "(return normalisation, ppo.ReturnScale)", "ppo", before=False)
 

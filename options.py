@@ -32,6 +32,20 @@ def option(default, help: str, group: str | None = None, *, keys: tuple[str, ...
                                             **extra})
 
 
+def reused(config_cls, name: str, default=dataclasses.MISSING, **tags):
+    """``config_cls``'s field ``name`` declared again in another config (a benchmark's), so that a
+    setting is defined once: its help, --help group, limits and PPO tags, with this config's own
+    ``default`` (else the same) and ``tags`` over them (a tag given as None is dropped). The stages
+    whose keys hold it and its ``before`` are each config's own, never carried over."""
+    source = next((f for f in dataclasses.fields(config_cls) if f.name == name), None)
+    if source is None:
+        raise TypeError(f"{config_cls.__name__} has no field {name!r} to reuse")
+    metadata = {k: v for k, v in source.metadata.items() if k not in ("keys", "before")}
+    metadata.update(keys=(), **tags)
+    return field(default=source.default if default is dataclasses.MISSING else default,
+                 metadata={k: v for k, v in metadata.items() if v is not None})
+
+
 def key_fields(config_cls, stage: str) -> tuple[str, ...]:
     """The fields of ``config_cls`` in the key of ``stage``, in declaration order."""
     return tuple(f.name for f in dataclasses.fields(config_cls) if stage in f.metadata.get("keys", ()))

@@ -43,7 +43,7 @@ import generals_env
 import nets
 import options
 import rewards
-from options import option
+from options import option, reused
 
 
 # =========================================================================== configs
@@ -203,8 +203,8 @@ class GeneralsConfig(StageFlags):
     iterations: int = option(1464, "PPO iterations per policy (every policy gets the same; 1464 x 32 games x 64 "
                                    "steps: 3M samples, the default run's budget per generation)",
                              "training", minimum=1, keys=PPO_KEY, ppo="iterations")
-    update_epochs: int = option(1, "PPO passes over each rollout (the default, 1 pass in 8 minibatches, is the "
-                                   "learner benchmark's choice: docs/learner.md)",
+    update_epochs: int = option(1, "PPO passes over each rollout (docs/learner.md: what passes and minibatches "
+                                   "learn per sample and per CPU second)",
                                 "training", minimum=1, keys=PPO_KEY, ppo="update_epochs")
     n_minibatches: int = option(8, "PPO minibatches per pass over a rollout", "training",
                                 minimum=1, keys=PPO_KEY, before=4, ppo="n_minibatches")
@@ -460,13 +460,12 @@ class HASPBenchConfig:
     sub_run: str = option("", "the finished run whose sub-policies HASP picks from and whose held-out agents and "
                               "FloBot score it, e.g. runs/generals_1m_value (default: '', the one the arm's "
                               "bench.json names; a new arm must give it)", "run", from_record="bench.json")
-    device: str = option("cpu", "cpu or cuda", "run", runtime=True, hasp_ppo="device")
-    threads: int = option(1, "CPU threads of torch and the simulator", "run", minimum=1, runtime=True)
-    precision: str = option("auto", "bf16 autocast (auto: where the CPU has native bf16 units) or fp32", "run",
-                            choices=["auto", *nets.PRECISIONS], runtime=True, hasp_ppo="precision")
+    device: str = reused(GeneralsConfig, "device", ppo=None)
+    threads: int = reused(GeneralsConfig, "threads", 1)
+    precision: str = reused(GeneralsConfig, "precision", ppo=None)
     compile: str = option("off", "torch.compile the high-level network in training (on, off, auto)", "run",
                           choices=list(nets.COMPILE_CHOICES), runtime=True)
-    progress: bool = option(True, "show a progress bar", "run", runtime=True)
+    progress: bool = reused(GeneralsConfig, "progress")
     seed: int = option(0, "seeds torch, the network and the training maps (stream 2000 + seed, never the "
                           "evaluation's)", "run", minimum=0)
     samples: int = option(500_000, "training budget in ticks played by HASP's learning seats (with a pick "
@@ -477,32 +476,23 @@ class HASPBenchConfig:
     eval_games: int = option(200, "games per opponent per score (seats alternated)", "budget", minimum=2, runtime=True)
     eval_seed: int = option(1, "seed of the evaluation maps (the sub-run's Table 4 maps: its --seed + 1)", "budget",
                             minimum=0)
-    max_ticks: int = option(400, "game length cap in ticks; a game still running is a draw", "game", minimum=1)
-    step_penalty: float = option(0.005, "the paper's reward on every tick that ends no game", "game")
-    gamma: float = option(0.995, "discount per tick", "game", above=0, maximum=1)
-    observation: str = option("memory", "the planes the networks read (the sub-run's)", "game",
-                              choices=["classic", "memory"])
-    hasp_opponent: str = option("self", "self (both seats play HASP, Algorithm 1), pool (seat 1: each game one "
-                                        "of the frozen sub-policies or HASP's latest self) or hardest (the same "
-                                        "pool, each game's member drawn by how little HASP scores against it)",
-                                "hasp", choices=["self", "pool", "hardest"])
-    hasp_interval: int = option(1, "ticks each pick lasts (the paper: 1)", "hasp", minimum=1)
-    hasp_ent_coef: float = option(0.01, "entropy bonus on the choice", "hasp", hasp_ppo="ent_coef")
-    hasp_ent_anneal: bool = option(False, "anneal the entropy bonus linearly to 0 over the budget", "hasp",
-                                   before=False, hasp_ppo="anneal_ent")
-    hasp_update_epochs: int = option(4, "PPO passes over each rollout", "hasp", minimum=1, hasp_ppo="update_epochs")
-    meta_channels: int = option(16, "width of the high-level network", "hasp", minimum=1)
-    meta_layers: int = option(2, "conv layers of the high-level network before its global pooling", "hasp",
-                              minimum=1)
-    meta_trunk: str = option("none", "none, or clone: below the high-level network's convs the sub-run's FloBot "
-                                     "clone's shared layers (its bc.pt), trained on", "hasp",
-                             choices=["none", "clone"], before="none")
-    meta_summary: bool = option(False, "the high-level network's heads also read where each side's land lies and "
-                                       "the public scores (nets.opponent_summary)", "hasp", before=False)
-    meta_core: str = option("none", "none, or gru: the high-level network's heads also read a GRU memory of the "
-                                    "game, stepped at each pick", "hasp", choices=list(nets.CORES), before="none")
-    n_envs: int = option(32, "games per rollout step", "hasp", minimum=1)
-    n_steps: int = option(64, "decisions per game per rollout", "hasp", minimum=1, hasp_ppo="n_steps")
+    max_ticks: int = reused(GeneralsConfig, "max_ticks")
+    step_penalty: float = reused(GeneralsConfig, "step_penalty")
+    gamma: float = option(0.995, "discount per tick (the high-level policy's per pick: gamma ** --hasp-interval)",
+                          "game", above=0, maximum=1)
+    observation: str = reused(GeneralsConfig, "observation", group="game")
+    hasp_opponent: str = reused(GeneralsConfig, "hasp_opponent", "self")   # the paper's settings by default
+    hasp_interval: int = reused(GeneralsConfig, "hasp_interval", 1)
+    hasp_ent_coef: float = reused(GeneralsConfig, "hasp_ent_coef")
+    hasp_ent_anneal: bool = reused(GeneralsConfig, "hasp_ent_anneal", before=False)
+    hasp_update_epochs: int = reused(GeneralsConfig, "hasp_update_epochs")
+    meta_channels: int = reused(GeneralsConfig, "meta_channels")
+    meta_layers: int = reused(GeneralsConfig, "meta_layers")
+    meta_trunk: str = reused(GeneralsConfig, "meta_trunk", before="none")
+    meta_summary: bool = reused(GeneralsConfig, "meta_summary", before=False)
+    meta_core: str = reused(GeneralsConfig, "meta_core", before="none")
+    n_envs: int = reused(GeneralsConfig, "n_envs", group="hasp")
+    n_steps: int = reused(GeneralsConfig, "n_steps", group="hasp", ppo=None)
     lr: float = option(3e-4, "Adam learning rate", "hasp", above=0, hasp_ppo="lr")
 
 

@@ -466,6 +466,25 @@ def test_a_stage_flag_named_like_a_ppo_setting_declares_the_setting_it_feeds():
     assert (rps.lr, rps.n_steps, rps.iterations, rps.ent_coef, rps.seed) == (0.1, 3, 9, 0.5, 4)
 
 
+def test_a_benchmark_reuses_a_stage_setting_with_its_own_default_and_keys():
+    """options.reused declares a setting once: the benchmark's field has the stage config's help,
+    limits and PPO tags, its own default, never the stage's keys or ``before``; a tag given as None
+    is dropped, and a field the source lacks is refused by name."""
+    import learner
+    source = {f.name: f for f in dataclasses.fields(GeneralsConfig)}
+    bench = {f.name: f for f in dataclasses.fields(pipeline.HASPBenchConfig)}
+    assert bench["hasp_interval"].metadata["help"] == source["hasp_interval"].metadata["help"]
+    assert (bench["hasp_interval"].default, source["hasp_interval"].default) == (1, 16)
+    assert bench["hasp_interval"].metadata["keys"] == () and "before" not in bench["hasp_interval"].metadata
+    assert source["hasp_interval"].metadata["before"] == 1 and "hasp" in source["hasp_interval"].metadata["keys"]
+    assert "ppo" in source["n_steps"].metadata and "ppo" not in bench["n_steps"].metadata   # dropped by None
+    assert bench["n_steps"].metadata["hasp_ppo"] == "n_steps" and bench["n_steps"].metadata["minimum"] == 1
+    learner_lr = next(f for f in dataclasses.fields(learner.LearnerConfig) if f.name == "lr")
+    assert learner_lr.metadata["group"] == "ppo" and learner_lr.metadata["ppo"] == "lr"
+    with pytest.raises(TypeError, match="GeneralsConfig has no field 'learning_rate' to reuse"):
+        options.reused(GeneralsConfig, "learning_rate")
+
+
 def test_one_table_of_sections_names_what_csp_builds_and_what_until_takes():
     assert list(csp.SECTION_BUILDS) == list(pipeline.GENERALS_SECTIONS)
     until = next(f for f in dataclasses.fields(GeneralsConfig) if f.name == "until").metadata["choices"]
