@@ -434,6 +434,9 @@ def test_heldout_from_takes_another_runs_test_agents_as_they_are(quick_generals_
 def test_every_ppo_lever_reaches_the_pipeline_and_keys_stay_as_they_were_at_its_default():
     cfg = pipeline.GeneralsConfig(clip_coef=0.1, value_lr_scale=3.0, lr_warmup=5, adv_keep=0.5, target_kl=0.02)
     ppo_cfg = csp.generals_ppo_config(cfg, seed=7, iterations=3)
+    assert ppo_cfg.target_kl == 0.02 and ppo_cfg.compile is False   # --compile auto is resolved by the run
+    assert csp.generals_ppo_config(pipeline.GeneralsConfig(), 7, 3).target_kl is None   # 0: no early stop
+    assert csp.generals_ppo_config(pipeline.GeneralsConfig(compile="on"), 7, 3).compile is True
     assert (ppo_cfg.clip_coef, ppo_cfg.value_lr_scale, ppo_cfg.lr_warmup, ppo_cfg.adv_keep) == (0.1, 3.0, 5, 0.5)
     assert ppo_cfg.seed == 7 and ppo_cfg.iterations == 3 and ppo_cfg.n_minibatches == cfg.n_minibatches
     key = pipeline.stage_key(cfg, "ppo")
