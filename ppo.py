@@ -5,8 +5,9 @@ it: PPOConfig (and ``config_of``, the one place a stage's flags become one), the
 learner's seats, the frozen opponents in the others), GAE, the clipped-surrogate loss and the
 update, then ``train``, the loop that runs them; then behavioural cloning (``imitate``), the
 warm start every generals policy starts from. The networks, the masked categorical they sample
-from, the agents and checkpoints are nets.py's; nothing runs at import; ``python bench/ppo_speed.py`` times the generals training loop against its
-network-only bound. Imports the environments, nets.py and options.py: never the pipeline or a stage.
+from, the agents and checkpoints are nets.py's; nothing runs at import; ``python
+bench/ppo_speed.py`` times the generals training loop against its network-only bound. Imports
+the environments, nets.py and options.py: never the pipeline or a stage.
 
 Environment interface (``rps_env.RPSEnv`` and ``generals_env.GeneralsEnv``)::
 
