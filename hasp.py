@@ -287,16 +287,23 @@ def hasp_policies(run: Run, subs: list[str]) -> tuple[list[str], list[str]]:
     return ours, papers
 
 
+def member_labels(run_dir: Path, members: list[str]) -> list[str]:
+    """Each member's name in a pool's tables (``members``: paths relative to ``run_dir``): its
+    file's stem, or folder/stem where two members share a stem (csp_1.pt of two runs)."""
+    stems = [Path(m).stem for m in members]
+    folder = [Path(os.path.normpath(Path(run_dir, m))).parent.name for m in members]
+    return [f"{f}/{stem}" if stems.count(stem) > 1 else stem for f, stem in zip(folder, stems)]
+
+
 def score_matrix(run: Run, members: list[str], games: int, seed: int) -> np.ndarray:
     """(n, n): the score of row against column (win 1, draw 1/2) between ``members`` (checkpoint specs
     of the run) over ``games`` games a pair on the maps of ``seed``, seats alternated; 1/2 on the
     diagonal, by symmetry; score[j, i] = 1 - score[i, j]."""
-    n = len(members)
+    n, labels = len(members), member_labels(run.dir, members)
     score = np.full((n, n), 0.5)
     for i in range(n):
         for j in range(i + 1, n):
-            result = evaluate.cached(run, f"{Path(members[i]).stem} vs {Path(members[j]).stem}", members[i], members[j],
-                                  games, seed)
+            result = evaluate.cached(run, f"{labels[i]} vs {labels[j]}", members[i], members[j], games, seed)
             score[i, j], score[j, i] = result["score"], 1 - result["score"]
     return score
 
@@ -436,7 +443,7 @@ def pool_member(run: Run, checkpoint: str) -> str:
     raise FileNotFoundError(f"no checkpoint {checkpoint} (nor {run.path(checkpoint)})")
 
 
-def member_style(run: Run, member: str, games: int) -> dict:
+def member_style(run: Run, member: str, label: str, games: int) -> dict:
     """evaluate.style_stats of a pool member (a spec of the run: kept as a stage record, so a rerun
     plays nothing) on the evaluation maps."""
     cfg = run.cfg
@@ -445,7 +452,7 @@ def member_style(run: Run, member: str, games: int) -> dict:
         return evaluate.style_stats(str(run.path(member)), games, cfg.eval_maps, cfg.max_ticks, cfg.device,
                                     precision=cfg.precision)
     key = dict(games=games, seed=cfg.eval_maps, max_ticks=cfg.max_ticks)
-    return run.stage(f"style {Path(member).stem}", key, [member], lambda: dict(files=[], style=measure()),
+    return run.stage(f"style {label}", key, [member], lambda: dict(files=[], style=measure()),
                      at_least="games")["style"]
 
 
@@ -481,14 +488,16 @@ def pool_main(argv: list[str]) -> int:
                    else run.members("sub_policies", "python csp.py --game generals"))
         if len(members) < 2 or len(set(members)) < len(members):
             raise ValueError(f"a pool needs at least two different members, got {', '.join(members) or 'none'}")
-        name = args.name or ("sub_policies" if not args.checkpoints else ",".join(Path(m).stem for m in members))
+        labels = member_labels(run.dir, members)
+        name = args.name or ("sub_policies" if not args.checkpoints else ",".join(labels))
         games = args.games or run.cfg.nash_games
         score = score_matrix(run, members, games, run.cfg.eval_maps)
-        pool = dict(members=[Path(m).stem for m in members], files=members, games=games, seed=run.cfg.eval_maps,
+        pool = dict(members=labels, files=members, games=games, seed=run.cfg.eval_maps,
                     score=score.tolist())
         if args.style_games:
             clone = ["bc.pt"] if run.path("bc.pt").is_file() else []
-            pool["style"] = {Path(m).stem: member_style(run, m, args.style_games) for m in [*clone, *members]}
+            pool["style"] = {label: member_style(run, m, label, args.style_games)
+                             for m, label in zip([*clone, *members], member_labels(run.dir, [*clone, *members]))}
         print(f"pool {name} ({games} games a pair, the maps of seed {run.cfg.eval_maps}):")
         print(pool_report(evaluate.pool_diversity(score, pool["members"])))
         run.write_results("pool", {name: pool}, merge=True)

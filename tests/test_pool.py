@@ -2,6 +2,7 @@
 (--csp-styles, --csp-margin, --csp-opponent, --bc-from), against known answers and on --quick artefacts."""
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,6 +109,16 @@ def test_pool_pilot_flags_on_quick_artefacts(quick_generals_run, tmp_path, monke
     assert pools["sub_policies"]["members"] == ["csp_0", "csp_1", "csp_2", "csp_3"]
     assert set(pools["sub_policies"]["style"]) == {"bc", "csp_0", "csp_1", "csp_2", "csp_3"}
     assert pools["with_outside"]["files"] == ["csp_0.pt", "../outside.pt"]   # no folder of this machine
+    same_stem = tmp_path / "elsewhere" / "csp_1.pt"   # csp_1.pt of two runs: each named by its folder too
+    same_stem.parent.mkdir()
+    shutil.copy(quick_generals_run / "csp_3.pt", same_stem)
+    assert hasp.main(["pool", "csp_1.pt", str(same_stem), "--run-dir", str(run_dir), "--games", "2",
+                      "--style-games", "2", "--name", "two_csp_1"]) == 0
+    pools = json.loads((run_dir / "results.json").read_text())["pool"]
+    assert pools["two_csp_1"]["members"] == ["pilot/csp_1", "elsewhere/csp_1"]
+    assert set(pools["two_csp_1"]["style"]) == {"bc", "pilot/csp_1", "elsewhere/csp_1"}
+    assert hasp.member_labels(Path("runs/r"), ["csp_1.pt", "../b/csp_1.pt", "../c/csp_2.pt"]) == [
+        "r/csp_1", "b/csp_1", "csp_2"]
     assert plots.main(["--game", "generals", "--run-dir", str(run_dir)]) == 0
     tables = (run_dir / "tables.md").read_text()
     assert "### Pool `sub_policies`" in tables and "### Pool `with_outside`" in tables
