@@ -927,6 +927,36 @@ def run_hasp_bench(root: Path, arms: dict[str, list[dict]], before: dict) -> Non
     print(pipeline.report(root, ["tables.md", "curves.png"], before))
 
 
+def plot_pools(root: Path) -> None:
+    """root/curves.png, the pilots of a pool side by side: for each folder of ``root`` that is a
+    generals run with CSP logs (csp.py --only csp), each generation's training score against the
+    member it trains against (moving average over 25 iterations) and, with --csp-margin, its
+    milestone scores on the milestone maps (dots)."""
+    pilots = [d for d in sorted(root.iterdir()) if (d / "manifest.json").is_file()
+              and any((d / "logs").glob("csp_*.csv*"))]
+    if not pilots:
+        raise FileNotFoundError(f"{root}: no pilot folder (a run with logs/csp_<i>.csv)")
+    before = pipeline.snapshot(root)
+    fig, axes = plt.subplots(1, len(pilots), figsize=(3.6 * len(pilots), 3.6), sharey=True, squeeze=False)
+    for ax, pilot in zip(axes[0], pilots):
+        stages = pipeline.read_json(pilot / "manifest.json", "run manifest")["stages"]
+        names = sorted({p.name.split(".")[0] for p in (pilot / "logs").glob("csp_*.csv*")}, key=lambda n: int(n[4:]))
+        for name in names:
+            log = read_log(pilot / "logs" / f"{name}.csv")
+            style = stages.get(name, {}).get("style")
+            done = "" if name in stages else ", training"
+            line, = ax.plot(log["samples"], 100 * smooth(log["win_rate"], 25),
+                            label=f"{name}{f' ({style})' if style else ''}{done}")
+            marks = stages.get(name, {}).get("milestones") or []
+            ax.plot([m["samples"] for m in marks], [100 * m["score"] for m in marks], "o", color=line.get_color())
+        ax.axhline(50, color="grey", linewidth=0.8, linestyle=":")
+        ax.set_title(pilot.name, fontsize=9)
+    axes[0][0].set_ylabel("score against its opponent, %")
+    save_sample_axes(fig, axes[0], root / "curves.png", "Each pilot's generations in training against the member "
+                                                         "they counter (lines); milestones of --csp-margin (dots)")
+    print(pipeline.report(root, ["curves.png"], before))
+
+
 def run_ablation(root: Path) -> None:
     before = pipeline.snapshot(root)
     hasp_arms = read_hasp_bench(root)
@@ -972,11 +1002,20 @@ def run_ablation(root: Path) -> None:
     print(pipeline.report(root, written, before))
 
 
+# the subcommands of one folder: what makes their files, and their usage
+FOLDER_COMMANDS = {
+    "ablation": (run_ablation, "usage: python plots.py ablation DIR\n\nThe tables (DIR/tables.md) and curves of an "
+                               "ablation: DIR holds <arm>_s<seed>/ runs of csp.py --until csp_1, csp.py --until bc, "
+                               "learner.py or hasp.py bench."),
+    "pools": (plot_pools, "usage: python plots.py pools DIR\n\nDIR/curves.png: the training curves of the pool "
+                          "pilots in DIR (runs of csp.py --only csp), each generation against the member it counters."),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["ablation"]:
-        usage = ("usage: python plots.py ablation DIR\n\nThe tables (DIR/tables.md) and curves of an ablation: DIR "
-                 "holds <arm>_s<seed>/ runs of csp.py --until csp_1, csp.py --until bc, learner.py or hasp.py bench.")
+    if argv[:1] in (["ablation"], ["pools"]):
+        make, usage = FOLDER_COMMANDS[argv[0]]
         if argv[1:2] in (["-h"], ["--help"]):
             print(usage)
             return 0
@@ -984,14 +1023,16 @@ def main(argv: list[str] | None = None) -> int:
             print(usage if len(argv) != 2 else f"error: {argv[1]}: no such folder", file=sys.stderr)
             return 2
         try:
-            run_ablation(Path(argv[1]))
+            make(Path(argv[1]))
         except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 1
         return 0
     return pipeline.stage_main(argv, {"rps": run_rps, "generals": run_generals}, "Tables and figures of the paper.",
                                help_groups=("run", "figures"), existing=True,
-                               subcommands={"ablation DIR": "the tables and curves of an ablation folder (csp.py --until, learner.py, hasp.py bench)"})
+                               subcommands={"ablation DIR": "the tables and curves of an ablation folder (csp.py "
+                                                            "--until, learner.py, hasp.py bench)",
+                                            "pools DIR": "the training curves of the pool pilots in DIR"})
 
 
 if __name__ == "__main__":

@@ -120,6 +120,9 @@ def test_pool_pilot_flags_on_quick_artefacts(quick_generals_run, tmp_path, monke
     assert hasp.member_labels(Path("runs/r"), ["csp_1.pt", "../b/csp_1.pt", "../c/csp_2.pt"]) == [
         "r/csp_1", "b/csp_1", "csp_2"]
     assert plots.main(["--game", "generals", "--run-dir", str(run_dir)]) == 0
+    assert plots.main(["pools", str(tmp_path)]) == 0 and (tmp_path / "curves.png").stat().st_size > 10_000
+    assert plots.main(["pools", str(run_dir / "logs")]) == 1   # a folder that holds no pilot
+    assert "no pilot folder" in capsys.readouterr().err
     tables = (run_dir / "tables.md").read_text()
     assert "### Pool `sub_policies`" in tables and "### Pool `with_outside`" in tables
     assert "| style (annealed bonus) | rush | cities | rush |" in tables and "| effective diversity" in tables
