@@ -47,18 +47,13 @@ from pipeline import GeneralsConfig, RPSConfig, Run
 # =========================================================================== iterated RPS
 
 
-def rps_ppo_config(cfg: RPSConfig, seed: int) -> ppo.PPOConfig:
-    """The PPO settings of an RPS policy: the stage's flags (tagged ppo=) with this policy's seed."""
-    return ppo.config_of(cfg, seed=seed)
-
-
 def train_rps_policy(cfg: RPSConfig, seed: int, opponent: nn.Module | None, log_path: Path,
                      desc: str) -> tuple[nn.Module, dict]:
     """A freshly initialised network trained by PPO against the frozen ``opponent`` (None: self-play)."""
     torch.manual_seed(seed)
     net = (nets.SymmetricPolicy(cfg.hidden) if cfg.network == "symmetric"
            else nets.MLPPolicy(rps_env.OBS_DIM, rps_env.N_ACTIONS, cfg.hidden))
-    ppo_cfg = rps_ppo_config(cfg, seed)
+    ppo_cfg = ppo.config_of(cfg, seed=seed)   # the stage's flags tagged ppo=, this policy's seed
     seats, opponents = ((0, 1), []) if opponent is None else (
         (0,), [nets.PolicyAgent(opponent, cfg.n_envs, 1, cfg.device)])
     started = time.perf_counter()
@@ -563,8 +558,6 @@ def tsne_data(run: Run) -> None:
         return dict(files=["tsne_inputs.npz"])
     run.stage("tsne_inputs", dict(probe_states=cfg.probe_states, tsne_points=cfg.tsne_points, seed=cfg.seed), subs,
               build, remote=True)
-
-
 
 
 # what builds each of pipeline.GENERALS_SECTIONS

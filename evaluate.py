@@ -44,11 +44,11 @@ import cluster
 import flobot
 import generals_env
 import nets
+import pipeline
 import ppo
 import render
 import rewards
 import rps_env
-import pipeline
 from maps import make_map_spec
 from pipeline import GeneralsConfig, Run, read_json, stop_on_sigterm, writable_folder, write_json
 from replays import ReplayRecorder  # by name: in match, ``replays`` is the folder the games go to

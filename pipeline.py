@@ -481,8 +481,9 @@ class HASPBenchConfig:
     gamma: float = option(0.995, "discount per tick (the high-level policy's per pick: gamma ** --hasp-interval)",
                           "game", above=0, maximum=1)
     observation: str = reused(GeneralsConfig, "observation", group="game")
-    hasp_opponent: str = reused(GeneralsConfig, "hasp_opponent", "self")   # the paper's settings by default
-    hasp_interval: int = reused(GeneralsConfig, "hasp_interval", 1)
+    # by default the paper's HASP, where the benchmark's first arms started
+    hasp_opponent: str = reused(GeneralsConfig, "hasp_opponent", PAPER_HASP_SETTINGS["hasp_opponent"])
+    hasp_interval: int = reused(GeneralsConfig, "hasp_interval", PAPER_HASP_SETTINGS["hasp_interval"])
     hasp_ent_coef: float = reused(GeneralsConfig, "hasp_ent_coef")
     hasp_ent_anneal: bool = reused(GeneralsConfig, "hasp_ent_anneal", before=False)
     hasp_update_epochs: int = reused(GeneralsConfig, "hasp_update_epochs")
@@ -493,7 +494,7 @@ class HASPBenchConfig:
     meta_core: str = reused(GeneralsConfig, "meta_core", before="none")
     n_envs: int = reused(GeneralsConfig, "n_envs", group="hasp")
     n_steps: int = reused(GeneralsConfig, "n_steps", group="hasp", ppo=None)
-    lr: float = option(3e-4, "Adam learning rate", "hasp", above=0, hasp_ppo="lr")
+    lr: float = option(PAPER_HASP_SETTINGS["hasp_lr"], "Adam learning rate", "hasp", above=0, hasp_ppo="lr")
 
 
 # =========================================================================== the run directory

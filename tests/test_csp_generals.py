@@ -465,7 +465,7 @@ def test_a_stage_flag_named_like_a_ppo_setting_declares_the_setting_it_feeds():
         rate: float = options.option(1.0, "a rate", ppo="learning_rate")
     with pytest.raises(TypeError, match="Misnamed names PPO settings PPOConfig does not have: learning_rate"):
         ppo.config_of(Misnamed())
-    rps = csp.rps_ppo_config(pipeline.RPSConfig(lr=0.1, n_steps=3, iterations=9, ent_coef=0.5), seed=4)
+    rps = ppo.config_of(pipeline.RPSConfig(lr=0.1, n_steps=3, iterations=9, ent_coef=0.5), seed=4)   # csp.py's RPS stage
     assert (rps.lr, rps.n_steps, rps.iterations, rps.ent_coef, rps.seed) == (0.1, 3, 9, 0.5, 4)
 
 
